@@ -1,0 +1,82 @@
+"""Input checks for the public boundary: each raises with the argument's name, what was expected
+and what arrived. Internals trust their inputs."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+# An entry of a shape pattern: a fixed size, None for any size, or "..." for any leading dims.
+ShapeEntry = int | None | str
+
+
+def _fmt(pattern: Sequence[ShapeEntry]) -> str:
+    inner = ", ".join("..." if p == "..." else ("*" if p is None else str(p)) for p in pattern)
+    return f"({inner}{',' if len(pattern) == 1 else ''})"
+
+
+def check_tensor(
+    name: str,
+    x: object,
+    shape: Sequence[ShapeEntry] | None = None,
+    *,
+    finite: bool = True,
+    nonempty: bool = True,
+) -> Tensor:
+    """Check that ``x`` is a floating tensor of the given shape pattern, finite, non-empty.
+
+    ``shape`` is matched from the right when it starts with ``"..."``, exactly otherwise.
+    """
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise TypeError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
+    if shape is not None:
+        leading = len(shape) > 0 and shape[0] == "..."
+        fixed = list(shape[1:] if leading else shape)
+        ok = x.ndim >= len(fixed) if leading else x.ndim == len(fixed)
+        if ok:
+            tail = x.shape[x.ndim - len(fixed) :]
+            ok = all(p is None or p == n for p, n in zip(fixed, tail, strict=True))
+        if not ok:
+            raise ValueError(f"{name}: expected shape {_fmt(shape)}, got {tuple(x.shape)}")
+    if nonempty and x.numel() == 0:
+        raise ValueError(f"{name}: expected a non-empty tensor, got shape {tuple(x.shape)}")
+    if finite and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name}: expected finite values, got NaN or inf")
+    return x
+
+
+def check_like(name: str, x: Tensor, ref: Tensor, ref_name: str) -> None:
+    """Check that ``x`` has the dtype and device of ``ref`` (no silent casts or copies)."""
+    if x.device != ref.device or x.dtype != ref.dtype:
+        raise ValueError(
+            f"{name}: expected dtype {ref.dtype} on {ref.device} (as {ref_name}), "
+            f"got dtype {x.dtype} on {x.device}"
+        )
+
+
+def check_nodes(name: str, a: object) -> Tensor:
+    """Check a node vector: floating, ``(q,)`` with ``q >= 2``, finite, strictly increasing."""
+    a = check_tensor(name, a, (None,))
+    if a.shape[0] < 2:
+        raise ValueError(f"{name}: expected at least 2 nodes, got {a.shape[0]}")
+    steps = a[1:] - a[:-1]
+    if not bool((steps > 0).all()):
+        i = int(torch.nonzero(steps <= 0)[0, 0])
+        raise ValueError(
+            f"{name}: expected strictly increasing nodes, got {a[i].item()!r} "
+            f"followed by {a[i + 1].item()!r} at index {i + 1}"
+        )
+    return a
+
+
+def check_positive_int(name: str, value: object, minimum: int = 1) -> int:
+    """Check that ``value`` is an int ``>= minimum`` (bools refused)."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name}: expected an int, got {type(value).__name__}")
+    if value < minimum:
+        raise ValueError(f"{name}: expected an int >= {minimum}, got {value}")
+    return value

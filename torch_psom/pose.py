@@ -1,0 +1,78 @@
+"""Pose vectors: the paper's 9-number code of a frame, and pose errors.
+
+A frame ``T = [[R, t], [0, 1]]`` is coded as ``(t, R[:, 1], R[:, 2])``: the position in metres,
+then the last two columns of the rotation. Six rotation entries are continuous and determine
+``R`` everywhere (Section VII); metres balance position and orientation in the cost.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from torch_psom._checks import check_tensor
+
+POSE_DIM = 9
+
+
+def frame_to_vector(T: Tensor) -> Tensor:
+    """``T: (..., 4, 4)`` -> pose vectors ``(..., 9)``: ``(t, R[:, 1], R[:, 2])``."""
+    check_tensor("T", T, ("...", 4, 4))
+    return torch.cat([T[..., :3, 3], T[..., :3, 1], T[..., :3, 2]], -1)
+
+
+def vector_to_frame(v: Tensor) -> Tensor:
+    """Pose vectors ``(..., 9)`` -> frames ``(..., 4, 4)``.
+
+    Interpolated vectors need not hold orthonormal columns: ``z`` is normalised, ``x = y x z``
+    (the first column by cross product) is normalised, and ``y = z x x`` restores orthogonality.
+    """
+    check_tensor("v", v, ("...", POSE_DIM))
+    t, y, z = v[..., :3], v[..., 3:6], v[..., 6:9]
+    z = torch.nn.functional.normalize(z, dim=-1)
+    x = torch.nn.functional.normalize(torch.linalg.cross(y, z, dim=-1), dim=-1)
+    y = torch.linalg.cross(z, x, dim=-1)
+    T = v.new_zeros(*v.shape[:-1], 4, 4)
+    T[..., :3, 0], T[..., :3, 1], T[..., :3, 2], T[..., :3, 3] = x, y, z, t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def transform_vectors(T: Tensor, v: Tensor, translate: bool = True) -> Tensor:
+    """Pose vectors of ``T @ F`` for frames ``F`` coded by ``v``: ``T (..., 4, 4)``, ``v (..., 9)``.
+
+    This is the map ``TR(X, Omega)`` of Eq. (3) that turns NB into NB'. It is affine in ``v``,
+    so it commutes with Lagrange interpolation. With ``translate=False`` only the rotation acts,
+    which is how the same map acts on derivatives of pose vectors (columns of a Jacobian).
+    Shapes broadcast.
+    """
+    R = T[..., None, :3, :3]  # (..., 1, 3, 3)
+    blocks = v.unflatten(-1, (3, 3))  # (..., 3, 3): position, y column, z column
+    out = (R @ blocks[..., None])[..., 0]  # (..., 3, 3)
+    if translate:
+        out = out + torch.stack(
+            [T[..., :3, 3], torch.zeros_like(T[..., :3, 3]), torch.zeros_like(T[..., :3, 3])], -2
+        )
+    return out.flatten(-2)
+
+
+def position_error_mm(T_a: Tensor, T_b: Tensor) -> Tensor:
+    """Euclidean distance between the origins of frames ``(..., 4, 4)``, in mm: ``(...)``."""
+    return 1000.0 * (T_a[..., :3, 3] - T_b[..., :3, 3]).norm(dim=-1)
+
+
+def orientation_error_deg(T_a: Tensor, T_b: Tensor) -> Tensor:
+    """Rotation angle of ``R_a^T R_b`` in degrees, for frames ``(..., 4, 4)``: ``(...)``.
+
+    Computed as ``atan2(sin, cos)`` from the skew part and the trace, accurate for tiny angles
+    (``acos`` of the trace loses half the digits there).
+    """
+    R = T_a[..., :3, :3].mT @ T_b[..., :3, :3]
+    cos = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    skew = torch.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
+    )
+    sin = skew.norm(dim=-1) / 2
+    return torch.atan2(sin, cos) * (180.0 / math.pi)
