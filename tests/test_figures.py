@@ -1,0 +1,49 @@
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torch_psom import robots
+from torch_psom.virtual import VirtualSplit
+
+pytest.importorskip("matplotlib")
+
+
+def test_the_learner_imports_neither_matplotlib_nor_pytorch_kinematics() -> None:
+    import subprocess
+
+    code = (
+        "import sys, torch_psom\n"
+        "from torch_psom import PSOM, nodes, levenberg_marquardt\n"
+        "heavy = ('matplotlib', 'pytorch_kinematics', 'tensorboard')\n"
+        "heavy = [m for m in heavy if m in sys.modules]\n"
+        "print(heavy)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("name", ["puma560", "panda"])
+def test_draw_arm_with_its_virtual_robots_to_png(name: str, tmp_path: Path) -> None:
+    from torch_psom.figures import draw_arm, save_figure
+
+    robot = robots.load(name)
+    split = VirtualSplit(robot, robot.dof // 2)
+    path = save_figure(draw_arm(robot, robot.joint_ranges.mean(-1), split), tmp_path / "arm.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
+
+
+def test_figure_logs_to_tensorboard(tmp_path: Path) -> None:
+    pytest.importorskip("tensorboard")
+    from torch.utils.tensorboard import SummaryWriter
+
+    from torch_psom.figures import draw_arm, log_figure
+
+    robot = robots.load("ur5")
+    with SummaryWriter(tmp_path) as writer:
+        log_figure(writer, "arm", draw_arm(robot, torch.zeros(6, dtype=torch.float64)))
+    events = list(tmp_path.glob("events.out.tfevents.*"))
+    assert events and events[0].stat().st_size > 10_000  # the PNG is inside

@@ -1,0 +1,299 @@
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torch_psom import plan, robots
+from torch_psom.robot import Robot
+from torch_psom.virtual import VirtualSplit
+
+DEG = math.pi / 180
+PUMA_DH = [  # a (m), alpha, d (m): Fu, Gonzalez & Lee, written out independently of the TOML file
+    (0.0, -90 * DEG, 0.0),
+    (0.4318, 0.0, 0.14909),
+    (-0.02032, 90 * DEG, 0.0),
+    (0.0, -90 * DEG, 0.43307),
+    (0.0, 90 * DEG, 0.0),
+    (0.0, 0.0, 0.05625),
+]
+
+
+def numpy_dh(table, theta: np.ndarray, modified: bool = False) -> np.ndarray:
+    """Product of DH link transforms, written here from the textbook formulas: (4, 4)."""
+    T = np.eye(4)
+    for (a, alpha, d), t in zip(table, theta, strict=True):
+        ca, sa, ct, st = np.cos(alpha), np.sin(alpha), np.cos(t), np.sin(t)
+        if modified:  # Rx(alpha) Tx(a) Rz(theta) Tz(d)
+            link = np.array([[ct, -st, 0, a], [st * ca, ct * ca, -sa, -sa * d],
+                             [st * sa, ct * sa, ca, ca * d], [0, 0, 0, 1]])  # fmt: skip
+        else:  # Rz(theta) Tz(d) Tx(a) Rx(alpha)
+            link = np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st],
+                             [0, sa, ca, d], [0, 0, 0, 1]])  # fmt: skip
+        T = T @ link
+    return T
+
+
+@pytest.fixture(scope="module")
+def puma() -> Robot:
+    return robots.load("puma560")
+
+
+def test_puma_fk_matches_an_independent_dh_product(puma: Robot, generator) -> None:
+    theta = puma.random_joints(50, generator)
+    T = puma.fk(theta)
+    for row, t in zip(T, theta, strict=True):
+        np.testing.assert_allclose(row.numpy(), numpy_dh(PUMA_DH, t.numpy()), atol=1e-12, rtol=0)
+
+
+def test_puma_description_matches_the_design(puma: Robot) -> None:
+    expected = torch.tensor(
+        [[-150, -35], [-215, -100], [-35, 80], [-110, 5], [-100, 15], [-100, 15]]
+    )
+    torch.testing.assert_close(puma.joint_ranges, expected.double() * DEG)
+    enlarged = robots.load("puma560", "enlarged").joint_ranges / DEG
+    torch.testing.assert_close(enlarged[:, 1], torch.tensor([15, -50, 130, 55, 65, 65.0]).double())
+    assert puma.dof == 6 and puma.dtype == torch.float64
+
+
+def test_fk_of_links_and_any_batch_shape(puma: Robot, generator) -> None:
+    theta = puma.random_joints(12, generator).reshape(3, 4, 6)
+    T3 = puma.fk(theta, "link3")
+    assert T3.shape == (3, 4, 4, 4)
+    expected = numpy_dh(PUMA_DH[:3], theta[1, 2, :3].numpy())
+    np.testing.assert_allclose(T3[1, 2].numpy(), expected, atol=1e-12, rtol=0)
+
+
+def test_ur5_fk_against_its_dh_table_by_hand() -> None:
+    ur5 = robots.load("ur5")
+    table = [(0.0, 90 * DEG, 0.089159), (-0.425, 0.0, 0.0), (-0.39225, 0.0, 0.0),
+             (0.0, 90 * DEG, 0.10915), (0.0, -90 * DEG, 0.09465), (0.0, 0.0, 0.0823)]  # fmt: skip
+    # At zero joints the UR5 lies stretched along -x: x = a2 + a3, y = -(d4 + d6), z = d1 - d5.
+    T0 = ur5.fk(torch.zeros(6, dtype=torch.float64))
+    np.testing.assert_allclose(T0[:3, 3].numpy(), [-0.81725, -0.19145, -0.005491], atol=1e-12)
+    for theta in ([0.3, -1.2, 1.1, -0.4, 0.9, 0.2], [-1.0, -2.0, 2.5, -1.5, 1.2, 3.0]):
+        t = torch.tensor(theta, dtype=torch.float64)
+        np.testing.assert_allclose(ur5.fk(t).numpy(), numpy_dh(table, t.numpy()), atol=1e-12)
+
+
+def test_panda_urdf_equals_its_modified_dh_table() -> None:
+    panda = robots.load("panda")
+    assert panda.dof == 7 and panda.end_link == "panda_link8"
+    table = [(0, 0, 0.333), (0, -90 * DEG, 0), (0, 90 * DEG, 0.316), (0.0825, 90 * DEG, 0),
+             (-0.0825, -90 * DEG, 0.384), (0, 90 * DEG, 0), (0.088, 90 * DEG, 0)]  # fmt: skip
+    flange = np.eye(4)
+    flange[2, 3] = 0.107
+    g = torch.Generator().manual_seed(7)
+    theta = panda.random_joints(20, g)
+    for row, t in zip(panda.fk(theta), theta, strict=True):
+        expected = numpy_dh(table, t.numpy(), modified=True) @ flange
+        np.testing.assert_allclose(row.numpy(), expected, atol=1e-12, rtol=0)  # float64 throughout
+
+
+def test_from_dh_modified_convention_with_a_tool() -> None:
+    table = [(0.1, 0.3, 0.2), (0.25, -0.7, 0.05), (0.0, 1.1, 0.3)]
+    tool = torch.eye(4, dtype=torch.float64)
+    tool[:3, 3] = torch.tensor([0.01, 0.02, 0.03], dtype=torch.float64)
+    robot = Robot.from_dh([(*row, 0.0) for row in table], [[-1.0, 1.0]] * 3, tool=tool,
+                          convention="modified")  # fmt: skip
+    t = torch.tensor([0.4, -0.2, 0.9], dtype=torch.float64)
+    expected = numpy_dh(table, t.numpy(), modified=True) @ tool.numpy()
+    np.testing.assert_allclose(robot.fk(t).numpy(), expected, atol=1e-12)
+    assert robot.end_link == "tool"
+
+
+def test_theta_offsets_of_a_dh_table() -> None:
+    table = [(0.3, 0.0, 0.0, 0.5), (0.2, 0.0, 0.0, -0.25)]
+    robot = Robot.from_dh(table, [[-1.0, 1.0]] * 2)
+    t = torch.tensor([0.1, 0.2], dtype=torch.float64)
+    shifted = numpy_dh([(0.3, 0.0, 0.0), (0.2, 0.0, 0.0)], t.numpy() + np.array([0.5, -0.25]))
+    np.testing.assert_allclose(robot.fk(t).numpy(), shifted, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["puma560", "ur5", "panda"])
+def test_every_shipped_robot_loads_with_finite_orthonormal_fk(name: str, generator) -> None:
+    robot = robots.load(name)
+    T = robot.fk(robot.random_joints(64, generator))
+    assert bool(torch.isfinite(T).all())
+    R = T[:, :3, :3]
+    torch.testing.assert_close(R.mT @ R, torch.eye(3, dtype=torch.float64).expand_as(R))
+    torch.testing.assert_close(torch.det(R), torch.ones(64, dtype=torch.float64))
+    assert bool((T[:, 3] == torch.tensor([0.0, 0, 0, 1], dtype=torch.float64)).all())
+
+
+def test_load_lists_the_names_for_an_unknown_robot() -> None:
+    with pytest.raises(
+        ValueError, match=r"unknown robot 'kuka'; available: \['panda', 'puma560', 'ur5'\]"
+    ):
+        robots.load("kuka")
+    with pytest.raises(ValueError, match="joint_ranges: expected one of"):
+        robots.load("puma560", "huge")
+
+
+def test_load_from_a_description_path(tmp_path: Path) -> None:
+    (tmp_path / "two_link.toml").write_text(
+        'name = "two_link"\nkind = "dh"\nlength_unit = "m"\nangle_unit = "deg"\n'
+        "dh = [[0.5, 0, 0, 0], [0.25, 0, 0, 0]]\ndefault_ranges = 'all'\n"
+        "[joint_ranges]\nall = [[-90, 90], [-90, 90]]\n"
+    )
+    robot = robots.load(tmp_path / "two_link.toml")
+    T = robot.fk(torch.tensor([90 * DEG, -90 * DEG], dtype=torch.float64))
+    np.testing.assert_allclose(T[:3, 3].numpy(), [0.25, 0.5, 0.0], atol=1e-12)
+
+
+def test_from_mjcf_without_mujoco_says_what_to_install(tmp_path: Path) -> None:
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        with pytest.raises(ModuleNotFoundError, match="pip install mujoco"):
+            Robot.from_mjcf(tmp_path / "arm.xml", "end")
+    else:  # pragma: no cover
+        pytest.skip("mujoco is installed")
+
+
+def test_perturbed_robot_is_off_by_about_the_asked_amount(puma: Robot, generator) -> None:
+    theta = puma.random_joints(200, generator)
+    wrong = puma.perturbed(seed=1, length_mm=1.0, angle_deg=0.1)
+    error_mm = (wrong.fk(theta)[:, :3, 3] - puma.fk(theta)[:, :3, 3]).norm(dim=-1) * 1e3
+    assert 1.0 < error_mm.mean() < 30.0  # 12 perturbed offsets, lever arms up to ~0.9 m
+    again = puma.perturbed(seed=1, length_mm=1.0, angle_deg=0.1)
+    assert torch.equal(again.fk(theta), wrong.fk(theta))  # seeded
+    assert not torch.equal(puma.perturbed(seed=2).fk(theta), wrong.fk(theta))
+    assert torch.equal(puma.fk(theta), robots.load("puma560").fk(theta))  # original untouched
+
+
+@pytest.mark.parametrize("name", ["puma560", "ur5", "panda"])
+def test_split_identity(name: str, generator) -> None:
+    robot = robots.load(name)
+    k = robot.dof // 2
+    offset = torch.eye(4, dtype=torch.float64)
+    offset[:3, 3] = torch.tensor([0.05, -0.02, 0.1], dtype=torch.float64)
+    split = VirtualSplit(robot, k, offset)
+    theta = robot.random_joints(40, generator)
+    F, F_I = split.measure(theta)
+    torch.testing.assert_close(F, robot.fk(theta), atol=0, rtol=0)
+    torch.testing.assert_close(F_I, robot.fk(theta, robot.link_names[k - 1]) @ offset)
+    torch.testing.assert_close(split.fk_a(theta[:, :k]), F_I, atol=1e-12, rtol=0)
+    torch.testing.assert_close(F @ split.fk_b(theta[:, k:]), F_I, atol=1e-12, rtol=0)
+    # Robot B's output depends only on joints k+1..n: changing joints 1..k leaves it.
+    moved = theta.clone()
+    moved[:, :k] += 0.1
+    F2, F_I2 = split.measure(moved)
+    torch.testing.assert_close(
+        torch.linalg.inv(F2) @ F_I2, split.fk_b(theta[:, k:]), atol=1e-12, rtol=0
+    )
+
+
+def test_sensor_noise_statistics(puma: Robot) -> None:
+    split = VirtualSplit(puma, 3)
+    theta = puma.random_joints(1, torch.Generator().manual_seed(0)).expand(20_000, 6)
+    clean_end, clean_mid = split.measure(theta)
+    g = torch.Generator().manual_seed(5)
+    end, mid = split.measure(theta, position_sigma_mm=0.5, rotation_sigma_deg=0.2, generator=g)
+    for noisy, clean in ((end, clean_end), (mid, clean_mid)):
+        dt = (noisy[:, :3, 3] - clean[:, :3, 3]) * 1e3  # (M, 3) mm
+        torch.testing.assert_close(
+            dt.mean(0), torch.zeros(3, dtype=torch.float64), atol=0.02, rtol=0
+        )
+        torch.testing.assert_close(
+            dt.std(0), torch.full((3,), 0.5, dtype=torch.float64), atol=0.02, rtol=0
+        )
+        R = clean[:, :3, :3].mT @ noisy[:, :3, :3]
+        omega = (
+            torch.stack(
+                [R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1
+            )
+            / 2
+        )
+        omega_deg = torch.rad2deg(omega)  # small angles: the skew part is the rotation vector
+        torch.testing.assert_close(
+            omega_deg.std(0), torch.full((3,), 0.2, dtype=torch.float64), atol=0.01, rtol=0
+        )
+        torch.testing.assert_close(
+            omega_deg.mean(0), torch.zeros(3, dtype=torch.float64), atol=0.01, rtol=0
+        )
+    with pytest.raises(ValueError, match="generator"):
+        split.measure(theta, position_sigma_mm=0.1)
+
+
+def test_full_grid_counts_and_ranges(puma: Robot) -> None:
+    grid = plan.full_grid(puma.joint_ranges, 3)
+    assert grid.shape == (3**6, 6)
+    torch.testing.assert_close(grid.min(0).values, puma.joint_ranges[:, 0])
+    torch.testing.assert_close(grid.max(0).values, puma.joint_ranges[:, 1])
+    assert grid.unique(dim=0).shape[0] == 3**6
+    mixed = plan.full_grid(puma.joint_ranges, [2, 3, 4, 2, 2, 2], layout="chebyshev")
+    assert mixed.shape == (2 * 3 * 4 * 8, 6)
+    assert [mixed[:, j].unique().numel() for j in range(6)] == [2, 3, 4, 2, 2, 2]
+
+
+@pytest.mark.parametrize(("q", "k"), [(8, 3), (4, 2), ([3, 4, 5, 2, 3, 2], 3)])
+def test_paired_grid_visits_every_node_of_both_grids(puma: Robot, q, k: int) -> None:
+    moves = plan.paired_grid(puma.joint_ranges, q, k)
+    full_a = plan.full_grid(puma.joint_ranges[:k], q if isinstance(q, int) else q[:k])
+    full_b = plan.full_grid(puma.joint_ranges[k:], q if isinstance(q, int) else q[k:])
+    assert moves.shape == (max(full_a.shape[0], full_b.shape[0]), 6)
+    for half, full in ((moves[:, :k], full_a), (moves[:, k:], full_b)):
+        assert half.unique(dim=0).shape[0] == full.shape[0]
+        assert torch.equal(half.unique(dim=0), full.unique(dim=0))
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (
+            lambda r: r.fk(torch.zeros(4, 5, dtype=torch.float64)),
+            r"joints: expected shape \(\.\.\., 6\)",
+        ),
+        (
+            lambda r: r.fk(torch.zeros(6, dtype=torch.float32)),
+            "joints: expected dtype torch.float64",
+        ),
+        (
+            lambda r: r.fk(torch.full((6,), float("nan"), dtype=torch.float64)),
+            "joints: expected finite",
+        ),
+        (lambda r: r.fk(torch.zeros(6, dtype=torch.float64), "link9"), "link: expected one of"),
+        (lambda r: VirtualSplit(r, 0), r"k: expected an int >= 1"),
+        (lambda r: VirtualSplit(r, 6), r"k: expected 1 <= k <= 5"),
+        (
+            lambda r: r.with_joint_ranges([[0.0, -1.0]] * 6),
+            "joint_ranges: expected low < high .* joint 1",
+        ),
+        (lambda r: plan.full_grid(torch.tensor([[0.0, 1.0], [2.0, 2.0]]).double(), 3), "joint 2"),
+        (lambda r: plan.full_grid(r.joint_ranges, 1), r"q: expected an int >= 2"),
+        (lambda r: plan.full_grid(r.joint_ranges, [3, 3]), r"q: expected an int or 6 ints"),
+        (lambda r: plan.paired_grid(r.joint_ranges, 3, 6), r"k: expected 1 <= k <= 5"),
+        (lambda r: Robot.from_dh([(0.1, 0, 0, 0)], [[0.0, 1.0]], convention="craig"), "convention"),
+        (
+            lambda r: Robot.from_dh([(0.1, 0, 0, 0)], [[0.0, 1.0], [0.0, 1.0]]),
+            r"joint_ranges: expected shape \(1, 2\)",
+        ),
+    ],
+)
+def test_bad_input(puma: Robot, call, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        call(puma)
+
+
+def test_rotation_matrix_is_rodrigues(generator) -> None:
+    from torch_psom.robot import rotation_matrix
+
+    w = torch.randn(50, 3, generator=generator, dtype=torch.float64)
+    x, y, z = w.unbind(-1)
+    zero = torch.zeros_like(x)
+    skew = torch.stack([torch.stack([zero, -z, y], -1), torch.stack([z, zero, -x], -1),
+                        torch.stack([-y, x, zero], -1)], -2)  # fmt: skip
+    torch.testing.assert_close(
+        rotation_matrix(w), torch.linalg.matrix_exp(skew), atol=1e-12, rtol=0
+    )
+    torch.testing.assert_close(
+        rotation_matrix(torch.zeros(3, dtype=torch.float64)), torch.eye(3).double()
+    )
+    tiny = torch.tensor([1e-9, -2e-9, 3e-9], dtype=torch.float64)
+    torch.testing.assert_close(
+        rotation_matrix(tiny)[2, 1], torch.tensor(1e-9).double(), atol=1e-20, rtol=1e-6
+    )

@@ -1,0 +1,65 @@
+"""Movement plans: which joint vectors to visit so that a PSOM sees a full grid.
+
+A classic PSOM of the whole arm needs the full grid, ``q^n`` movements. The decomposition needs
+robot A's ``q^k`` grid and robot B's ``q^(n-k)`` grid; one movement samples both, so a paired grid
+of ``max(q^k, q^(n-k))`` movements covers them, every node of each grid at least once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from torch_psom._checks import check_positive_int
+from torch_psom.basis import Layout, nodes
+from torch_psom.robot import check_joint_ranges
+
+
+def _axes(joint_ranges: Tensor, q: int | Sequence[int], layout: Layout) -> list[Tensor]:
+    ranges = check_joint_ranges(joint_ranges)
+    n = ranges.shape[0]
+    sizes = [q] * n if isinstance(q, int) else list(q)
+    if len(sizes) != n:
+        raise ValueError(f"q: expected an int or {n} ints (one per joint), got {len(sizes)}")
+    for size in sizes:
+        check_positive_int("q", size, minimum=2)
+    low, high = ranges.cpu().double().unbind(-1)
+    return [
+        nodes(float(lo), float(hi), size, layout, dtype=ranges.dtype, device=ranges.device)
+        for lo, hi, size in zip(low, high, sizes, strict=True)
+    ]
+
+
+def _grid(axes: list[Tensor]) -> Tensor:
+    """Row-major grid of the axes: ``(prod q_i, len(axes))``."""
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+
+
+def full_grid(joint_ranges: Tensor, q: int | Sequence[int], layout: Layout = "uniform") -> Tensor:
+    """All ``q^n`` (or ``prod q_i``) joint vectors of the grid: ``(q^n, n)``.
+
+    Args:
+        joint_ranges: ``(n, 2)`` radians.
+        q: nodes per joint, or one count per joint.
+        layout: ``"uniform"`` or ``"chebyshev"`` (see :func:`torch_psom.basis.nodes`).
+    """
+    return _grid(_axes(joint_ranges, q, layout))
+
+
+def paired_grid(
+    joint_ranges: Tensor, q: int | Sequence[int], k: int, layout: Layout = "uniform"
+) -> Tensor:
+    """Movements that visit robot A's grid (joints 1..k) and robot B's (joints k+1..n).
+
+    Row ``i`` pairs node ``i mod q^k`` of A's grid with node ``i mod q^(n-k)`` of B's, so the
+    smaller grid's nodes repeat and every node of both appears: ``(max(q^k, q^(n-k)), n)``.
+    """
+    axes = _axes(joint_ranges, q, layout)
+    check_positive_int("k", k)
+    if not 1 <= k <= len(axes) - 1:
+        raise ValueError(f"k: expected 1 <= k <= {len(axes) - 1}, got {k}")
+    grid_a, grid_b = _grid(axes[:k]), _grid(axes[k:])
+    rows = torch.arange(max(grid_a.shape[0], grid_b.shape[0]), device=grid_a.device)
+    return torch.cat([grid_a[rows % grid_a.shape[0]], grid_b[rows % grid_b.shape[0]]], -1)

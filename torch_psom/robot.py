@@ -1,0 +1,396 @@
+"""Robots on pytorch-kinematics: serial chains with joint ranges, from DH tables, URDF or MJCF.
+
+The learner never needs a robot model; this side of the library simulates the sensors of a real
+arm, plans its movements, judges learned answers by the true forward kinematics and draws it.
+
+Chains are built in the robot's dtype from the start (float64 by default): a chain parsed in
+float32 and cast afterwards keeps the float32 rounding of its transforms (~1e-8 m on the PUMA).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import pytorch_kinematics as pk
+import torch
+from pytorch_kinematics.frame import Frame, Joint, Link
+from torch import Tensor
+
+from torch_psom._batch import flatten_batch, unflatten_batch
+from torch_psom._checks import check_like, check_tensor
+
+Conventions = ("standard", "modified")
+
+
+def check_joint_ranges(joint_ranges: object, dof: int | None = None) -> Tensor:
+    """Check a joint-range table: ``(n, 2)`` floating, finite, ``low < high`` on every row."""
+    ranges = check_tensor("joint_ranges", joint_ranges, (dof, 2))
+    bad = torch.nonzero(ranges[:, 0] >= ranges[:, 1])
+    if bad.numel():
+        i = int(bad[0, 0])
+        raise ValueError(
+            f"joint_ranges: expected low < high for every joint, got joint {i + 1}: "
+            f"[{ranges[i, 0].item()}, {ranges[i, 1].item()}]"
+        )
+    return ranges
+
+
+def rotation_matrix(rotvec: Tensor) -> Tensor:
+    """Rodrigues' formula: rotation vectors ``(..., 3)`` (radians) -> matrices ``(..., 3, 3)``.
+
+    Uses the Taylor series of ``sin(t)/t`` and ``(1 - cos t)/t^2`` for tiny angles, so a zero
+    vector gives the identity without dividing by zero.
+    """
+    theta2 = rotvec.square().sum(-1, keepdim=True)[..., None]  # (..., 1, 1)
+    theta = theta2.sqrt()
+    small = theta2 < 1e-8
+    safe = torch.where(small, torch.ones_like(theta), theta)
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(safe) / safe)
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(safe)) / safe.square())
+    x, y, z = rotvec.unbind(-1)
+    zero = torch.zeros_like(x)
+    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).unflatten(-1, (3, 3))
+    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)
+    return eye + a * K + b * (K @ K)
+
+
+def _transform(matrix: Tensor) -> pk.Transform3d:
+    return pk.Transform3d(matrix=matrix[None], dtype=matrix.dtype, device=matrix.device)
+
+
+def _frames(root: Frame) -> Iterator[Frame]:
+    yield root
+    for child in root.children:
+        yield from _frames(child)
+
+
+def dh_transform(
+    a: float, alpha: float, d: float, theta: float, convention: str, dtype: torch.dtype
+) -> Tensor:
+    """The fixed part of one DH link as a ``(4, 4)`` matrix (the joint rotation excluded).
+
+    ``standard``: ``T_i = Rz(theta_i) Tz(d) Tx(a) Rx(alpha)``; returned: ``Rz(theta) Tz(d) Tx(a)
+    Rx(alpha)`` for the joint's constant offset ``theta``. ``modified`` (Craig):
+    ``T_i = Rx(alpha_(i-1)) Tx(a_(i-1)) Rz(theta_i) Tz(d_i)``; returned: ``Rx(alpha) Tx(a)
+    Rz(theta)`` (``Tz(d)`` commutes with the joint rotation and is added by the caller).
+    """
+    ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(theta), math.sin(theta)
+    if convention == "standard":
+        rows = [
+            [ct, -st * ca, st * sa, a * ct],
+            [st, ct * ca, -ct * sa, a * st],
+            [0.0, sa, ca, d],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    else:
+        rows = [
+            [ct, -st, 0.0, a],
+            [st * ca, ct * ca, -sa, 0.0],
+            [st * sa, ct * sa, ca, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    return torch.tensor(rows, dtype=dtype)
+
+
+class Robot:
+    """A serial arm: a pytorch-kinematics ``SerialChain`` plus joint ranges.
+
+    Args:
+        chain: the serial chain from the base to the end effector, in ``dtype``.
+        joint_ranges: ``(n, 2)`` radians, ``[low, high]`` per joint.
+        link_names: the ``n`` frame names attached to links 1..n (the frame each joint moves,
+            after its fixed offset), where a virtual-robot split may cut.
+        name: a label for printing and figures.
+
+    Use :meth:`from_dh`, :meth:`from_urdf`, :meth:`from_mjcf` or :func:`torch_psom.robots.load`.
+    """
+
+    def __init__(
+        self, chain: pk.SerialChain, joint_ranges: Tensor, link_names: Sequence[str], name: str
+    ) -> None:
+        self.chain = chain
+        self.name = name
+        self.link_names = list(link_names)
+        self.end_link = chain._serial_frames[-1].name
+        dof = len(chain.get_joint_parameter_names())
+        ranges = check_joint_ranges(joint_ranges, dof)
+        self.joint_ranges = ranges.to(dtype=chain.dtype, device=chain.device)
+        if len(self.link_names) != dof:
+            raise ValueError(
+                f"link_names: expected {dof} names (one per joint), got {len(self.link_names)}"
+            )
+        for link in self.link_names:
+            self._frame_index(link)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_dh(
+        cls,
+        dh: Sequence[Sequence[float]] | Tensor,
+        joint_ranges: Sequence[Sequence[float]] | Tensor,
+        tool: Tensor | None = None,
+        convention: str = "standard",
+        *,
+        name: str = "dh_robot",
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str = "cpu",
+    ) -> Robot:
+        """A revolute arm from its Denavit–Hartenberg table.
+
+        Args:
+            dh: ``(n, 4)`` rows ``(a [m], alpha [rad], d [m], theta_offset [rad])``; in the
+                ``modified`` convention row ``i`` holds ``a_(i-1), alpha_(i-1), d_i, theta_i``.
+            joint_ranges: ``(n, 2)`` radians.
+            tool: optional ``(4, 4)`` constant frame after the last link.
+            convention: ``"standard"`` or ``"modified"`` (Craig).
+
+        The chain has frames ``base``, then per joint ``joint{i}`` (the rotation) and ``link{i}``
+        (DH frame ``i``), then ``tool`` when given.
+        """
+        if convention not in Conventions:
+            raise ValueError(f"convention: expected one of {Conventions}, got {convention!r}")
+        table = torch.as_tensor(dh, dtype=torch.float64)
+        check_tensor("dh", table, (None, 4))
+        root = Frame("base", link=Link("base"), joint=Joint(dtype=dtype))
+        parent = root
+        eye = torch.eye(4, dtype=dtype)
+        for i, (a, alpha, d, theta) in enumerate(table.tolist(), start=1):
+            fixed = dh_transform(a, alpha, d, theta, convention, dtype)
+            before, after = (eye, fixed) if convention == "standard" else (fixed, eye.clone())
+            if convention == "modified":
+                after[2, 3] = d
+            joint = Frame(
+                f"joint{i}",
+                link=Link(f"joint{i}"),
+                joint=Joint(f"q{i}", offset=_transform(before), joint_type="revolute", dtype=dtype),
+            )
+            link = Frame(
+                f"link{i}",
+                link=Link(f"link{i}", offset=_transform(after)),
+                joint=Joint(f"link{i}_fixed", dtype=dtype),
+            )
+            parent.add_child(joint)
+            joint.add_child(link)
+            parent = link
+        end = parent.name
+        if tool is not None:
+            check_tensor("tool", tool, (4, 4))
+            tool_frame = Frame(
+                "tool",
+                link=Link("tool", offset=_transform(tool.to(dtype))),
+                joint=Joint("tool_fixed", dtype=dtype),
+            )
+            parent.add_child(tool_frame)
+            end = "tool"
+        chain = pk.SerialChain(pk.Chain(root, dtype=dtype), end, dtype=dtype).to(device=device)
+        ranges = torch.as_tensor(joint_ranges, dtype=dtype)
+        return cls(chain, ranges, [f"link{i}" for i in range(1, len(table) + 1)], name)
+
+    @classmethod
+    def from_urdf(
+        cls,
+        path: str | Path,
+        end_link: str,
+        root_link: str = "",
+        joint_ranges: Sequence[Sequence[float]] | Tensor | None = None,
+        *,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str = "cpu",
+    ) -> Robot:
+        """A serial arm from a URDF file, ``root_link`` to ``end_link``.
+
+        Joint ranges come from the file's ``<limit>`` tags unless given (``(n, 2)`` radians).
+        The transforms are rebuilt in ``dtype`` from the file's numbers (pytorch-kinematics
+        parses in float32).
+        """
+        text = Path(path).read_text()
+        chain = pk.build_serial_chain_from_urdf(text, end_link, root_link)
+        return cls._from_parsed(chain, joint_ranges, Path(path).stem, dtype, device, text)
+
+    @classmethod
+    def from_mjcf(
+        cls,
+        path: str | Path,
+        end_link: str,
+        root_link: str = "",
+        joint_ranges: Sequence[Sequence[float]] | Tensor | None = None,
+        *,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str = "cpu",
+    ) -> Robot:
+        """A serial arm from a MuJoCo MJCF file; needs the optional ``mujoco`` package."""
+        try:
+            import mujoco  # noqa: F401
+        except ImportError as error:
+            raise ModuleNotFoundError(
+                "Robot.from_mjcf needs the optional dependency 'mujoco': pip install mujoco"
+            ) from error
+        from pytorch_kinematics import mjcf
+
+        text = Path(path).read_text()
+        chain = mjcf.build_serial_chain_from_mjcf(text, end_link, root_link)
+        return cls._from_parsed(chain, joint_ranges, Path(path).stem, dtype, device, None)
+
+    @classmethod
+    def _from_parsed(
+        cls,
+        chain: pk.SerialChain,
+        joint_ranges: Sequence[Sequence[float]] | Tensor | None,
+        name: str,
+        dtype: torch.dtype,
+        device: torch.device | str,
+        urdf_text: str | None,
+    ) -> Robot:
+        if urdf_text is not None:
+            _rebuild_urdf_offsets(chain, urdf_text, dtype)
+        chain = pk.SerialChain(pk.Chain(chain._root, dtype=dtype), chain._serial_frames[-1].name,
+                               dtype=dtype).to(device=device)  # fmt: skip
+        joints = [f for f in chain._serial_frames if f.joint.joint_type != "fixed"]
+        if any(f.joint.joint_type != "revolute" for f in joints):
+            raise ValueError("the chain: expected revolute joints only")
+        if joint_ranges is None:
+            missing = [f.joint.name for f in joints if f.joint.limits is None]
+            if missing:
+                raise ValueError(
+                    f"joint_ranges: not given, and the file has no limits for {missing}"
+                )
+            joint_ranges = [list(map(float, f.joint.limits)) for f in joints]
+        ranges = torch.as_tensor(joint_ranges, dtype=dtype)
+        return cls(chain, ranges, [f.name for f in joints], name)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def dof(self) -> int:
+        """``n``, the number of joints."""
+        return int(self.joint_ranges.shape[0])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.chain.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return torch.device(self.chain.device)
+
+    def __repr__(self) -> str:
+        return f"Robot(name={self.name!r}, dof={self.dof}, end_link={self.end_link!r})"
+
+    def _frame_index(self, link: str) -> int:
+        if link not in self.chain.frame_to_idx:
+            names = list(self.chain.frame_to_idx)
+            raise ValueError(f"link: expected one of {names}, got {link!r}")
+        return int(self.chain.frame_to_idx[link])
+
+    # ------------------------------------------------------------------ kinematics
+    def check_joints(self, joints: object, name: str = "joints") -> Tensor:
+        """Check joint vectors ``(..., n)`` of this robot's dtype and device."""
+        joints = check_tensor(name, joints, ("...", self.dof))
+        check_like(name, joints, self.joint_ranges, "the robot")
+        return joints
+
+    def fk(self, joints: Tensor, link: str | None = None) -> Tensor:
+        """Frames of the end effector (or of ``link``) in the base frame.
+
+        Args:
+            joints: ``(..., n)`` radians.
+            link: a frame name of the chain (``robot.chain.frame_to_idx``); ``None`` for the end.
+
+        Returns:
+            ``T_base_link: (..., 4, 4)``.
+        """
+        flat, batch = flatten_batch(self.check_joints(joints), 1)
+        index = self._frame_index(self.end_link if link is None else link)
+        T_world_frames = self.chain.forward_kinematics_tensor(flat)  # (frames, N, 4, 4)
+        return unflatten_batch(T_world_frames[index], batch)
+
+    def frames(self, joints: Tensor) -> dict[str, Tensor]:
+        """All frames of the chain at ``joints: (..., n)``: name -> ``(..., 4, 4)``."""
+        flat, batch = flatten_batch(self.check_joints(joints), 1)
+        T_world_frames = self.chain.forward_kinematics_tensor(flat)
+        return {
+            name: unflatten_batch(T_world_frames[i], batch)
+            for name, i in self.chain.frame_to_idx.items()
+        }
+
+    def random_joints(self, count: int, generator: torch.Generator) -> Tensor:
+        """``(count, n)`` joint vectors drawn uniformly in the joint ranges."""
+        u = torch.rand(count, self.dof, generator=generator, dtype=self.dtype)
+        lo, hi = self.joint_ranges.cpu().unbind(-1)
+        return (lo + (hi - lo) * u).to(self.device)
+
+    def perturbed(
+        self, seed: int, length_mm: float = 1.0, angle_deg: float = 0.1, name: str | None = None
+    ) -> Robot:
+        """The same arm with every fixed offset off by a random rigid motion.
+
+        Each link and joint offset ``T`` of the chain becomes ``T @ Exp(delta)`` with the
+        translation of ``delta`` drawn per axis from ``N(0, length_mm)`` and its rotation vector
+        from ``N(0, angle_deg)``: every length and angle parameter of the model is wrong, as in a
+        real arm whose nominal model is off (manufacturing tolerances, wear, deformation).
+        """
+        generator = torch.Generator().manual_seed(seed)
+        root = copy.deepcopy(self.chain._root)
+        for frame in list(_frames(root))[1:]:
+            for part in (frame.joint, frame.link):
+                if part.offset is None:
+                    continue
+                delta = torch.eye(4, dtype=self.dtype)
+                rotvec = torch.randn(3, generator=generator, dtype=self.dtype)
+                delta[:3, :3] = rotation_matrix(rotvec * math.radians(angle_deg))
+                delta[:3, 3] = (
+                    torch.randn(3, generator=generator, dtype=self.dtype) * length_mm / 1e3
+                )
+                part.offset = _transform(part.offset.get_matrix()[0].cpu() @ delta)
+        chain = pk.SerialChain(pk.Chain(root, dtype=self.dtype), self.end_link, dtype=self.dtype)
+        return Robot(
+            chain.to(device=self.device),
+            self.joint_ranges,
+            self.link_names,
+            name or f"{self.name} (perturbed, seed {seed})",
+        )
+
+    def with_joint_ranges(self, joint_ranges: Sequence[Sequence[float]] | Tensor) -> Robot:
+        """The same chain with other joint ranges ``(n, 2)`` radians."""
+        ranges = torch.as_tensor(joint_ranges, dtype=self.dtype, device=self.device)
+        return Robot(self.chain, ranges, self.link_names, self.name)
+
+
+def _rebuild_urdf_offsets(chain: pk.SerialChain, urdf_text: str, dtype: torch.dtype) -> None:
+    """Replace the float32 joint origins pytorch-kinematics parsed by ones built in ``dtype``."""
+    from pytorch_kinematics.urdf_parser_py.urdf import URDF
+
+    robot = URDF.from_xml_string(urdf_text)
+    origins = {j.name: j.origin for j in robot.joints}
+    axes = {j.name: j.axis for j in robot.joints if j.axis is not None}
+    link_origins = {link.name: link.origin for link in robot.links}
+    for frame in _frames(chain._root):
+        for part, origin in (
+            (frame.joint, origins.get(frame.joint.name)),
+            (frame.link, link_origins.get(frame.link.name)),
+        ):
+            if part.offset is None:
+                continue
+            part.offset = _transform(_origin_matrix(origin, dtype))
+        axis = torch.tensor(axes.get(frame.joint.name, [0.0, 0.0, 1.0]), dtype=dtype)
+        frame.joint.axis = axis / axis.norm()
+
+
+def _origin_matrix(origin: object, dtype: torch.dtype) -> Tensor:
+    """``(4, 4)`` of a URDF origin (xyz, rpy with R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    T = torch.eye(4, dtype=dtype)
+    if origin is None:
+        return T
+    xyz = getattr(origin, "xyz", None) or [0.0, 0.0, 0.0]
+    rpy = getattr(origin, "rpy", None) or [0.0, 0.0, 0.0]
+    roll, pitch, yaw = (float(v) for v in rpy)
+    about = torch.eye(3, dtype=dtype)  # rows: the x, y and z axes
+    T[:3, :3] = (
+        rotation_matrix(yaw * about[2])
+        @ rotation_matrix(pitch * about[1])
+        @ rotation_matrix(roll * about[0])
+    )
+    T[:3, 3] = torch.tensor([float(v) for v in xyz], dtype=dtype)
+    return T
