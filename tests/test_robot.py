@@ -144,14 +144,45 @@ def test_load_from_a_description_path(tmp_path: Path) -> None:
     np.testing.assert_allclose(T[:3, 3].numpy(), [0.25, 0.5, 0.0], atol=1e-12)
 
 
-def test_from_mjcf_without_mujoco_says_what_to_install(tmp_path: Path) -> None:
+TWO_LINK_MJCF = """
+<mujoco model="two_link">
+  <compiler angle="radian"/>
+  <worldbody>
+    <body name="link1" pos="0 0 0.1">
+      <joint name="j1" type="hinge" axis="0 0 1" range="-1.5 1.5"/>
+      <geom type="capsule" size="0.02" fromto="0 0 0 0.5 0 0"/>
+      <body name="link2" pos="0.5 0 0">
+        <joint name="j2" type="hinge" axis="0 0 1" range="-1.0 1.2"/>
+        <geom type="capsule" size="0.02" fromto="0 0 0 0.25 0 0"/>
+        <body name="tip" pos="0.25 0 0"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_from_mjcf(tmp_path: Path) -> None:
+    path = tmp_path / "two_link.xml"
+    path.write_text(TWO_LINK_MJCF)
     try:
         import mujoco  # noqa: F401
     except ImportError:
         with pytest.raises(ModuleNotFoundError, match="pip install mujoco"):
-            Robot.from_mjcf(tmp_path / "arm.xml", "end")
-    else:  # pragma: no cover
-        pytest.skip("mujoco is installed")
+            Robot.from_mjcf(path, "tip")
+        return
+    robot = Robot.from_mjcf(path, "tip")
+    assert robot.dof == 2 and robot.dtype == torch.float64
+    torch.testing.assert_close(
+        robot.joint_ranges, torch.tensor([[-1.5, 1.5], [-1.0, 1.2]]).double()
+    )
+    t = torch.tensor([0.5, -0.2], dtype=torch.float64)
+    expected = [
+        0.5 * math.cos(0.5) + 0.25 * math.cos(0.3),
+        0.5 * math.sin(0.5) + 0.25 * math.sin(0.3),
+        0.1,
+    ]
+    np.testing.assert_allclose(robot.fk(t)[:3, 3].numpy(), expected, atol=1e-7)  # float32 parse
 
 
 def test_perturbed_robot_is_off_by_about_the_asked_amount(puma: Robot, generator) -> None:

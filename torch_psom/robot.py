@@ -221,7 +221,11 @@ class Robot:
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
     ) -> Robot:
-        """A serial arm from a MuJoCo MJCF file; needs the optional ``mujoco`` package."""
+        """A serial arm from a MuJoCo MJCF file; needs the optional ``mujoco`` package.
+
+        pytorch-kinematics' MJCF parser builds float32 transforms; they are cast to ``dtype``
+        and keep that rounding (~1e-8 m). Use a DH table or URDF where sub-micrometre FK matters.
+        """
         try:
             import mujoco  # noqa: F401
         except ImportError as error:
@@ -230,6 +234,9 @@ class Robot:
             ) from error
         from pytorch_kinematics import mjcf
 
+        # pytorch-kinematics keys its joint-type map by MuJoCo enums, which numpy ints from the
+        # model arrays do not match (pk 0.10, numpy 2): key it by plain ints, which they do.
+        mjcf.JOINT_TYPE_MAP = {int(key): kind for key, kind in mjcf.JOINT_TYPE_MAP.items()}
         text = Path(path).read_text()
         chain = mjcf.build_serial_chain_from_mjcf(text, end_link, root_link)
         return cls._from_parsed(chain, joint_ranges, Path(path).stem, dtype, device, None)
@@ -246,7 +253,8 @@ class Robot:
     ) -> Robot:
         if urdf_text is not None:
             _rebuild_urdf_offsets(chain, urdf_text, dtype)
-        chain = pk.SerialChain(pk.Chain(chain._root, dtype=dtype), chain._serial_frames[-1].name,
+        root = chain._root.to(device="cpu", dtype=dtype)  # casts what was not rebuilt (MJCF)
+        chain = pk.SerialChain(pk.Chain(root, dtype=dtype), chain._serial_frames[-1].name,
                                dtype=dtype).to(device=device)  # fmt: skip
         joints = [f for f in chain._serial_frames if f.joint.joint_type != "fixed"]
         if any(f.joint.joint_type != "revolute" for f in joints):
