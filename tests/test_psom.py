@@ -203,8 +203,9 @@ def test_dtypes_and_devices(device: torch.device, dtype: torch.dtype) -> None:
     )
     assert out.s.dtype == dtype and out.s.device.type == device.type
     assert (out.s - theta).abs().max() < 1e-3
-    torch.testing.assert_close(psom(psom.nodes_0.new_tensor([[0.0, 1.0, 0.0]])).shape, (1, 6))
-    assert TOLERANCE[dtype] > 0
+    # Node exactness holds in every dtype, to that dtype's rounding.
+    S = grid_points(psom.nodes)
+    torch.testing.assert_close(psom(S), psom.weights, atol=TOLERANCE[dtype], rtol=0)
 
 
 def test_inputs_of_another_dtype_are_refused() -> None:
