@@ -97,9 +97,15 @@ def rounding_floor(scale: Tensor) -> Tensor:
     return 0.5 * (32 * eps) ** 2 * scale
 
 
-def _projected(g: Tensor, x: Tensor, lower: Tensor, upper: Tensor) -> tuple[Tensor, Tensor]:
-    """Gradient with the components that push ``x`` out of the box removed, and that mask."""
-    blocked = ((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))  # (b, m)
+def _projected_gradient(
+    J: Tensor, r: Tensor, x: Tensor, lower: Tensor, upper: Tensor
+) -> tuple[Tensor, Tensor]:
+    """``J^T r`` with the components that push ``x`` out of the box removed, and that mask.
+
+    Shapes: ``J (b, d, m)``, ``r (b, d)``, ``x, lower, upper (b, m)``; returns ``(b, m)`` twice.
+    """
+    g = (J.mT @ r[..., None])[..., 0]
+    blocked = ((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))
     return torch.where(blocked, torch.zeros_like(g), g), blocked
 
 
@@ -172,7 +178,7 @@ def levenberg_marquardt(
     cost_tolerance = torch.as_tensor(cost_tolerance, dtype=dtype, device=device).expand(B)
     r, J = residual_fn(x, everyone)  # (B, d), (B, d, m)
     cost = 0.5 * r.square().sum(-1)
-    g, _ = _projected((J.mT @ r[..., None])[..., 0], x, lower, upper)
+    g, blocked_all = _projected_gradient(J, r, x, lower, upper)  # kept up to date below
     grad_norm = g.norm(dim=-1)
     damping = initial_damping * torch.diagonal(J.mT @ J, dim1=-2, dim2=-1).amax(-1).clamp_min(1e-12)
     nu = torch.full_like(cost, 2.0)
@@ -188,9 +194,9 @@ def levenberg_marquardt(
             if index.numel() == 0:
                 break
         xi, ri, Ji, lo, hi = x[index], r[index], J[index], lower[index], upper[index]
-        gi, blocked = _projected((Ji.mT @ ri[..., None])[..., 0], xi, lo, hi)  # (b, m)
+        gi, blocked = g[index], blocked_all[index]  # (b, m), at xi
         JtJ = Ji.mT @ Ji  # (b, m, m)
-        h, info = _free_step(JtJ, gi, blocked, damping[index])
+        h, _ = _free_step(JtJ, gi, blocked, damping[index])
         # A variable on a bound that the step would push outward is held there too.
         outward = ((xi <= lo) & (h < 0)) | ((xi >= hi) & (h > 0))
         blocked = blocked | outward
@@ -201,11 +207,11 @@ def levenberg_marquardt(
         # is below the dtype's resolution of the cost, the problem is solved as far as it can be.
         h_gn, info_gn = _free_step(JtJ, gi, blocked, JtJ.diagonal(dim1=-2, dim2=-1).amax(-1) * eps)
         best_gain = -0.5 * (gi * h_gn).sum(-1)
-        A = JtJ * (~blocked)[:, :, None] * (~blocked)[:, None, :]
         r_trial, J_trial = residual_fn(x_trial, index)
         cost_trial = 0.5 * r_trial.square().sum(-1)
-        # Predicted decrease of the Gauss-Newton model for the step actually taken.
-        predicted = -(gi * h).sum(-1) - 0.5 * (h * (A @ h[..., None])[..., 0]).sum(-1)
+        # Predicted decrease of the Gauss-Newton model for the step actually taken (h is zero
+        # on the blocked variables, so the full J^T J gives the free-variable model).
+        predicted = -(gi * h).sum(-1) - 0.5 * (h * (JtJ @ h[..., None])[..., 0]).sum(-1)
         rho = (cost[index] - cost_trial) / predicted.clamp_min(torch.finfo(dtype).tiny)
         running = active[index]
         accept = running & (info == 0) & torch.isfinite(cost_trial) & (rho > 1e-4)
@@ -222,7 +228,8 @@ def levenberg_marquardt(
         r[index] = torch.where(a2, r_trial, ri)
         J[index] = torch.where(a2[..., None], J_trial, Ji)
         cost[index] = torch.where(accept, cost_trial, cost[index])
-        g_new, _ = _projected((J[index].mT @ r[index][..., None])[..., 0], x[index], lo, hi)
+        g_new, blocked_new = _projected_gradient(J[index], r[index], x[index], lo, hi)
+        g[index], blocked_all[index] = g_new, blocked_new
         grad_norm[index] = g_new.norm(dim=-1)
         iterations[index] += running.long()
 
