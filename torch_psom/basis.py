@@ -55,13 +55,24 @@ def nodes(
     return low + (high - low) * t
 
 
+def _leave_one_out(diff: Tensor) -> Tensor:
+    """``prod_{j != i} diff_j`` for each ``i`` of ``diff: (..., q)``: prefix times suffix
+    products (two cumulative products), ``O(q)`` and division-free."""
+    ones = torch.ones_like(diff[..., :1])
+    prefix = torch.cat([ones, diff[..., :-1]], -1).cumprod(-1)  # prod_{j < i}
+    suffix = torch.cat([diff[..., 1:], ones], -1).flip(-1).cumprod(-1).flip(-1)  # prod_{j > i}
+    return prefix * suffix
+
+
 def lagrange(s: Tensor, nodes: Tensor, derivative: bool = False) -> tuple[Tensor, Tensor | None]:
     """Lagrange basis values (and first derivatives) at points ``s``.
 
-    ``L_i(s) = prod_{j != i} (s - a_j) / (a_i - a_j)``, evaluated as a product over the *other*
-    nodes, so nothing is ever divided by ``s - a_j``: the basis is exact on a node (one 1, the
-    rest exactly 0) and between nodes. The derivative uses prefix and suffix products of the same
-    factors, again without any division by ``s - a_j``.
+    ``L_i(s) = prod_{j != i} (s - a_j) / (a_i - a_j)``. Numerator and denominator are the same
+    prefix-times-suffix products, at ``s`` and at ``a_i``, so nothing is ever divided by
+    ``s - a_j`` and the basis is exact on a node (the same operations give one 1, the rest are
+    exactly 0). The derivatives are ``L'(s) = L(s) D`` with the differentiation matrix
+    ``D_ki = L_i'(a_k)``: ``L_i'`` has degree ``q - 2`` and is reproduced exactly by its values at
+    the nodes. ``O(q)`` per point plus one ``q x q`` product.
 
     Args:
         s: ``(...)`` points.
@@ -72,21 +83,17 @@ def lagrange(s: Tensor, nodes: Tensor, derivative: bool = False) -> tuple[Tensor
     Returns:
         ``(values, derivatives)``, each ``(..., q)``; ``derivatives`` is ``None`` unless asked.
     """
-    q = nodes.shape[-1]
-    eye = torch.eye(q, dtype=torch.bool, device=nodes.device)
-    # Denominators prod_{j != i} (a_i - a_j): nonzero for distinct nodes.
-    node_diff = nodes[..., :, None] - nodes[..., None, :]  # (..., q, q)
-    denom = torch.where(eye, torch.ones_like(node_diff), node_diff).prod(-1)  # (..., q)
-    # factors[..., i, j] = s - a_j for j != i, and 1 on the diagonal.
-    diff = (s[..., None] - nodes)[..., None, :]  # (..., 1, q)
-    factors = torch.where(eye, torch.ones_like(diff), diff)  # (..., q, q)
-    values = factors.prod(-1) / denom
+    gaps = nodes[..., :, None] - nodes[..., None, :]  # (..., q, q): a_k - a_i
+    # Denominators prod_{j != i} (a_i - a_j), as the numerators' products taken at s = a_i.
+    denom = _leave_one_out(gaps).diagonal(dim1=-2, dim2=-1)  # (..., q)
+    values = _leave_one_out(s[..., None] - nodes) / denom
     if not derivative:
         return values, None
-    # d/ds prod_j f_j = sum_k prod_{j != k} f_j, with prod_{j != k} = prefix_(<k) * suffix_(>k);
-    # the k = i term has f_i = 1 (constant) and drops out.
-    ones = torch.ones_like(factors[..., :1])
-    prefix = torch.cat([ones, factors[..., :-1]], -1).cumprod(-1)  # prod_{j<k} f_j
-    suffix = torch.cat([factors[..., 1:], ones], -1).flip(-1).cumprod(-1).flip(-1)  # prod_{j>k}
-    leave_one_out = torch.where(eye, torch.zeros_like(prefix), prefix * suffix)
-    return values, leave_one_out.sum(-1) / denom
+    q = nodes.shape[-1]
+    eye = torch.eye(q, dtype=torch.bool, device=nodes.device)
+    safe = torch.where(eye, torch.ones_like(gaps), gaps)
+    # D_ki = denom_k / (denom_i (a_k - a_i)) off the diagonal, D_kk = sum_{j != k} 1/(a_k - a_j).
+    off = denom[..., :, None] / (denom[..., None, :] * safe)
+    diagonal = torch.where(eye, torch.zeros_like(gaps), 1 / safe).sum(-1)
+    D = torch.where(eye, torch.diag_embed(diagonal), off)  # (..., q, q)
+    return values, (values[..., None, :] @ D)[..., 0, :]

@@ -19,10 +19,11 @@ from torch import Tensor, nn
 from torch_psom._batch import flatten_batch, unflatten_batch
 from torch_psom._checks import check_like, check_nodes, check_positive_int, check_tensor
 from torch_psom.basis import lagrange
-from torch_psom.solve import default_tolerances, levenberg_marquardt, rounding_floor
+from torch_psom.solve import default_tolerances, multistart, rounding_floor
 
-# Elements (not bytes) of the largest intermediate one evaluation chunk may hold.
-_CHUNK_ELEMENTS = 2**22
+# Elements (not bytes) of the largest intermediate one evaluation chunk may hold: small enough
+# to stay in cache (2^22 ran 2.6 times slower on 2 cores at 8^3 nodes).
+_CHUNK_ELEMENTS = 2**20
 
 
 @dataclass
@@ -137,26 +138,29 @@ class PSOM(nn.Module):
         check_like(name, s, self.weights, "the PSOM's buffers")
         return s
 
-    def _evaluate(self, s: Tensor, jacobian: bool) -> Tensor:
+    def _evaluate(self, s: Tensor, jacobian: bool, weights: Tensor | None = None) -> Tensor:
         """``s: (N, m)`` -> ``(N, 1 + m, d)`` (``w``, then ``dw/ds_i``) or ``(N, 1, d)``,
-        chunked over ``N`` to bound the intermediates."""
-        channels = 1 + self.dim if jacobian else 1
+        chunked over ``N`` to bound the intermediates. ``weights: (q_1, ..., q_m, d')``
+        replaces the stored ones (e.g. a contiguous copy of some of their components)."""
+        W = self.weights if weights is None else weights
         sizes = self._subgrid_sizes()
-        per_query = (
-            channels
-            * self.out_features
-            * max(_prod(sizes[1:]), _prod(sizes) if self.local is not None else 1)
-        )
-        chunk = max(1, _CHUNK_ELEMENTS // per_query)
-        outs = [self._evaluate_chunk(part, jacobian) for part in s.split(chunk)]
+        if self.local is None:  # shared grid: bases once, the contraction in chunks
+            bases = [lagrange(s[:, i], a, derivative=jacobian) for i, a in enumerate(self.nodes)]
+            per_query = (2 if jacobian else 1) * W.shape[-1] * _prod(sizes[1:])
+            chunk = max(1, _CHUNK_ELEMENTS // per_query)
+            outs = [
+                _contract(W, [(v[rows], None if d is None else d[rows]) for v, d in bases])
+                for rows in _slices(s.shape[0], chunk)
+            ]
+        else:  # a subgrid per query: gather, bases and contraction in chunks
+            per_query = (1 + self.dim if jacobian else 1) * W.shape[-1] * _prod(sizes)
+            chunk = max(1, _CHUNK_ELEMENTS // per_query)
+            outs = [self._evaluate_local(part, jacobian, W) for part in s.split(chunk)]
         return torch.cat(outs) if len(outs) > 1 else outs[0]
 
-    def _evaluate_chunk(self, s: Tensor, jacobian: bool) -> Tensor:
-        """``s: (n, m)`` -> ``(n, 1 + m, d)`` (value, then ``d/ds_i``) or ``(n, 1, d)``."""
-        if self.local is None:
-            W, axis_nodes = self.weights, self.nodes
-        else:
-            W, axis_nodes = self._subgrid(s)
+    def _evaluate_local(self, s: Tensor, jacobian: bool, W: Tensor) -> Tensor:
+        """LPSOM: ``s: (n, m)`` -> ``(n, 1 + m, d)`` or ``(n, 1, d)`` on each query's subgrid."""
+        W, axis_nodes = self._subgrid(s, W)
         bases = [lagrange(s[:, i], a, derivative=jacobian) for i, a in enumerate(axis_nodes)]
         return _contract(W, bases)
 
@@ -165,9 +169,9 @@ class PSOM(nn.Module):
             return self.grid_shape
         return tuple(min(self.local, q) for q in self.grid_shape)
 
-    def _subgrid(self, s: Tensor) -> tuple[Tensor, list[Tensor]]:
-        """Per query, the local subgrid around ``s: (n, m)``: weights ``(n, n_1, ..., n_m, d)``
-        and node vectors ``(n, n_i)``."""
+    def _subgrid(self, s: Tensor, W: Tensor) -> tuple[Tensor, list[Tensor]]:
+        """Per query, the local subgrid of ``W: (q_1, ..., q_m, d)`` around ``s: (n, m)``:
+        weights ``(n, n_1, ..., n_m, d)`` and node vectors ``(n, n_i)``."""
         n = s.shape[0]
         flat_index = s.new_zeros((n,) + (1,) * self.dim, dtype=torch.long)
         axis_nodes = []
@@ -189,8 +193,7 @@ class PSOM(nn.Module):
             flat_index = flat_index + idx.reshape(shape) * stride
             stride *= q
         axis_nodes.reverse()
-        W = self.weights.reshape(-1, self.out_features)[flat_index]  # (n, n_1, ..., n_m, d)
-        return W, axis_nodes
+        return W.reshape(-1, W.shape[-1])[flat_index], axis_nodes  # (n, n_1, ..., n_m, d)
 
     # ------------------------------------------------------------------ search
     def best_match(self, x: Tensor, p: Tensor, k: int | None = None) -> Tensor:
@@ -266,14 +269,15 @@ class PSOM(nn.Module):
     ) -> Completion:
         """Associative completion, Eq. (6): the point of the manifold closest to ``x`` under ``p``.
 
-        Starts at the ``starts`` best-matching nodes, minimises the weighted distance over ``s``
-        inside the grid's box (widened by ``margin``) with the batched Levenberg–Marquardt of
-        :mod:`torch_psom.solve`, and keeps the lowest final cost per query.
+        Starts at the best-matching node and minimises the weighted distance over ``s`` inside
+        the grid's box (widened by ``margin``) with the batched Levenberg–Marquardt of
+        :mod:`torch_psom.solve`. Queries left off the manifold (cost above rounding) are
+        started again from their next ``starts - 1`` best nodes; the lowest cost wins.
 
         Args:
             x: ``(..., d)`` queries; components with ``p_j = 0`` are free (the outputs).
             p: ``(d,)`` non-negative weights; ``p_j > 0`` marks the inputs.
-            starts: how many best-matching nodes to start from.
+            starts: how many best-matching nodes a query may start from.
             margin: fraction of each axis' span by which ``s`` may leave the grid's box.
             max_iterations: solver iterations per start; the tolerances follow the dtype
                 (:func:`default_tolerances`).
@@ -283,37 +287,39 @@ class PSOM(nn.Module):
         """
         x_flat, batch = flatten_batch(self._check_query(x, p), 1)
         check_positive_int("starts", starts)
-        n = x_flat.shape[0]
-        index, _ = self._nearest_nodes(x_flat, p, starts)
-        k = index.shape[1]
-        s0 = self.node_coordinates(index).reshape(n * k, self.dim)
-        targets = x_flat.repeat_interleave(k, dim=0)  # (n k, d)
         root_p = p.sqrt()
 
         def residual(s: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
             T = self._evaluate(s, jacobian=True)  # (b, 1 + m, d)
-            return root_p * (T[:, 0] - targets[rows]), root_p[:, None] * T[:, 1:].mT
+            return root_p * (T[:, 0] - x_flat[rows]), root_p[:, None] * T[:, 1:].mT
 
+        def start_points(rows: Tensor, count: int) -> Tensor:
+            return self.node_coordinates(self._nearest_nodes(x_flat[rows], p, count)[0])
+
+        floor = rounding_floor((p * (1 + x_flat.square())).sum(-1))
         lower, upper = self.bounds(margin)
-        result = levenberg_marquardt(
+        result, _ = multistart(
             residual,
-            s0,
+            start_points,
+            starts,
+            lambda r: r.converged & (r.cost <= floor),
             lower,
             upper,
+            cost_tolerance=floor,
             max_iterations=max_iterations,
-            cost_tolerance=rounding_floor((p * (1 + targets.square())).sum(-1)),
             **default_tolerances(x.dtype),
         )
-        best = result.cost.reshape(n, k).argmin(-1)
-        pick = torch.arange(n, device=x.device) * k + best  # (n,)
-        s = result.x[pick]
         return Completion(
-            s=unflatten_batch(s, batch),
-            w=unflatten_batch(self._evaluate(s, jacobian=False)[:, 0], batch),
-            residual=unflatten_batch((2 * result.cost[pick]).sqrt(), batch),
-            converged=unflatten_batch(result.converged[pick], batch),
-            iterations=unflatten_batch(result.iterations[pick], batch),
+            s=unflatten_batch(result.x, batch),
+            w=unflatten_batch(self._evaluate(result.x, jacobian=False)[:, 0], batch),
+            residual=unflatten_batch((2 * result.cost).sqrt(), batch),
+            converged=unflatten_batch(result.converged, batch),
+            iterations=unflatten_batch(result.iterations, batch),
         )
+
+
+def _slices(total: int, size: int) -> list[slice]:
+    return [slice(start, start + size) for start in range(0, total, size)]
 
 
 def _prod(values: Sequence[int]) -> int:
@@ -338,12 +344,12 @@ def _contract(W: Tensor, bases: list[tuple[Tensor, Tensor | None]]) -> Tensor:
     G = values[:, None] if derivs is None else torch.stack([values, derivs], 1)  # (n, C, q_1)
     T = G @ W.reshape(*W.shape[: W.ndim - len(bases) - 1], W.shape[-len(bases) - 1], -1)
     for values, derivs in bases[1:]:
-        C = T.shape[1]
-        T = T.reshape(n, C, values.shape[-1], -1)  # (n, C, q_i, rest)
+        T = T.reshape(n, T.shape[1], values.shape[-1], -1)  # (n, C, q_i, rest)
         if derivs is None:
-            G = values[:, None].expand(n, C, -1)
-        else:  # carry the earlier channels, and open d/ds_i from the value channel
-            T = torch.cat([T, T[:, :1]], 1)
-            G = torch.cat([values[:, None].expand(n, C, -1), derivs[:, None]], 1)
-        T = (G[:, :, None, :] @ T)[:, :, 0]  # (n, C', rest)
+            T = torch.einsum("nq,ncqr->ncr", values, T)
+            continue
+        # The value channel opens d/ds_i; the earlier derivative channels take the values.
+        head = torch.einsum("ncq,nqr->ncr", torch.stack([values, derivs], 1), T[:, 0])
+        tail = torch.einsum("nq,ncqr->ncr", values, T[:, 1:])
+        T = torch.cat([head[:, :1], tail, head[:, 1:]], 1)  # (n, C + 1, rest)
     return T

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TypedDict
+from typing import Any, TypedDict
 
 import torch
 from torch import Tensor
@@ -155,8 +155,9 @@ def levenberg_marquardt(
         cost_tolerance: stop once ``cost <= cost_tolerance`` (an exact fit reached); a float
             or a ``(B,)`` tensor (the rounding floor of each problem's residual).
         gradient_tolerance: stop once the projected gradient norm ``<= gradient_tolerance``.
-        step_tolerance: stop once an accepted step is
-            ``<= step_tolerance * (||x|| + step_tolerance)``.
+        step_tolerance: stop once a step, accepted or not, is
+            ``<= step_tolerance * (||x|| + step_tolerance)``: ``x`` cannot move further (at a
+            kink of a piecewise model, such as an LPSOM at a cell border, no step gains).
         reduction_tolerance: stop once the decrease the linear model predicts for the next step
             is ``<= reduction_tolerance * cost``: the precision of the dtype is exhausted.
         initial_damping: ``lambda_0 = initial_damping * max(diag(J^T J))`` per problem.
@@ -238,7 +239,7 @@ def levenberg_marquardt(
         done = running & (
             (cost[index] <= cost_tolerance[index])
             | (grad_norm[index] <= gradient_tolerance)
-            | (accept & small_step)
+            | small_step
             | exhausted
         )
         stalled = running & ~done & (damping[index] > 1e30)
@@ -249,3 +250,94 @@ def levenberg_marquardt(
             callback(LMState(x, cost, grad_norm, damping, active, iterations), iteration)
 
     return LMResult(x=x, cost=cost, grad_norm=grad_norm, iterations=iterations, converged=converged)
+
+
+# (problems (r,) long, count) -> starting points (r, count', m), best first, count' <= count
+StartsFn = Callable[[Tensor, int], Tensor]
+
+
+def multistart(
+    residual_fn: ResidualFn,
+    starts_fn: StartsFn,
+    starts: int,
+    solved: Callable[[LMResult], Tensor],
+    lower: Tensor | None = None,
+    upper: Tensor | None = None,
+    *,
+    cost_tolerance: Tensor,
+    callback: Callback | None = None,
+    **options: Any,
+) -> tuple[LMResult, Tensor]:
+    """:func:`levenberg_marquardt` from the best start of every problem, then from its next
+    starts only where the result so far is not ``solved``; the lowest cost wins.
+
+    The further starts come in rounds that grow fourfold (starts 2-4, then 5-16, then 17-64,
+    ...), each round only for the problems still unsolved: most false minima are left after
+    the second or third start, and a round costs one batched solve.
+
+    Args:
+        residual_fn: as for :func:`levenberg_marquardt`, over the ``B`` problems.
+        starts_fn: ``(problems (r,), count) -> (r, count', m)`` starting points, best first
+            (``count' <= count`` where fewer exist).
+        starts: how many starts a problem may use in all.
+        solved: ``LMResult -> (B,)`` bool, the problems that need no further start (called on
+            the full-batch result so far).
+        lower, upper: bounds, as for :func:`levenberg_marquardt`.
+        cost_tolerance: ``(B,)`` per-problem cost floor.
+        callback: called on the first round's iterations.
+        options: further keyword arguments of :func:`levenberg_marquardt`.
+
+    Returns:
+        ``(result, restarted)``: the best result per problem, with ``iterations`` summed over the
+        starts it used, and ``(B,)`` bool marking the problems given further starts.
+    """
+    B = cost_tolerance.shape[0]
+    everyone = torch.arange(B, device=cost_tolerance.device)
+    result = levenberg_marquardt(
+        residual_fn,
+        starts_fn(everyone, 1)[:, 0],
+        lower,
+        upper,
+        cost_tolerance=cost_tolerance,
+        callback=callback,
+        **options,
+    )
+    restarted = torch.zeros(B, dtype=torch.bool, device=cost_tolerance.device)
+    used = 1
+    while used < starts:
+        retry = torch.nonzero(~solved(result)).squeeze(1)
+        if retry.numel() == 0:
+            break
+        upto = min(4 * used, starts)
+        extra = starts_fn(retry, upto)[:, used:]  # (r, c, m): the starts not tried yet
+        r, c, m = extra.shape
+        if c == 0:
+            break
+        restarted[retry] = True
+        problem = retry.repeat_interleave(c)
+
+        def restart_residual(
+            x: Tensor, rows: Tensor, problem: Tensor = problem
+        ) -> tuple[Tensor, Tensor]:
+            return residual_fn(x, problem[rows])
+
+        more = levenberg_marquardt(
+            restart_residual,
+            extra.reshape(r * c, m),
+            lower,
+            upper,
+            cost_tolerance=cost_tolerance[problem],
+            **options,
+        )
+        costs = torch.cat([result.cost[retry, None], more.cost.reshape(r, c)], 1)
+        best = costs.argmin(1)
+        better = best > 0
+        rows = retry[better]
+        pick = (torch.arange(r, device=retry.device) * c + best - 1)[better]
+        result.x[rows] = more.x[pick]
+        result.cost[rows] = more.cost[pick]
+        result.grad_norm[rows] = more.grad_norm[pick]
+        result.converged[rows] = more.converged[pick]
+        result.iterations[retry] += more.iterations.reshape(r, c).sum(1)
+        used = upto
+    return result, restarted
