@@ -30,3 +30,10 @@ def dtype(request: pytest.FixtureRequest) -> torch.dtype:
 @pytest.fixture
 def generator() -> torch.Generator:
     return torch.Generator().manual_seed(20261213)
+
+
+@pytest.fixture(scope="session")
+def puma():  # -> Robot; the robot side is imported only by the tests that use it
+    from torch_psom import robots
+
+    return robots.load("puma560")

@@ -17,7 +17,7 @@ def test_the_learner_imports_neither_matplotlib_nor_pytorch_kinematics() -> None
 
     code = (
         "import sys, torch_psom\n"
-        "from torch_psom import PSOM, nodes, levenberg_marquardt\n"
+        "from torch_psom import PSOM, ClassicIK, CompositeIK, nodes, levenberg_marquardt\n"
         "heavy = ('matplotlib', 'pytorch_kinematics', 'tensorboard')\n"
         "heavy = [m for m in heavy if m in sys.modules]\n"
         "print(heavy)"

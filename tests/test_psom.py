@@ -225,11 +225,12 @@ def test_inputs_on_another_device_are_refused() -> None:
 
 
 def test_state_dict_round_trip(generator: torch.Generator) -> None:
-    psom = arm_psom(q=5, layout="chebyshev")
+    psom = arm_psom(q=5, layout="chebyshev", local=4)
     keys = set(psom.state_dict())
-    assert keys == {"nodes_0", "nodes_1", "nodes_2", "weights"}
+    assert keys == {"nodes_0", "nodes_1", "nodes_2", "weights", "_extra_state"}
     other = arm_psom(q=5, layout="uniform")
     other.load_state_dict(psom.state_dict())
+    assert other.local == 4
     s = random_joints(10, generator)
     assert torch.equal(other(s), psom(s))
 

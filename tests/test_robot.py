@@ -37,11 +37,6 @@ def numpy_dh(table, theta: np.ndarray, modified: bool = False) -> np.ndarray:
     return T
 
 
-@pytest.fixture(scope="module")
-def puma() -> Robot:
-    return robots.load("puma560")
-
-
 def test_puma_fk_matches_an_independent_dh_product(puma: Robot, generator) -> None:
     theta = puma.random_joints(50, generator)
     T = puma.fk(theta)

@@ -1,8 +1,9 @@
 """torch-psom: learn a robot arm's inverse kinematics from a few measured movements.
 
-The learner (PSOM, solver, pose vectors) imports only torch. The robot side (``Robot``,
-``VirtualSplit``, ``plan``, ``robots``, ``figures``) builds on pytorch-kinematics and is imported
-on first use, so a user with a real arm and no model never loads it.
+The learner (PSOM, solver, pose vectors, ``ClassicIK``, ``CompositeIK``) imports only torch. The
+robot side (``Robot``, ``VirtualSplit``, ``plan``, ``robots``, ``figures``, ``experiments``)
+builds on pytorch-kinematics and is imported on first use, so a user with a real arm and no
+model never loads it.
 """
 
 from importlib import import_module
@@ -10,6 +11,7 @@ from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
 from torch_psom.basis import lagrange, nodes
+from torch_psom.ik import ClassicIK, CompositeIK, IKResult
 from torch_psom.pose import (
     frame_to_vector,
     orientation_error_deg,
@@ -31,6 +33,7 @@ _LAZY = {
     "plan": ("torch_psom.plan", None),
     "robots": ("torch_psom.robots", None),
     "figures": ("torch_psom.figures", None),
+    "experiments": ("torch_psom.experiments", None),
 }
 
 
@@ -44,12 +47,16 @@ def __getattr__(name: str) -> Any:
 
 __all__ = [
     "PSOM",
+    "ClassicIK",
     "Completion",
+    "CompositeIK",
+    "IKResult",
     "LMResult",
     "LMState",
     "Robot",
     "VirtualSplit",
     "__version__",
+    "experiments",
     "figures",
     "frame_to_vector",
     "lagrange",

@@ -80,3 +80,33 @@ def check_positive_int(name: str, value: object, minimum: int = 1) -> int:
     if value < minimum:
         raise ValueError(f"{name}: expected an int >= {minimum}, got {value}")
     return value
+
+
+# Frames from sensors or FK are orthonormal to rounding; this much deviation is refused.
+FRAME_TOLERANCE = 1e-6
+
+
+def check_frames(name: str, T: object, count: int | None = None) -> Tensor:
+    """Check homogeneous frames ``(N, 4, 4)`` (``N == count`` if given): finite, bottom rows
+    ``[0, 0, 0, 1]``, rotations orthonormal with determinant +1 within ``FRAME_TOLERANCE``."""
+    T = check_tensor(name, T, (count, 4, 4))
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=T.dtype, device=T.device)
+    bad = (T[:, 3] - bottom).abs().amax(-1) > FRAME_TOLERANCE
+    if bool(bad.any()):
+        i = int(torch.nonzero(bad)[0, 0])
+        raise ValueError(
+            f"{name}: expected bottom rows [0, 0, 0, 1], got {T[i, 3].tolist()} in frame {i}"
+        )
+    R = T[:, :3, :3]
+    eye = torch.eye(3, dtype=T.dtype, device=T.device)
+    defect = (R.mT @ R - eye).abs().flatten(1).amax(-1)
+    det = torch.linalg.det(R)
+    bad = (defect > FRAME_TOLERANCE) | ((det - 1).abs() > FRAME_TOLERANCE)
+    if bool(bad.any()):
+        i = int(torch.nonzero(bad)[0, 0])
+        raise ValueError(
+            f"{name}: expected rotations (R^T R = I, det R = 1 within {FRAME_TOLERANCE:g}), "
+            f"got |R^T R - I| = {defect[i].item():.3g} and det R = {det[i].item():.6g} "
+            f"in frame {i}"
+        )
+    return T

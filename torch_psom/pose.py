@@ -58,6 +58,17 @@ def transform_vectors(T: Tensor, v: Tensor, translate: bool = True) -> Tensor:
     return out.flatten(-2)
 
 
+def invert_frames(T: Tensor) -> Tensor:
+    """Inverse of rigid frames ``T: (..., 4, 4)``: ``[[R^T, -R^T t], [0, 1]]``, exact where a
+    general matrix inverse rounds."""
+    R, t = T[..., :3, :3], T[..., :3, 3:]
+    out = torch.zeros_like(T)
+    out[..., :3, :3] = R.mT
+    out[..., :3, 3:] = -(R.mT @ t)
+    out[..., 3, 3] = 1.0
+    return out
+
+
 def position_error_mm(T_a: Tensor, T_b: Tensor) -> Tensor:
     """Euclidean distance between the origins of frames ``(..., 4, 4)``, in mm: ``(...)``."""
     return 1000.0 * (T_a[..., :3, 3] - T_b[..., :3, 3]).norm(dim=-1)

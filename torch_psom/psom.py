@@ -58,7 +58,8 @@ class PSOM(nn.Module):
             cell holds it (shifted inward at the borders), degree ``n' - 1``.
 
     Nodes and weights are registered buffers (``nodes_0 ... nodes_{m-1}``, ``weights``), so
-    ``.to()``, ``.double()`` and ``state_dict()`` carry them.
+    ``.to()``, ``.double()`` and ``state_dict()`` carry them; ``local`` is the module's extra
+    state.
     """
 
     weights: Tensor
@@ -113,6 +114,13 @@ class PSOM(nn.Module):
         upper = torch.stack([a[-1] for a in self.nodes])
         span = upper - lower
         return lower - margin * span, upper + margin * span
+
+    def get_extra_state(self) -> dict[str, int | None]:
+        """``local`` travels in ``state_dict()``: a loaded LPSOM stays an LPSOM."""
+        return {"local": self.local}
+
+    def set_extra_state(self, state: dict[str, int | None]) -> None:
+        self.local = state["local"]
 
     def extra_repr(self) -> str:
         return f"grid_shape={self.grid_shape}, out_features={self.out_features}, local={self.local}"

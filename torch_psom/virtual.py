@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from torch_psom._checks import check_positive_int, check_tensor
+from torch_psom.pose import invert_frames
 from torch_psom.robot import Robot, rotation_matrix
 
 
@@ -66,7 +67,7 @@ class VirtualSplit:
         mu = check_tensor("mu", mu, ("...", m))
         T_cut_ee = self.chain_b.forward_kinematics_tensor(mu.reshape(-1, m))
         T_cut_ee = T_cut_ee[self.chain_b._serial_eef_frame_idx]
-        return (torch.linalg.inv(T_cut_ee) @ self.offset).reshape(*mu.shape[:-1], 4, 4)
+        return (invert_frames(T_cut_ee) @ self.offset).reshape(*mu.shape[:-1], 4, 4)
 
     def measure(
         self,

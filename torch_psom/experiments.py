@@ -1,0 +1,164 @@
+"""The evaluation protocol of the paper's Tables I and II, shared by scripts and tests.
+
+A robot (``robots/puma560.toml``) is moved through a movement plan, its sensors are simulated,
+an IK is learned from those measurements alone, and it is judged on a fixed test set: 1000 joint
+vectors drawn uniformly in the joint ranges (seed 0), whose FK are the targets. The error of a
+solution is the FK of the returned joints against the target: position in mm, orientation as
+the rotation angle in degrees. See ``DESIGN.md``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor
+from typing_extensions import Unpack
+
+from torch_psom.basis import Layout
+from torch_psom.ik import ClassicIK, CompositeIK, IKResult, Settings
+from torch_psom.plan import full_grid, paired_grid
+from torch_psom.pose import orientation_error_deg, position_error_mm
+from torch_psom.robot import Robot
+from torch_psom.virtual import VirtualSplit
+
+Method = Literal["classic", "composite"]
+
+TEST_COUNT = 1000
+TEST_SEED = 0
+
+# The paper's results (mm, deg): movements -> (position mean, position std, orientation mean).
+PAPER_CLASSIC = {64: (476.0, 229.0, 53.0), 729: (46.0, 21.0, 5.8), 4096: (11.0, 17.0, 0.69)}
+PAPER_COMPOSITE = {
+    8: (377.0, 236.0, 44.0),
+    27: (48.0, 42.0, 5.27),
+    64: (10.0, 35.0, 0.92),
+    125: (3.6, 27.0, 0.29),
+    216: (2.1, 8.3, 0.11),
+    343: (1.6, 6.4, 0.11),
+    512: (0.9, 2.9, 0.11),
+}
+
+
+@dataclass
+class Stats:
+    """Summary of errors ``(N,)``: mean, standard deviation, median, 95th percentile, max."""
+
+    mean: float
+    std: float
+    median: float
+    p95: float
+    max: float
+
+    @classmethod
+    def of(cls, values: Tensor) -> Stats:
+        v = values.double().cpu()
+        return cls(
+            mean=float(v.mean()),
+            std=float(v.std()) if v.numel() > 1 else 0.0,
+            median=float(v.median()),
+            p95=float(torch.quantile(v, 0.95)),
+            max=float(v.max()),
+        )
+
+
+@dataclass
+class Evaluation:
+    """How a learned IK did on a test set.
+
+    Attributes:
+        position_mm: ``(N,)`` position errors.
+        orientation_deg: ``(N,)`` orientation errors.
+        result: the solve's :class:`IKResult`.
+        seconds: wall time of the solve.
+    """
+
+    position_mm: Tensor
+    orientation_deg: Tensor
+    result: IKResult
+    seconds: float
+
+    @property
+    def position(self) -> Stats:
+        return Stats.of(self.position_mm)
+
+    @property
+    def orientation(self) -> Stats:
+        return Stats.of(self.orientation_deg)
+
+    @property
+    def converged(self) -> float:
+        """Fraction of the targets reported converged."""
+        return float(self.result.converged.double().mean())
+
+    @property
+    def solves_per_second(self) -> float:
+        return self.position_mm.shape[0] / self.seconds
+
+
+def draw_targets(
+    robot: Robot, count: int = TEST_COUNT, seed: int = TEST_SEED
+) -> tuple[Tensor, Tensor]:
+    """The test set: joints ``(count, n)`` uniform in the robot's ranges, and their FK
+    ``(count, 4, 4)``."""
+    joints = robot.random_joints(count, torch.Generator().manual_seed(seed))
+    return joints, robot.fk(joints)
+
+
+def movements(method: Method, robot: Robot, q: int, k: int | None = None) -> int:
+    """How many movements a plan of ``q`` nodes per joint needs."""
+    n = robot.dof
+    if method == "classic":
+        return int(q**n)
+    k = n // 2 if k is None else k
+    return int(max(q**k, q ** (n - k)))
+
+
+def learn(
+    method: Method,
+    robot: Robot,
+    q: int,
+    *,
+    k: int | None = None,
+    local: int | None = None,
+    layout: Layout = "uniform",
+    **settings: Unpack[Settings],
+) -> ClassicIK | CompositeIK:
+    """Move ``robot`` through the plan for ``method`` with ``q`` nodes per joint, measure it,
+    and learn its IK from the measurements alone.
+
+    Args:
+        method: ``"classic"`` (full grid, Algorithm 1) or ``"composite"`` (paired grid split at
+            ``k``, Algorithm 2).
+        robot: the arm being learned (its FK simulates the sensors).
+        q: nodes per joint.
+        k: the split for ``"composite"``; ``n // 2`` if None (3 for the PUMA).
+        local: ``None`` or the LPSOM subgrid size.
+        layout: ``"uniform"`` (the paper) or ``"chebyshev"`` nodes.
+        settings: solve settings, see :class:`torch_psom.ik.Settings`.
+    """
+    if method == "classic":
+        joints = full_grid(robot.joint_ranges, q, layout)
+        return ClassicIK.fit(joints, robot.fk(joints), local, **settings)
+    k = robot.dof // 2 if k is None else k
+    joints = paired_grid(robot.joint_ranges, q, k, layout)
+    end, mid = VirtualSplit(robot, k).measure(joints)
+    return CompositeIK.fit(joints, end, mid, k, local, **settings)
+
+
+def evaluate(
+    model: ClassicIK | CompositeIK,
+    robot: Robot,
+    targets: tuple[Tensor, Tensor] | None = None,
+) -> Evaluation:
+    """Solve the test set (:func:`draw_targets` unless given) and judge it with the true FK."""
+    _, frames = draw_targets(robot) if targets is None else targets
+    start = time.perf_counter()
+    result = model.solve(frames)
+    seconds = time.perf_counter() - start
+    reached = robot.fk(result.joints)
+    return Evaluation(
+        position_error_mm(frames, reached), orientation_error_deg(frames, reached), result, seconds
+    )
