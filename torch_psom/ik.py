@@ -36,8 +36,10 @@ from torch_psom.solve import (
     rounding_floor,
 )
 
-# Targets solved together; bounds the solver's working memory (about 3 kB per target).
-_SOLVE_CHUNK = 2**15
+# Targets solved together. Memory grows with the chunk, not the batch: measured peaks are about
+# 7 kB per target for CompositeIK at 512 movements and 18 kB for ClassicIK at 4096 (whose coarse
+# model restarts more), so at most ~300 MB for any batch.
+_SOLVE_CHUNK = 2**14
 
 
 @dataclass
@@ -68,7 +70,8 @@ class Settings(TypedDict, total=False):
             model cannot match both: at 64-4096 PUMA movements it halves the largest position
             error for 3 % more orientation error, and it changes nothing at 512.
         starts: starting nodes (pairs) a target may use; the extra ones only for targets the
-            best one leaves unreached. Default 8; 1 is the paper's setting.
+            best one leaves unreached. Default 32 (the enlarged workspace needs more than 8); 1 is
+            the paper's setting.
         max_iterations: solver iterations per start. Default 100.
         residual_tolerance: a fixed residual below which a target counts as reached. Default
             None: per target, the residual the model's own non-rigidity explains (see
@@ -106,7 +109,7 @@ class _LearnedIK(nn.Module):
         if not isinstance(weight, (int, float)) or not weight > 0:
             raise ValueError(f"position_weight: expected a positive number, got {weight!r}")
         self.position_weight = float(weight)
-        self.starts = check_positive_int("starts", settings.get("starts", 8))
+        self.starts = check_positive_int("starts", settings.get("starts", 32))
         self.max_iterations = check_positive_int(
             "max_iterations", settings.get("max_iterations", 100)
         )
@@ -116,6 +119,7 @@ class _LearnedIK(nn.Module):
                 f"residual_tolerance: expected a positive number or None, got {tolerance!r}"
             )
         self._given_tolerance = tolerance
+        self._defect: tuple[tuple[object, ...], float] | None = None  # (weights' identity, value)
 
     @property
     def psoms(self) -> tuple[PSOM, ...]:
@@ -140,8 +144,14 @@ class _LearnedIK(nn.Module):
     def reach_defect(self) -> float:
         """How far the model's reach may differ from a rigid arm's: an eighth of the largest
         ``|G - I|`` of its interpolated rotation columns at the centres of the grid cells
-        (0.005 at 64 PUMA movements, 3e-7 at 512). See :meth:`reached`."""
-        return max(_orthonormality_defect(p) for p in self.psoms) / 8
+        (0.005 at 64 PUMA movements, 3e-7 at 512). See :meth:`reached`. Cached until the
+        weights change (in place, by ``load_state_dict``, or by ``.to()``)."""
+        key = tuple(
+            (p.weights.data_ptr(), p.weights._version, p.weights.device) for p in self.psoms
+        )
+        if self._defect is None or self._defect[0] != key:
+            self._defect = (key, max(_orthonormality_defect(p) for p in self.psoms) / 8)
+        return self._defect[1]
 
     def reached(
         self, left: Tensor, right: Tensor, residual: Tensor, defect: float, slack: float = 4.0
