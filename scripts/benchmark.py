@@ -1,9 +1,16 @@
-"""Throughput and memory of the learned IK and of the PSOM core, printed with the command.
+"""Throughput and memory of the learned IK, what users would pick instead, and the PSOM core.
 
 Learned IK of the PUMA 560 (paper workspace, default settings): solves per second at batch 1,
 100 and 10^4 for CompositeIK at 512 movements (q = 8) and ClassicIK at 4096 (q = 4), with the
 iterations, the fraction converged, the largest position error, and the peak memory of a
 10^4 solve (in a fresh process, the peak reset just before the solve; Linux).
+
+Against the alternatives, on the same 1000 targets of the evaluation protocol:
+pytorch-kinematics' numerical IK (PseudoInverseIK, 10 random restarts, damped least squares)
+given the exact PUMA model, and given the nominal model while the arm is a deformed one (what a
+user without learning gets), beside CompositeIK learned from 512 movements of that arm; and a
+plain MLP (pose -> joints) trained on the same 512 movements and on 10x and 100x more random
+ones. Ratios are ours over theirs.
 
 PSOM core, a 3-D PSOM with 8^3 nodes and d = 12 (the 9 pose numbers and 3 joints of a spatial
 3R arm, the size of the paper's virtual robots at 512 movements): forward + Jacobian
@@ -11,7 +18,7 @@ evaluations per second and completions (pose -> joints) per second at batch 1, 1
 whole grid and 4-node LPSOM; and the peak memory of a best-match search of 10^5 queries
 against 10^4 nodes. Timings are medians of repeated runs; batch 1 is 20 targets one by one.
 
-    python scripts/benchmark.py [--device cuda]
+    python scripts/benchmark.py [--device cuda] [--skip-baselines]
 """
 
 from __future__ import annotations
@@ -24,11 +31,15 @@ import time
 from collections.abc import Callable
 from functools import partial
 
+import pytorch_kinematics as pk
 import torch
+from torch import nn
 
 from torch_psom import PSOM, ClassicIK, CompositeIK, frame_to_vector, nodes
 from torch_psom.experiments import Method, draw_targets, learn
-from torch_psom.pose import position_error_mm
+from torch_psom.plan import paired_grid
+from torch_psom.pose import orientation_error_deg, position_error_mm
+from torch_psom.robot import Robot
 from torch_psom.robots import load
 
 # (name, method, nodes per joint) of the learned IKs measured.
@@ -167,11 +178,121 @@ def ik_table(device: torch.device, repeats: int) -> None:
         print(f"{'':14s} peak memory of a 10^4 solve: {memory} MB")
 
 
+def _errors(arm: Robot, targets: torch.Tensor, joints: torch.Tensor) -> tuple[float, float, float]:
+    """Mean and max position error (mm) and mean orientation error (deg) of ``joints`` on
+    ``arm`` against ``targets``."""
+    reached = arm.fk(joints)
+    position = position_error_mm(targets, reached)
+    return (
+        position.mean().item(),
+        position.max().item(),
+        orientation_error_deg(targets, reached).mean().item(),
+    )
+
+
+def _solved_joints(model: ClassicIK | CompositeIK, targets: torch.Tensor) -> torch.Tensor:
+    return model.solve(targets).joints
+
+
+def pseudo_inverse_ik(model: Robot, targets: torch.Tensor, seed: int = 0) -> torch.Tensor:
+    """pytorch-kinematics' PseudoInverseIK on ``model``: the best of 10 random restarts, inside
+    the joint ranges, tolerances 0.01 mm and 1e-4 rad. ``(N, 4, 4)`` -> ``(N, n)``."""
+    torch.manual_seed(seed)
+    solver = pk.PseudoInverseIK(
+        model.chain,
+        num_retries=10,
+        joint_limits=model.joint_ranges,
+        max_iterations=100,
+        pos_tolerance=1e-5,
+        rot_tolerance=1e-4,
+        early_stopping_any_converged=True,
+    )
+    solution = solver.solve(pk.Transform3d(matrix=targets))
+    best = (solution.err_pos + solution.err_rot).argmin(-1)  # (N,)
+    return solution.solutions[torch.arange(targets.shape[0]), best]
+
+
+def mlp_ik(arm: Robot, joints: torch.Tensor, steps: int = 4000) -> nn.Module:
+    """A plain MLP, pose vector (9) -> joints scaled to [-1, 1], trained with Adam on the
+    movements ``joints: (M, n)`` and their measured end poses."""
+    low, high = arm.joint_ranges.unbind(-1)
+    x, y = frame_to_vector(arm.fk(joints)), 2 * (joints - low) / (high - low) - 1
+    mean, std = x.mean(0), x.std(0)
+    torch.manual_seed(0)
+    net = nn.Sequential(
+        nn.Linear(9, 256), nn.SiLU(), nn.Linear(256, 256), nn.SiLU(),
+        nn.Linear(256, 256), nn.SiLU(), nn.Linear(256, arm.dof),
+    ).double()  # fmt: skip
+    optimiser = torch.optim.Adam(net.parameters(), lr=1e-3)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
+    for _ in range(steps):
+        rows = torch.randint(0, x.shape[0], (min(512, x.shape[0]),))
+        loss = (net((x[rows] - mean) / std) - y[rows]).square().mean()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+
+    class Scaled(nn.Module):
+        def forward(self, targets: torch.Tensor) -> torch.Tensor:
+            out = net((frame_to_vector(targets) - mean) / std).clamp(-1, 1)
+            return low + (out + 1) * (high - low) / 2
+
+    return Scaled()
+
+
+def baselines() -> None:
+    """Ours against PseudoInverseIK (exact and nominal models) and MLPs, same targets."""
+    nominal = load("puma560")
+    deformed = nominal.perturbed(seed=1)
+    print(f"{'method':58s} {'solves/s':>9s} {'success':>8s} {'mean mm':>9s} {'max mm':>9s} "
+          f"{'mean deg':>9s}")  # fmt: skip
+
+    def report(
+        name: str, arm: Robot, targets: torch.Tensor, solve: Callable[[], torch.Tensor]
+    ) -> float:
+        start = time.perf_counter()
+        joints = solve()
+        seconds = time.perf_counter() - start
+        mean, worst, degrees = _errors(arm, targets, joints)
+        success = (position_error_mm(targets, arm.fk(joints)) < 1.0).double().mean().item()
+        rate = targets.shape[0] / seconds
+        print(
+            f"{name:58s} {rate:9.0f} {100 * success:7.1f}% {mean:9.3g} {worst:9.3g} {degrees:9.3g}"
+        )
+        return rate
+
+    for arm, label in ((nominal, "exact"), (deformed, "deformed")):
+        _, targets = draw_targets(arm, 1000)
+        ours = learn("composite", arm, 8)
+        ours.solve(targets[:10])
+        rate = report(f"CompositeIK, 512 movements of the {label} arm", arm, targets,
+                      partial(_solved_joints, ours, targets))  # fmt: skip
+        # Numerical IK always has the nominal model: exact for the nominal arm, wrong for the other.
+        theirs = report(
+            f"PseudoInverseIK on the {'exact' if arm is nominal else 'nominal'} model",
+            arm, targets, partial(pseudo_inverse_ik, nominal, targets),
+        )  # fmt: skip
+        print(f"{'':58s} speed ratio ours/theirs: {rate / theirs:.1f}")
+    _, targets = draw_targets(nominal, 1000)
+    grid = paired_grid(nominal.joint_ranges, 8, 3)
+    generator = torch.Generator().manual_seed(5)
+    for name, joints in (
+        ("the same 512 movements", grid),
+        ("5120 random movements", nominal.random_joints(5120, generator)),
+        ("51200 random movements", nominal.random_joints(51200, generator)),
+    ):
+        net = mlp_ik(nominal, joints)
+        with torch.no_grad():
+            report(f"MLP (3 x 256) trained on {name}", nominal, targets, partial(net, targets))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--memory", nargs=2, metavar=("METHOD", "Q"), help=argparse.SUPPRESS)
+    parser.add_argument("--skip-baselines", action="store_true")
     args = parser.parse_args()
     device = torch.device(args.device)
     torch.manual_seed(0)
@@ -185,6 +306,9 @@ def main() -> None:
     print()
     ik_table(device, args.repeats)
     print()
+    if not args.skip_baselines:
+        baselines()
+        print()
     print(f"{'psom':10s} {'batch':>7s} {'fwd+jac evals/s':>16s} {'completions/s':>14s} "
           f"{'iterations':>10s} {'max err (rad)':>14s}")  # fmt: skip
     p = torch.tensor([1.0] * 9 + [0.0] * 3, dtype=torch.float64, device=device)

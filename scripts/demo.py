@@ -1,66 +1,120 @@
-"""The main job, for now: learn a known map with a PSOM and invert it.
+"""The main job: learn the PUMA 560's inverse kinematics from 512 measured movements.
 
-A planar three-joint arm (link lengths 0.4, 0.3, 0.15 m) stands in for a robot: its forward map
-(joints -> x, y, phi) is sampled on an 8 x 8 x 8 grid of joint values, a PSOM stores the samples,
-and the same PSOM then answers both directions: joints -> pose (interpolation) and
-pose -> joints (inversion by associative completion). Printed: the errors on 10^4 random
-joint vectors, for the whole-grid PSOM and the 4-node LPSOM, on uniform and Chebyshev nodes.
+1. Move the arm through a paired grid of 8 nodes per joint (512 movements) and measure, as its
+   sensors would, the end-effector frame F and the frame F_I of a point I on link 3.
+2. Learn the IK by decomposition into two virtual robots (CompositeIK, Algorithm 2), from the
+   measurements alone.
+3. Solve the 1000 random targets of the evaluation protocol in one batch and judge the answers
+   by the true forward kinematics; also with the paper's own settings (LPSOM, one start).
+4. Print ours against the paper, write a TensorBoard run under ``runs/demo`` and PNGs of the
+   error distribution and of the arm with its two virtual robots under ``results/``.
 
-    python scripts/demo.py
+    python scripts/demo.py [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
 
-from torch_psom import PSOM, nodes
+from torch_psom import CompositeIK, plan, robots
+from torch_psom.experiments import PAPER_COMPOSITE, SETTINGS, Evaluation, draw_targets, evaluate
+from torch_psom.figures import draw_arm, error_histogram, log_figure, save_figure
+from torch_psom.virtual import VirtualSplit
 
-LINKS = (0.4, 0.3, 0.15)
-RANGES = ((-0.5, 1.0), (0.3, 1.8), (-1.0, 1.0))  # radians; elbow kept on one side
-
-
-def planar_arm(theta: torch.Tensor) -> torch.Tensor:
-    """Forward map of the planar arm: joints ``(..., 3)`` -> ``(x, y, phi)`` ``(..., 3)``."""
-    angle = torch.cumsum(theta, -1)
-    x = sum(length * torch.cos(angle[..., i]) for i, length in enumerate(LINKS))
-    y = sum(length * torch.sin(angle[..., i]) for i, length in enumerate(LINKS))
-    return torch.stack([torch.as_tensor(x), torch.as_tensor(y), angle[..., 2]], -1)
+K = 3  # the cut: robot A is joints 1-3 (to the wrist), robot B joints 4-6
 
 
-def main() -> None:
+def table(rows: list[tuple[str, Evaluation | None]], movements: int, targets: int) -> str:
+    """Ours and the paper's, one line each."""
+    paper = PAPER_COMPOSITE.get(movements)
+    head = f"PUMA 560, {movements} movements, {targets} targets"
+    lines = [
+        f"{head:48s} {'mean pos':>10s} {'max pos':>10s} {'mean ori':>10s} {'converged':>10s} "
+        f"{'solves/s':>9s}",
+        f"{'':48s} {'(mm)':>10s} {'(mm)':>10s} {'(deg)':>10s}",
+    ]
+    for name, e in rows:
+        if e is not None:
+            lines.append(
+                f"{name:48s} {e.position.mean:10.3g} {e.position.max:10.3g} "
+                f"{e.orientation.mean:10.3g} {100 * e.converged:9.1f}% {e.solves_per_second:9.0f}"
+            )
+    if paper is not None:
+        lines.append(f"{'the paper (Table II)':48s} {paper[0]:10.3g} {'':>10s} {paper[2]:10.3g}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--q", type=int, default=8, help="nodes per joint")
-    parser.add_argument("--queries", type=int, default=10_000)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    parser.add_argument("--quick", action="store_true", help="125 movements, 200 targets")
+    parser.add_argument("--out", type=Path, default=Path("results"))
+    parser.add_argument("--runs", type=Path, default=Path("runs"))
+    args = parser.parse_args(argv)
+    q, count = (5, 200) if args.quick else (8, 1000)
 
-    generator = torch.Generator().manual_seed(args.seed)
-    lower = torch.tensor([r[0] for r in RANGES], dtype=torch.float64)
-    upper = torch.tensor([r[1] for r in RANGES], dtype=torch.float64)
-    theta = lower + (upper - lower) * torch.rand(args.queries, 3, generator=generator).double()
-    pose = planar_arm(theta)
-    p_pose = torch.tensor([1.0, 1.0, 1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+    steps = tqdm(total=4, bar_format="{desc:40s} {n}/{total} |{bar:20}| {elapsed}")
+    steps.set_description_str("moving the arm through the plan")
+    puma = robots.load("puma560")
+    movements = plan.paired_grid(puma.joint_ranges, q, K)
+    split = VirtualSplit(puma, K)
+    end_poses, mid_poses = split.measure(movements)
+    steps.update()
 
-    print(f"planar 3R arm, {args.q}^3 = {args.q**3} samples, {args.queries} random queries")
-    print(f"{'layout':10s} {'psom':8s} {'interp max (mm)':>16s} {'inverse max (mrad)':>19s} "
-          f"{'converged':>9s} {'inversions/s':>13s}")  # fmt: skip
-    for layout in ("uniform", "chebyshev"):
-        axes = [nodes(lo, hi, args.q, layout) for lo, hi in RANGES]
-        grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)  # (q, q, q, 3)
-        samples = torch.cat([planar_arm(grid), grid], -1)  # (q, q, q, 6): pose, joints
-        for local in (None, 4):
-            psom = PSOM(axes, samples, local=local)
-            interp = (psom(theta)[:, :2] - pose[:, :2]).norm(dim=-1).max() * 1e3
-            start = time.perf_counter()
-            inverse = psom.complete(torch.cat([pose, torch.zeros_like(theta)], -1), p_pose)
-            rate = args.queries / (time.perf_counter() - start)
-            joint_err = (inverse.s - theta).abs().max() * 1e3
-            name = "whole" if local is None else f"local={local}"
-            print(f"{layout:10s} {name:8s} {interp:16.2e} {joint_err:19.2e} "
-                  f"{inverse.converged.double().mean():9.2%} {rate:13.0f}")  # fmt: skip
+    steps.set_description_str(f"learning from {movements.shape[0]} movements")
+    start = time.perf_counter()
+    model = CompositeIK.fit(movements, end_poses, mid_poses, K)
+    faithful = CompositeIK.fit(movements, end_poses, mid_poses, K, **SETTINGS["paper"])
+    fit_seconds = time.perf_counter() - start
+    steps.update()
+
+    steps.set_description_str(f"solving {count} targets")
+    test = draw_targets(puma, count)
+    for warm in (model, faithful):  # one-time costs of a process's first solve stay out of timing
+        warm.solve(test[1][:10])
+    ours = evaluate(model, puma, test)
+    paper_setting = evaluate(faithful, puma, test)
+    steps.update()
+
+    steps.set_description_str("drawing and logging to TensorBoard")
+    run = args.runs / "demo" / time.strftime("%Y%m%d-%H%M%S")
+    with SummaryWriter(run) as writer:
+        model.solve(test[1], writer, fk=puma.fk, tag="demo")
+        report = table(
+            [("torch-psom, default settings", ours),
+             ("torch-psom, the paper's (LPSOM, one start)", paper_setting)],
+            movements.shape[0], count,
+        )  # fmt: skip
+        writer.add_text("demo/table", f"<pre>{report}</pre>")
+        histogram = error_histogram(
+            ours.position_mm, ours.orientation_deg, f"CompositeIK, {movements.shape[0]} movements"
+        )
+        arm = draw_arm(puma, puma.joint_ranges.mean(-1), split)
+        paths = [
+            save_figure(histogram, args.out / "demo_errors.png", close=False),
+            save_figure(arm, args.out / "demo_arm.png", close=False),
+        ]
+        log_figure(writer, "demo/errors", histogram)
+        log_figure(writer, "demo/arm", arm)
+    steps.set_description_str("done")
+    steps.update()
+    steps.close()
+
+    print()
+    print(report)
+    print()
+    print(f"fit: {1000 * fit_seconds / 2:.0f} ms per model; nodes per joint {q}, split at k={K}")
+    worst = int(ours.position_mm.argmax())
+    print(f"worst target: {ours.position_mm[worst]:.3g} mm, joints (deg) "
+          f"{[round(v) for v in torch.rad2deg(test[0][worst]).tolist()]}")  # fmt: skip
+    for path in paths:
+        print(f"wrote {path}")
+    print(f"TensorBoard: tensorboard --logdir {args.runs}  (this run: {run})")
 
 
 if __name__ == "__main__":

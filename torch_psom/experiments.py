@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from torch import Tensor
@@ -162,3 +162,91 @@ def evaluate(
     return Evaluation(
         position_error_mm(frames, reached), orientation_error_deg(frames, reached), result, seconds
     )
+
+
+# The two settings every table row is run with: keyword arguments of learn().
+SETTINGS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "paper": {"local": 4, "starts": 1, "position_weight": 1.0},  # LPSOM, one start, metres
+}
+# Nodes per joint of the paper's rows: Table I (classic, 6 joints), Table II (composite, k = 3).
+TABLE_I_Q = (2, 3, 4, 5)  # 64, 729, 4096, 15625 movements
+TABLE_II_Q = (2, 3, 4, 5, 6, 7, 8)  # 8 ... 512 movements
+
+
+@dataclass
+class Row:
+    """One row of a reproduced table.
+
+    Attributes:
+        method: ``"classic"`` or ``"composite"``.
+        workspace: the robot's joint-range name (``"paper"``, ``"enlarged"``).
+        setting: a key of :data:`SETTINGS`.
+        movements: movements learned from.
+        position, orientation: error statistics (mm, degrees).
+        converged: fraction of targets reported converged.
+        solves_per_second: of the test set, in one batch.
+        paper: the paper's ``(position mean, position std, orientation mean)``, if it has the row.
+    """
+
+    method: Method
+    workspace: str
+    setting: str
+    movements: int
+    position: Stats
+    orientation: Stats
+    converged: float
+    solves_per_second: float
+    paper: tuple[float, float, float] | None
+
+
+def table_row(
+    method: Method,
+    robot: Robot,
+    q: int,
+    workspace: str,
+    setting: str,
+    targets: tuple[Tensor, Tensor],
+    layout: Layout = "uniform",
+    local: int | None = None,
+) -> Row:
+    """Learn ``robot`` with ``method`` at ``q`` nodes per joint under ``SETTINGS[setting]``
+    (``local`` overrides its LPSOM size when given) and judge it on ``targets``."""
+    options = dict(SETTINGS[setting])
+    if local is not None:
+        options["local"] = local
+    model = learn(method, robot, q, layout=layout, **options)
+    evaluation = evaluate(model, robot, targets)
+    count = movements(method, robot, q)
+    paper = (PAPER_CLASSIC if method == "classic" else PAPER_COMPOSITE).get(count)
+    return Row(
+        method,
+        workspace,
+        setting,
+        count,
+        evaluation.position,
+        evaluation.orientation,
+        evaluation.converged,
+        evaluation.solves_per_second,
+        paper if workspace == "paper" else None,
+    )
+
+
+def markdown_table(rows: list[Row]) -> str:
+    """Rows as a Markdown table: statistics of position (mm) and orientation (deg), converged,
+    and the paper's means beside ours."""
+    head = (
+        "| movements | setting | pos mean | pos std | pos median | pos p95 | pos max "
+        "| ori mean | ori std | ori median | ori p95 | ori max | converged | paper pos mean "
+        "| paper ori mean |\n|" + "---:|" * 15
+    )
+    lines = [head.replace("|---:|---:|", "|---:|:---|", 1)]
+    for r in rows:
+        p, o = r.position, r.orientation
+        paper = ("", "") if r.paper is None else (f"{r.paper[0]:g}", f"{r.paper[2]:g}")
+        lines.append(
+            f"| {r.movements} | {r.setting} | {p.mean:.3g} | {p.std:.3g} | {p.median:.3g} "
+            f"| {p.p95:.3g} | {p.max:.3g} | {o.mean:.3g} | {o.std:.3g} | {o.median:.3g} "
+            f"| {o.p95:.3g} | {o.max:.3g} | {100 * r.converged:.1f} % | {paper[0]} | {paper[1]} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -1,4 +1,5 @@
-"""Figures: the arm and its two virtual robots (the paper's Figs. 1 and 3).
+"""Figures: the arm and its two virtual robots (the paper's Figs. 1 and 3), error
+distributions, and error against movements (the paper's Fig. 4).
 
 matplotlib is imported only when a figure is drawn (``pip install torch-psom[plot]``).
 """
@@ -16,6 +17,8 @@ from torch_psom.virtual import VirtualSplit
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
+
+    from torch_psom.experiments import Row
 
 
 def _pyplot() -> Any:
@@ -102,12 +105,79 @@ def _equal_box(ax: Any, points: Tensor) -> None:
     ax.set_zlabel("z (m)")
 
 
-def save_figure(fig: Figure, path: str | Path) -> Path:
-    """Write ``fig`` as a PNG (folders created) and close it."""
+def error_histogram(position_mm: Tensor, orientation_deg: Tensor, title: str = "") -> Figure:
+    """Histograms of position errors ``(N,)`` (mm) and orientation errors ``(N,)`` (degrees),
+    on logarithmic bins, with the mean and max marked."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, values, unit in zip(
+        axes,
+        (position_mm, orientation_deg),
+        ("position error (mm)", "orientation error (deg)"),
+        strict=True,
+    ):
+        v = values.detach().double().cpu().clamp_min(1e-12)
+        low, high = float(v.min().log10()), float(v.max().log10())
+        bins = torch.logspace(low, max(high, low + 1e-3), 40).numpy()
+        ax.hist(v.numpy(), bins=bins, color="tab:blue", alpha=0.8)
+        ax.set_xscale("log")
+        for stat, style in ((v.mean(), "--"), (v.max(), ":")):
+            ax.axvline(float(stat), color="k", linestyle=style, lw=1)
+        ax.set_xlabel(unit)
+        ax.set_ylabel("targets")
+        ax.set_title(f"mean {float(v.mean()):.3g}, max {float(v.max()):.3g}")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def error_curves(rows: list[Row]) -> Figure:
+    """Mean position and orientation error against movements, log axes, one line per method,
+    workspace and setting (the paper's Fig. 4; its own values as crosses)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.4))
+    keys = sorted({(r.method, r.workspace, r.setting) for r in rows})
+    colors = {"composite": "tab:blue", "classic": "tab:orange"}
+    for method, workspace, setting in keys:
+        line = sorted(
+            (r for r in rows if (r.method, r.workspace, r.setting) == (method, workspace, setting)),
+            key=lambda r: r.movements,
+        )
+        x = [r.movements for r in line]
+        style = "-" if setting == "default" else "--"
+        marker = "o" if workspace == "paper" else "s"
+        label = f"{method}, {workspace} workspace, {setting}"
+        for ax, stat in zip(axes, ("position", "orientation"), strict=True):
+            y = [getattr(r, stat).mean for r in line]
+            ax.plot(x, y, style, marker=marker, color=colors[method], label=label, ms=4)
+    for ax, index in zip(axes, (0, 2), strict=True):
+        for name, color in colors.items():
+            paper = sorted(
+                {(r.movements, r.paper[index]) for r in rows if r.method == name and r.paper}
+            )
+            if paper:
+                px, py = zip(*paper, strict=True)
+                ax.plot(px, py, "x", color=color, ms=8, label=f"{name}, the paper")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("movements")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("mean position error (mm)")
+    axes[1].set_ylabel("mean orientation error (deg)")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.2, 1, 1))
+    return fig
+
+
+def save_figure(fig: Figure, path: str | Path, close: bool = True) -> Path:
+    """Write ``fig`` as a PNG (folders created) and close it unless ``close=False``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
-    _pyplot().close(fig)
+    if close:
+        _pyplot().close(fig)
     return path
 
 

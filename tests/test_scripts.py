@@ -1,0 +1,62 @@
+"""The scripts in their reduced modes: outputs written, numbers sane (no timings)."""
+
+from __future__ import annotations
+
+import importlib.util
+import re
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+pytest.importorskip("matplotlib")
+pytest.importorskip("tensorboard")
+
+SCRIPTS = Path(__file__).resolve().parent.parent / "scripts"
+
+
+def script(name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def is_png(path: Path) -> bool:
+    return path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
+
+
+def test_reproduce_paper_quick_writes_tables_figure_and_runs(tmp_path: Path) -> None:
+    out, runs = tmp_path / "results", tmp_path / "runs"
+    script("reproduce_paper").main(["--quick", "--out", str(out), "--runs", str(runs)])
+    table_2 = (out / "table_2.md").read_text()
+    rows = re.findall(
+        r"^\| (\d+) \| (default|paper) \| ([\d.e+-]+) \|.*\| ([\d.]+) % \|", table_2, re.M
+    )
+    assert [(m, s) for m, s, _, _ in rows] == [
+        ("8", "default"), ("27", "default"), ("64", "default"),
+        ("8", "paper"), ("27", "paper"), ("64", "paper"),
+    ]  # fmt: skip
+    means = {(m, s): float(v) for m, s, v, _ in rows}
+    assert means[("64", "default")] < means[("27", "default")] < means[("8", "default")]
+    assert means[("64", "default")] < 10  # the paper: 10 mm
+    assert all(0 <= float(c) <= 100 for *_, c in rows)
+    assert "| 64 | default |" in (out / "table_1.md").read_text()
+    assert "## classic" in (out / "enlarged.md").read_text()
+    assert is_png(out / "fig4.png")
+    assert list(runs.glob("reproduce_paper/*/events.out.tfevents.*"))
+
+
+def test_demo_quick_prints_the_table_and_writes_pngs_and_a_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, runs = tmp_path / "results", tmp_path / "runs"
+    script("demo").main(["--quick", "--out", str(out), "--runs", str(runs)])
+    printed = capsys.readouterr().out
+    line = next(row for row in printed.splitlines() if row.startswith("torch-psom, default"))
+    mean, worst, degrees, converged = (float(v.rstrip("%")) for v in line.split()[3:7])
+    assert mean < 0.6 and worst < 2.5 and degrees < 0.07 and converged == 100.0
+    assert "the paper (Table II)" in printed
+    assert is_png(out / "demo_errors.png") and is_png(out / "demo_arm.png")
+    assert list(runs.glob("demo/*/events.out.tfevents.*"))
