@@ -18,7 +18,7 @@ evaluations per second and completions (pose -> joints) per second at batch 1, 1
 whole grid and 4-node LPSOM; and the peak memory of a best-match search of 10^5 queries
 against 10^4 nodes. Timings are medians of repeated runs; batch 1 is 20 targets one by one.
 
-    python scripts/benchmark.py [--device cuda] [--skip-baselines]
+    python scripts/benchmark.py [--device cpu|cuda] [--skip-baselines]
 """
 
 from __future__ import annotations
@@ -287,28 +287,7 @@ def baselines() -> None:
             report(f"MLP (3 x 256) trained on {name}", nominal, targets, partial(net, targets))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--memory", nargs=2, metavar=("METHOD", "Q"), help=argparse.SUPPRESS)
-    parser.add_argument("--skip-baselines", action="store_true")
-    args = parser.parse_args()
-    device = torch.device(args.device)
-    torch.manual_seed(0)
-    if args.memory:
-        print(f"{ik_solve_memory(args.memory[0], int(args.memory[1]), device):.0f}")
-        return
-
-    print(f"$ {' '.join(sys.argv)}")
-    print(f"torch {torch.__version__}, device {device}, {torch.get_num_threads()} threads")
-    print(f"best_match, 10^5 queries x 10^4 nodes, d=12: {best_match_memory(device)}")
-    print()
-    ik_table(device, args.repeats)
-    print()
-    if not args.skip_baselines:
-        baselines()
-        print()
+def psom_table(device: torch.device, repeats: int) -> None:
     print(f"{'psom':10s} {'batch':>7s} {'fwd+jac evals/s':>16s} {'completions/s':>14s} "
           f"{'iterations':>10s} {'max err (rad)':>14s}")  # fmt: skip
     p = torch.tensor([1.0] * 9 + [0.0] * 3, dtype=torch.float64, device=device)
@@ -317,13 +296,42 @@ def main() -> None:
         for batch in (1, 100, 10_000):
             theta = random_joints(batch, device, seed=batch)
             x = torch.cat([frame_to_vector(spatial_arm(theta)), torch.zeros_like(theta)], -1)
-            t_eval = median_seconds(partial(psom.value_and_jacobian, theta), device, args.repeats)
-            t_comp = median_seconds(partial(psom.complete, x, p), device, args.repeats)
+            t_eval = median_seconds(partial(psom.value_and_jacobian, theta), device, repeats)
+            t_comp = median_seconds(partial(psom.complete, x, p), device, repeats)
             done = psom.complete(x, p)
             error = (done.s - theta).abs().max().item()
             name = "whole" if local is None else f"local={local}"
             print(f"{name:10s} {batch:7d} {batch / t_eval:16.0f} {batch / t_comp:14.0f} "
                   f"{done.iterations.double().mean():10.1f} {error:14.1e}")  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--device", default=None, help="one device; default: the CPU, and CUDA when present"
+    )
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--memory", nargs=2, metavar=("METHOD", "Q"), help=argparse.SUPPRESS)
+    parser.add_argument("--skip-baselines", action="store_true")
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    if args.memory:
+        device = torch.device(args.device or "cpu")
+        print(f"{ik_solve_memory(args.memory[0], int(args.memory[1]), device):.0f}")
+        return
+    names = [args.device] if args.device else ["cpu"] + ["cuda"] * torch.cuda.is_available()
+
+    print(f"$ {' '.join(sys.argv)}")
+    for device in map(torch.device, names):
+        print(f"torch {torch.__version__}, device {device}, {torch.get_num_threads()} threads")
+        print(f"best_match, 10^5 queries x 10^4 nodes, d=12: {best_match_memory(device)}")
+        print()
+        ik_table(device, args.repeats)
+        print()
+        psom_table(device, args.repeats)
+        print()
+    if not args.skip_baselines:
+        baselines()
 
 
 if __name__ == "__main__":
