@@ -1,11 +1,13 @@
 """The main job: learn the PUMA 560's inverse kinematics from 512 measured movements.
 
-1. Move the arm through a paired grid of 8 nodes per joint (512 movements) and measure, as its
-   sensors would, the end-effector frame F and the frame F_I of a point I on link 3.
+1. Move the arm through a paired grid of 8 nodes per joint (512 movements, Chebyshev nodes) and
+   measure, as its sensors would, the end-effector frame F and the frame F_I of a point I on
+   link 3.
 2. Learn the IK by decomposition into two virtual robots (CompositeIK, Algorithm 2), from the
    measurements alone.
 3. Solve the 1000 random targets of the evaluation protocol in one batch and judge the answers
-   by the true forward kinematics; also with the paper's own settings (LPSOM, one start).
+   by the true forward kinematics; also with the paper's own plan and settings (uniform nodes,
+   LPSOM, one start).
 4. Print ours against the paper, write a TensorBoard run under ``runs/demo`` and PNGs of the
    error distribution and of the arm with its two virtual robots under ``results/``.
 
@@ -59,17 +61,20 @@ def main(argv: list[str] | None = None) -> None:
     q, count = (5, 200) if args.quick else (8, 1000)
 
     steps = tqdm(total=4, bar_format="{desc:40s} {n}/{total} |{bar:20}| {elapsed}")
-    steps.set_description_str("moving the arm through the plan")
+    steps.set_description_str("moving the arm through the plans")
     puma = robots.load("puma560")
-    movements = plan.paired_grid(puma.joint_ranges, q, K)
     split = VirtualSplit(puma, K)
-    end_poses, mid_poses = split.measure(movements)
+    movements = plan.paired_grid(puma.joint_ranges, q, K)  # Chebyshev nodes, the default
+    the_papers = plan.paired_grid(puma.joint_ranges, q, K, layout="uniform")
+    measured = {
+        name: (m, *split.measure(m)) for name, m in (("ours", movements), ("paper", the_papers))
+    }
     steps.update()
 
     steps.set_description_str(f"learning from {movements.shape[0]} movements")
     start = time.perf_counter()
-    model = CompositeIK.fit(movements, end_poses, mid_poses, K)
-    faithful = CompositeIK.fit(movements, end_poses, mid_poses, K, **SETTINGS["paper"])
+    model = CompositeIK.fit(*measured["ours"], K)
+    faithful = CompositeIK.fit(*measured["paper"], K, **SETTINGS["paper"])
     fit_seconds = time.perf_counter() - start
     steps.update()
 
@@ -86,8 +91,8 @@ def main(argv: list[str] | None = None) -> None:
     with SummaryWriter(run) as writer:
         model.solve(test[1], writer, fk=puma.fk, tag="demo")
         report = table(
-            [("torch-psom, default settings", ours),
-             ("torch-psom, the paper's (LPSOM, one start)", paper_setting)],
+            [("torch-psom, defaults (Chebyshev nodes)", ours),
+             ("the paper's plan and settings, reproduced", paper_setting)],
             movements.shape[0], count,
         )  # fmt: skip
         writer.add_text("demo/table", f"<pre>{report}</pre>")
@@ -109,6 +114,7 @@ def main(argv: list[str] | None = None) -> None:
     print(report)
     print()
     print(f"fit: {1000 * fit_seconds / 2:.0f} ms per model; nodes per joint {q}, split at k={K}")
+    print("the paper's settings: uniform nodes, 4-node LPSOM, one start, position in metres")
     worst = int(ours.position_mm.argmax())
     print(f"worst target: {ours.position_mm[worst]:.3g} mm, joints (deg) "
           f"{[round(v) for v in torch.rad2deg(test[0][worst]).tolist()]}")  # fmt: skip

@@ -22,7 +22,7 @@ from torch_psom.ik import ClassicIK, CompositeIK, IKResult, Settings
 from torch_psom.plan import full_grid, paired_grid
 from torch_psom.pose import orientation_error_deg, position_error_mm
 from torch_psom.robot import Robot
-from torch_psom.virtual import VirtualSplit
+from torch_psom.virtual import VirtualSplit, add_sensor_noise
 
 Method = Literal["classic", "composite"]
 
@@ -124,6 +124,9 @@ def learn(
     k: int | None = None,
     local: int | None = None,
     layout: Layout = "uniform",
+    position_sigma_mm: float = 0.0,
+    rotation_sigma_deg: float = 0.0,
+    noise_seed: int = 0,
     **settings: Unpack[Settings],
 ) -> ClassicIK | CompositeIK:
     """Move ``robot`` through the plan for ``method`` with ``q`` nodes per joint, measure it,
@@ -137,14 +140,21 @@ def learn(
         k: the split for ``"composite"``; ``n // 2`` if None (3 for the PUMA).
         local: ``None`` or the LPSOM subgrid size.
         layout: ``"uniform"`` (the paper) or ``"chebyshev"`` nodes.
+        position_sigma_mm, rotation_sigma_deg: Gaussian sensor noise on every measured frame
+            (:func:`torch_psom.virtual.add_sensor_noise`), drawn with ``noise_seed``.
         settings: solve settings, see :class:`torch_psom.ik.Settings`.
     """
+    generator = torch.Generator().manual_seed(noise_seed)
+    noise = {"position_sigma_mm": position_sigma_mm, "rotation_sigma_deg": rotation_sigma_deg}
     if method == "classic":
         joints = full_grid(robot.joint_ranges, q, layout)
-        return ClassicIK.fit(joints, robot.fk(joints), local, **settings)
+        end = robot.fk(joints)
+        if position_sigma_mm > 0 or rotation_sigma_deg > 0:
+            end = add_sensor_noise(end, position_sigma_mm, rotation_sigma_deg, generator)
+        return ClassicIK.fit(joints, end, local, **settings)
     k = robot.dof // 2 if k is None else k
     joints = paired_grid(robot.joint_ranges, q, k, layout)
-    end, mid = VirtualSplit(robot, k).measure(joints)
+    end, mid = VirtualSplit(robot, k).measure(joints, **noise, generator=generator)
     return CompositeIK.fit(joints, end, mid, k, local, **settings)
 
 

@@ -14,13 +14,17 @@ next-best starts, and log their iterations to TensorBoard when given a ``Summary
 
 from __future__ import annotations
 
+import hashlib
+import os
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypedDict
 
 import torch
 from torch import Tensor, nn
-from typing_extensions import Unpack
+from typing_extensions import Self, Unpack
 
 from torch_psom._checks import check_frames, check_like, check_positive_int, check_tensor
 from torch_psom.grid import find_nodes, grid_mean
@@ -35,6 +39,10 @@ from torch_psom.solve import (
     multistart,
     rounding_floor,
 )
+
+# Saved models: what the file says it is, and the newest layout this version reads.
+FILE_FORMAT = "torch-psom model"
+FILE_VERSION = 1
 
 # Targets solved together. Memory grows with the chunk, not the batch: measured peaks are about
 # 7 kB per target for CompositeIK at 512 movements and 18 kB for ClassicIK at 4096 (whose coarse
@@ -208,6 +216,88 @@ class _LearnedIK(nn.Module):
         self.max_iterations = int(state["max_iterations"])
         self._given_tolerance = state["residual_tolerance"]
 
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the model to ``path``: the PSOMs' nodes, reference vectors and ``local``, the
+        settings, the model's kind and a format version, as plain tensors and numbers that
+        ``torch.load(weights_only=True)`` reads.
+
+        The file is written next to ``path`` under a temporary name, flushed to disk and then
+        renamed over ``path``: a crash mid-save leaves any previous model there intact.
+        """
+        path = Path(path)
+        psoms = [
+            {
+                "nodes": [a.detach().cpu() for a in p.nodes],
+                "weights": p.weights.detach().cpu(),
+                "local": p.local,
+            }
+            for p in self.psoms
+        ]
+        settings = self.get_extra_state()
+        content = {
+            "format": FILE_FORMAT,
+            "version": FILE_VERSION,
+            "kind": type(self).__name__,
+            "psoms": psoms,
+            "settings": settings,
+            "sha256": _checksum(psoms, settings),
+        }
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+        try:
+            with os.fdopen(handle, "wb") as f:
+                torch.save(content, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(temporary, path)
+        except BaseException:
+            Path(temporary).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> Self:
+        """A model written by :meth:`save`, onto ``map_location``; its solutions are
+        bit-identical to the saved model's.
+
+        Raises:
+            ValueError: the file is missing, truncated or corrupted, is not a torch-psom model,
+                holds another kind of model (a ClassicIK file given to ``CompositeIK.load``),
+                or was written by a newer version of the format.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"path: no model file at {str(path)!r}")
+        try:
+            content = torch.load(path, map_location=map_location, weights_only=True)
+        except Exception as error:  # torch raises many kinds for bad bytes
+            raise ValueError(
+                f"path: {str(path)!r} is not a readable torch-psom model file (truncated, "
+                f"corrupted or another kind of file): {type(error).__name__}: {error}"
+            ) from None
+        if not isinstance(content, dict) or content.get("format") != FILE_FORMAT:
+            raise ValueError(f"path: {str(path)!r} is a torch file but not a torch-psom model")
+        version = content.get("version")
+        if not isinstance(version, int) or not 1 <= version <= FILE_VERSION:
+            raise ValueError(
+                f"path: {str(path)!r} has format version {version!r}; this torch-psom reads "
+                f"versions up to {FILE_VERSION}: upgrade torch-psom to load it"
+            )
+        if content.get("kind") != cls.__name__:
+            raise ValueError(
+                f"path: {str(path)!r} holds a {content.get('kind')!r}, not a {cls.__name__}; "
+                f"load it with {content.get('kind')}.load"
+            )
+        try:
+            intact = content["sha256"] == _checksum(content["psoms"], content["settings"])
+            if not intact:
+                raise ValueError("its checksum does not match its contents (corrupted)")
+            psoms = [PSOM(p["nodes"], p["weights"], p["local"]) for p in content["psoms"]]
+            model = cls(*psoms, **content["settings"])
+        except (KeyError, TypeError, ValueError, AttributeError) as error:
+            raise ValueError(f"path: {str(path)!r} holds an inconsistent model: {error}") from None
+        return model.to(map_location)
+
     def solve(
         self,
         targets: Tensor,
@@ -288,6 +378,18 @@ def _orthonormality_defect(psom: PSOM) -> float:
     columns = psom(s)[:, 3:9].unflatten(-1, (2, 3))  # (N, 2, 3): y and z
     eye = torch.eye(2, dtype=columns.dtype, device=columns.device)
     return float((columns @ columns.mT - eye).abs().amax())
+
+
+def _checksum(psoms: list[dict[str, Any]], settings: dict[str, Any]) -> str:
+    """SHA-256 of a saved model's tensors (dtype, shape and bytes), LPSOM sizes and settings."""
+    digest = hashlib.sha256()
+    for p in psoms:
+        for t in [*p["nodes"], p["weights"]]:
+            digest.update(f"{t.dtype}{tuple(t.shape)}".encode())
+            digest.update(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
+        digest.update(repr(p["local"]).encode())
+    digest.update(repr(sorted(settings.items())).encode())
+    return digest.hexdigest()
 
 
 def _check_measurements(

@@ -37,24 +37,31 @@ def _grid(axes: list[Tensor]) -> Tensor:
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
 
 
-def full_grid(joint_ranges: Tensor, q: int | Sequence[int], layout: Layout = "uniform") -> Tensor:
+def full_grid(
+    joint_ranges: Tensor, q: int | Sequence[int], layout: Layout = "chebyshev"
+) -> Tensor:
     """All ``q^n`` (or ``prod q_i``) joint vectors of the grid: ``(q^n, n)``.
 
     Args:
         joint_ranges: ``(n, 2)`` radians.
         q: nodes per joint, or one count per joint.
-        layout: ``"uniform"`` or ``"chebyshev"`` (see :func:`torch_psom.basis.nodes`).
+        layout: ``"chebyshev"`` (default) or ``"uniform"`` (the paper's), see
+            :func:`torch_psom.basis.nodes`. Chebyshev nodes keep the interpolation from
+            amplifying sensor noise: on the PUMA at 512 movements, 0.1 mm of noise gives 0.31 mm
+            mean error on Chebyshev nodes and 0.89 mm on uniform ones (noise-free: 0.00017 and
+            0.00020 mm; ``scripts/noise_study.py``).
     """
     return _grid(_axes(joint_ranges, q, layout))
 
 
 def paired_grid(
-    joint_ranges: Tensor, q: int | Sequence[int], k: int, layout: Layout = "uniform"
+    joint_ranges: Tensor, q: int | Sequence[int], k: int, layout: Layout = "chebyshev"
 ) -> Tensor:
     """Movements that visit robot A's grid (joints 1..k) and robot B's (joints k+1..n).
 
     Row ``i`` pairs node ``i mod q^k`` of A's grid with node ``i mod q^(n-k)`` of B's, so the
     smaller grid's nodes repeat and every node of both appears: ``(max(q^k, q^(n-k)), n)``.
+    ``layout`` as for :func:`full_grid` (Chebyshev by default).
     """
     axes = _axes(joint_ranges, q, layout)
     check_positive_int("k", k)

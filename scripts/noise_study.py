@@ -1,0 +1,74 @@
+"""How the learned IK degrades under sensor noise: the PUMA 560 learned by decomposition from
+noisy measurements, judged against the true arm.
+
+Gaussian noise on every measured frame (F and F_I): sigma mm per axis on the position and the
+matching angle on the rotation (sigma / 0.5 m radians, the rotation that moves a point 0.5 m
+away, a link's length, by as much). 125, 216 and 512 movements; whole-grid PSOM and 4-node
+LPSOM; uniform and Chebyshev nodes; 1000 test targets of the evaluation protocol.
+
+    python scripts/noise_study.py [--quick]
+
+Writes ``results/noise.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from torch_psom import robots
+from torch_psom.experiments import TEST_COUNT, draw_targets, evaluate, learn
+
+SIGMAS_MM = (0.0, 0.01, 0.1, 1.0)
+LEVER_M = 0.5  # the matching angle: sigma / LEVER_M radians
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="125 movements, 200 targets")
+    parser.add_argument("--out", type=Path, default=Path("results"))
+    args = parser.parse_args(argv)
+    qs, count = ((5,), 200) if args.quick else ((5, 6, 8), TEST_COUNT)
+    puma = robots.load("puma560")
+    targets = draw_targets(puma, count)
+    jobs = list(itertools.product(qs, (None, 4), ("uniform", "chebyshev"), SIGMAS_MM))
+    lines = [
+        "| movements | psom | nodes | noise (mm / deg) | pos mean | pos p95 | pos max "
+        "| ori mean | converged | pos mean / noise |",
+        "|---:|:---|:---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for q, local, layout, sigma in tqdm(jobs, desc="noise study", unit="row"):
+        degrees = math.degrees(sigma / 1000 / LEVER_M)
+        model = learn(
+            "composite", puma, q, local=local, layout=layout,  # type: ignore[arg-type]
+            position_sigma_mm=sigma, rotation_sigma_deg=degrees, noise_seed=q,
+        )  # fmt: skip
+        e = evaluate(model, puma, targets)
+        ratio = f"{e.position.mean / sigma:.2f}" if sigma > 0 else ""
+        lines.append(
+            f"| {q**3} | {'whole' if local is None else f'local={local}'} | {layout} "
+            f"| {sigma:g} / {degrees:.3g} | {e.position.mean:.3g} | {e.position.p95:.3g} "
+            f"| {e.position.max:.3g} | {e.orientation.mean:.3g} | {100 * e.converged:.1f} % "
+            f"| {ratio} |"
+        )
+    command = "python scripts/noise_study.py " + " ".join(argv or sys.argv[1:])
+    text = (
+        "# Sensor noise\n\n"
+        f"`{command.strip()}`: PUMA 560 learned by CompositeIK (k = 3) from noisy F and F_I, "
+        f"{count} test targets (seed 0), errors against the true arm in mm and degrees.\n\n"
+        + "\n".join(lines)
+        + "\n"
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "noise.md").write_text(text)
+    print(text)
+    print(f"wrote {args.out / 'noise.md'}")
+
+
+if __name__ == "__main__":
+    main()
