@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> None:
     for q, local, layout, sigma in tqdm(jobs, desc="noise study", unit="row"):
         degrees = math.degrees(sigma / 1000 / LEVER_M)
         model = learn(
-            "composite", puma, q, local=local, layout=layout,  # type: ignore[arg-type]
+            "composite", puma, q, local=local, layout=layout,
             position_sigma_mm=sigma, rotation_sigma_deg=degrees, noise_seed=q,
         )  # fmt: skip
         e = evaluate(model, puma, targets)

@@ -55,7 +55,7 @@ def test_demo_quick_prints_the_table_and_writes_pngs_and_a_run(
     script("demo").main(["--quick", "--out", str(out), "--runs", str(runs)])
     printed = capsys.readouterr().out
     line = next(row for row in printed.splitlines() if row.startswith("torch-psom, defaults"))
-    mean, worst, degrees, converged = (float(v.rstrip("%")) for v in line.split()[3:7])
+    mean, worst, degrees, converged = (float(v.rstrip("%")) for v in line.split()[-5:-1])
     assert mean < 0.6 and worst < 2.5 and degrees < 0.07 and converged == 100.0
     assert "the paper (Table II)" in printed
     assert is_png(out / "demo_errors.png") and is_png(out / "demo_arm.png")
