@@ -292,6 +292,12 @@ CASES = [  # call(setup), error type, message pattern
         id="fit-position-weight",
     ),
     pytest.param(
+        lambda s: CompositeIK.fit(s["joints"], s["end"], s["mid"], 3, startz=3),
+        TypeError,
+        r"unexpected setting\(s\) startz; the settings are position_weight, starts",
+        id="fit-unknown-setting",
+    ),
+    pytest.param(
         lambda s: s["model"].solve(s["targets"][:, :3]),
         ValueError,
         r"targets: expected shape \(\*, 4, 4\), got \(4, 3, 4\)",

@@ -248,3 +248,6 @@ def test_cuda_solutions_match_the_cpu(puma, puma_512, device: torch.device) -> N
     assert torch.equal(result.converged.cpu(), cpu.converged)
     with pytest.raises(ValueError, match=r"targets: expected dtype torch.float64 on"):
         moved.solve(frames.float().to(device))
+    if device.type == "cuda":  # mixed devices: CPU targets for a CUDA model
+        with pytest.raises(ValueError, match=r"targets: expected .* on cuda.*got .* on cpu"):
+            moved.solve(frames)

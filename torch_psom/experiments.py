@@ -54,6 +54,7 @@ class Stats:
 
     @classmethod
     def of(cls, values: Tensor) -> Stats:
+        """The statistics of ``values: (N,)``."""
         v = values.double().cpu()
         return cls(
             mean=float(v.mean()),
@@ -82,10 +83,12 @@ class Evaluation:
 
     @property
     def position(self) -> Stats:
+        """Statistics of the position errors (mm)."""
         return Stats.of(self.position_mm)
 
     @property
     def orientation(self) -> Stats:
+        """Statistics of the orientation errors (degrees)."""
         return Stats.of(self.orientation_deg)
 
     @property
@@ -95,6 +98,7 @@ class Evaluation:
 
     @property
     def solves_per_second(self) -> float:
+        """Targets solved per second of wall time, in one batch."""
         return self.position_mm.shape[0] / self.seconds
 
 

@@ -113,6 +113,12 @@ class _LearnedIK(nn.Module):
 
     def __init__(self, **settings: Unpack[Settings]) -> None:
         super().__init__()
+        unknown = sorted(set(settings) - set(Settings.__annotations__))
+        if unknown:
+            raise TypeError(
+                f"unexpected setting(s) {', '.join(unknown)}; the settings are "
+                f"{', '.join(Settings.__annotations__)}"
+            )
         weight = settings.get("position_weight", 4.0)
         if not isinstance(weight, (int, float)) or not weight > 0:
             raise ValueError(f"position_weight: expected a positive number, got {weight!r}")
@@ -203,6 +209,7 @@ class _LearnedIK(nn.Module):
         return psom.weights[..., :POSE_DIM].contiguous()
 
     def get_extra_state(self) -> dict[str, Any]:
+        """The settings, carried by ``state_dict()``."""
         return {
             "position_weight": self.position_weight,
             "starts": self.starts,
@@ -211,6 +218,7 @@ class _LearnedIK(nn.Module):
         }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
+        """Restore the settings of :meth:`get_extra_state`."""
         self.position_weight = float(state["position_weight"])
         self.starts = int(state["starts"])
         self.max_iterations = int(state["max_iterations"])

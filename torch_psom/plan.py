@@ -37,9 +37,7 @@ def _grid(axes: list[Tensor]) -> Tensor:
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
 
 
-def full_grid(
-    joint_ranges: Tensor, q: int | Sequence[int], layout: Layout = "chebyshev"
-) -> Tensor:
+def full_grid(joint_ranges: Tensor, q: int | Sequence[int], layout: Layout = "chebyshev") -> Tensor:
     """All ``q^n`` (or ``prod q_i``) joint vectors of the grid: ``(q^n, n)``.
 
     Args:

@@ -277,10 +277,12 @@ class Robot:
 
     @property
     def dtype(self) -> torch.dtype:
+        """The dtype of the chain's transforms."""
         return self.chain.dtype
 
     @property
     def device(self) -> torch.device:
+        """The device of the chain's transforms."""
         return torch.device(self.chain.device)
 
     def __repr__(self) -> str:

@@ -71,6 +71,8 @@ Callback = Callable[[LMState, int], None]
 
 
 class Tolerances(TypedDict):
+    """Keyword arguments of :func:`levenberg_marquardt` set by :func:`default_tolerances`."""
+
     gradient_tolerance: float
     step_tolerance: float
     reduction_tolerance: float
