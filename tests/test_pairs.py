@@ -74,3 +74,14 @@ def _frames(vectors: torch.Tensor) -> torch.Tensor:
     from torch_psom import vector_to_frame
 
     return vector_to_frame(vectors.reshape(-1, 9))
+
+
+def test_float32_scoring_picks_the_float64_pairs(puma, generator) -> None:
+    a, b = virtual_grids(puma, q=8)
+    targets = puma.fk(puma.random_joints(2000, generator))
+    ia, ib, d2 = PairIndex.of_grids(a, b).search(targets, 1)
+    ja, jb, e2 = PairIndex.of_grids(a.float(), b.float()).search(targets.float(), 1)
+    same = (ia == ja) & (ib == jb)
+    assert same.double().mean() >= 0.999
+    # Where they differ, the two pairs are tied to float32 rounding.
+    torch.testing.assert_close(e2.double()[~same], d2[~same], rtol=1e-5, atol=1e-7)

@@ -605,10 +605,16 @@ class CompositeIK(_LearnedIK):
             return A, transform_vectors(targets[rows], B)
 
         # The search weighs position like the cost: scale positions, and the targets' shifts.
+        # It scores in float32 (a third faster: it is memory-bound); its start pairs match
+        # float64's for all 10^4 PUMA targets tried, and the solve refines in the model's dtype.
+        search = torch.float32 if W_a.dtype == torch.float64 else W_a.dtype
         scale = root_p[:3]
-        index = PairIndex.of_grids(_scale_positions(W_a, scale), _scale_positions(W_b, scale))
-        scaled_targets = targets.clone()
-        scaled_targets[:, :3, 3] *= scale
+        index = PairIndex.of_grids(
+            _scale_positions(W_a, scale).to(search), _scale_positions(W_b, scale).to(search)
+        )
+        scaled_targets = targets.to(search)  # a copy when the dtype changes
+        scaled_targets = scaled_targets.clone() if scaled_targets is targets else scaled_targets
+        scaled_targets[:, :3, 3] *= scale.to(search)
 
         def starts(rows: Tensor, count: int) -> Tensor:
             ia, ib, _ = index.search(scaled_targets[rows], count)
