@@ -61,3 +61,29 @@ def test_demo_quick_prints_the_table_and_writes_pngs_and_a_run(
     assert "the paper (Table II)" in printed
     assert is_png(out / "demo_errors.png") and is_png(out / "demo_arm.png")
     assert list(runs.glob("demo/*/events.out.tfevents.*"))
+
+
+def test_noise_study_quick_writes_its_table(tmp_path: Path) -> None:
+    script("noise_study").main(["--quick", "--out", str(tmp_path)])
+    row = (
+        r"^\| 125 \| (whole|local=4) \| (uniform|chebyshev) \| ([\d.]+) / [\d.e-]+ "
+        r"\| ([\d.e+-]+) \|"
+    )
+    rows = re.findall(row, (tmp_path / "noise.md").read_text(), re.M)
+    assert len(rows) == 16
+    error = {(p, n, float(s)): float(e) for p, n, s, e in rows}
+    for psom in ("whole", "local=4"):
+        for nodes in ("uniform", "chebyshev"):
+            # More noise, more error; 1 mm of noise costs millimetres.
+            assert error[(psom, nodes, 0.0)] <= error[(psom, nodes, 1.0)]
+            assert 1.0 < error[(psom, nodes, 1.0)] < 20.0
+
+
+def test_big_batch_reports_identical_small_batch_answers(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("sys.argv", ["big_batch.py", "--count", "3000"])
+    script("big_batch").main()
+    printed = capsys.readouterr().out
+    assert "3000 targets in" in printed
+    assert "bit-identical to a solve of those alone: True" in printed
