@@ -612,8 +612,7 @@ class CompositeIK(_LearnedIK):
         index = PairIndex.of_grids(
             _scale_positions(W_a, scale).to(search), _scale_positions(W_b, scale).to(search)
         )
-        scaled_targets = targets.to(search)  # a copy when the dtype changes
-        scaled_targets = scaled_targets.clone() if scaled_targets is targets else scaled_targets
+        scaled_targets = targets.to(dtype=search, copy=True)
         scaled_targets[:, :3, 3] *= scale.to(search)
 
         def starts(rows: Tensor, count: int) -> Tensor:
