@@ -85,3 +85,14 @@ def test_float32_scoring_picks_the_float64_pairs(puma, generator) -> None:
     assert same.double().mean() >= 0.999
     # Where they differ, the two pairs are tied to float32 rounding.
     torch.testing.assert_close(e2.double()[~same], d2[~same], rtol=1e-5, atol=1e-7)
+
+
+def test_asking_for_more_pairs_than_exist_returns_them_all(puma, generator) -> None:
+    a, b = virtual_grids(puma, q=2)  # 8 x 8 = 64 pairs
+    targets = puma.fk(puma.random_joints(5, generator))
+    ia, ib, d2 = PairIndex.of_grids(a, b).search(targets, 100)
+    assert ia.shape == (5, 64) and bool(d2.isfinite().all())
+    assert all(
+        len(set(zip(x.tolist(), y.tolist(), strict=True))) == 64
+        for x, y in zip(ia, ib, strict=True)
+    )

@@ -84,12 +84,13 @@ class PairIndex:
 
         Args:
             transforms: ``(N, 4, 4)`` rigid transforms (the targets).
-            k: pairs per target, at most ``P Q``.
+            k: pairs per target; at most ``P Q`` are returned.
 
         Returns:
-            ``(index_a (N, k), index_b (N, k), squared distances (N, k))``, best first, with
-            flat (row-major) node indices of each grid.
+            ``(index_a (N, k'), index_b (N, k'), squared distances (N, k'))`` with
+            ``k' = min(k, P Q)``, best first, with flat (row-major) node indices of each grid.
         """
+        k = min(k, self.a.shape[0] * self.b.shape[0])
         n = transforms.shape[0]
         index_a = torch.empty(n, k, dtype=torch.long, device=transforms.device)
         index_b = torch.empty_like(index_a)
