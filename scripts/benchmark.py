@@ -36,7 +36,8 @@ import torch
 from torch import nn
 
 from torch_psom import PSOM, ClassicIK, CompositeIK, frame_to_vector, nodes
-from torch_psom.experiments import Method, draw_targets, learn
+from torch_psom.experiments import Method, draw_targets, learn, peak_memory_mb
+from torch_psom.grid import grid_points
 from torch_psom.plan import paired_grid
 from torch_psom.pose import orientation_error_deg, position_error_mm
 from torch_psom.robot import Robot
@@ -92,7 +93,7 @@ RANGES = ((-1.0, 1.0), (-0.8, 0.8), (0.3, 1.8))
 def arm_psom(q: int, local: int | None, device: torch.device) -> PSOM:
     """PSOM of the spatial arm: grid ``(q, q, q)``, vectors ``(9 pose numbers, 3 joints)``."""
     axes = [nodes(lo, hi, q, device=device) for lo, hi in RANGES]
-    S = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)
+    S = grid_points(axes)
     return PSOM(axes, torch.cat([frame_to_vector(spatial_arm(S)), S], -1), local=local)
 
 
@@ -110,29 +111,8 @@ def best_match_memory(device: torch.device) -> str:
     x = torch.randn(100_000, 12, generator=g, dtype=torch.float64, device=device)
     p = torch.ones(12, dtype=torch.float64, device=device)
     start = time.perf_counter()
-    memory = peak_mb(partial(psom.best_match, x, p), device)
+    _, memory = peak_memory_mb(partial(psom.best_match, x, p), device)
     return f"{memory:.0f} MB, {time.perf_counter() - start:.2f} s"
-
-
-def _status_mb(key: str) -> float:
-    """A memory figure of this process from Linux's /proc/self/status (kB there), in MB."""
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith(key)) / 1024
-
-
-def peak_mb(fn: Callable[[], object], device: torch.device) -> float:
-    """Peak memory ``fn()`` adds: the CUDA allocator's peak, or on the CPU the resident peak
-    (Linux's VmHWM, reset just before) above the resident size before."""
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats()
-        allocated = torch.cuda.memory_allocated()
-        fn()
-        return (torch.cuda.max_memory_allocated() - allocated) / 2**20
-    with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")  # reset VmHWM to the current resident size
-    resident = _status_mb("VmRSS")
-    fn()
-    return _status_mb("VmHWM") - resident
 
 
 def ik_solve_memory(method: Method, q: int, device: torch.device) -> float:
@@ -142,7 +122,7 @@ def ik_solve_memory(method: Method, q: int, device: torch.device) -> float:
     model = learn(method, robot, q)
     _, targets = draw_targets(robot, 10_000, seed=1)
     model.solve(targets[:100])  # one-time allocations (thread pools, LAPACK workspaces)
-    return peak_mb(partial(model.solve, targets), device)
+    return peak_memory_mb(partial(model.solve, targets), device)[1]
 
 
 def _solve_each(model: ClassicIK | CompositeIK, targets: tuple[torch.Tensor, ...]) -> None:

@@ -12,16 +12,12 @@ from __future__ import annotations
 
 import argparse
 import time
+from functools import partial
 
 import torch
 
 from torch_psom import position_error_mm, robots
-from torch_psom.experiments import learn
-
-
-def status_mb(key: str) -> float:
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith(key)) / 1024
+from torch_psom.experiments import learn, peak_memory_mb, resident_mb
 
 
 def main() -> None:
@@ -33,13 +29,10 @@ def main() -> None:
     joints = puma.random_joints(args.count, torch.Generator().manual_seed(7))
     targets = torch.cat([puma.fk(part) for part in joints.split(100_000)])
     small = model.solve(targets[:1000])
-    with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")
-    resident = status_mb("VmRSS")
+    resident = resident_mb()
     start = time.perf_counter()
-    result = model.solve(targets)
+    result, peak = peak_memory_mb(partial(model.solve, targets), targets.device)
     seconds = time.perf_counter() - start
-    peak = status_mb("VmHWM") - resident
     error = torch.cat([
         position_error_mm(t, puma.fk(j))
         for t, j in zip(targets.split(100_000), result.joints.split(100_000), strict=True)

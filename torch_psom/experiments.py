@@ -10,8 +10,9 @@ the rotation angle in degrees. See ``DESIGN.md``.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import torch
 from torch import Tensor
@@ -25,6 +26,7 @@ from torch_psom.robot import Robot
 from torch_psom.virtual import VirtualSplit, add_sensor_noise
 
 Method = Literal["classic", "composite"]
+Result = TypeVar("Result")
 
 TEST_COUNT = 1000
 TEST_SEED = 0
@@ -264,3 +266,29 @@ def markdown_table(rows: list[Row]) -> str:
             f"| {o.p95:.3g} | {o.max:.3g} | {100 * r.converged:.1f} % | {paper[0]} | {paper[1]} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def resident_mb() -> float:
+    """This process's resident memory (Linux's VmRSS), in MB."""
+    return _status_mb("VmRSS")
+
+
+def peak_memory_mb(fn: Callable[[], Result], device: torch.device) -> tuple[Result, float]:
+    """``fn()`` and the peak memory it adds, in MB: the CUDA allocator's peak on a GPU, or on the
+    CPU the resident peak (Linux's VmHWM, reset just before) above the resident size before."""
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+        allocated = torch.cuda.memory_allocated()
+        out = fn()
+        return out, (torch.cuda.max_memory_allocated() - allocated) / 2**20
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # reset VmHWM to the current resident size
+    resident = resident_mb()
+    out = fn()
+    return out, _status_mb("VmHWM") - resident
+
+
+def _status_mb(key: str) -> float:
+    """A memory figure of this process from /proc/self/status (kB there), in MB."""
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith(key)) / 1024

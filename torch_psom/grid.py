@@ -125,6 +125,11 @@ def grid_mean(
     return (sums / counts[:, None].to(values.dtype)).reshape(*sizes, values.shape[-1])
 
 
+def grid_points(nodes: Sequence[Tensor]) -> Tensor:
+    """Every node of the grid of ``nodes`` (``m`` vectors ``(q_i,)``): ``(q_1, ..., q_m, m)``."""
+    return torch.stack(torch.meshgrid(*nodes, indexing="ij"), -1)
+
+
 def _unravel(flat: int, sizes: Sequence[int]) -> tuple[int, ...]:
     out = []
     for q in reversed(sizes):

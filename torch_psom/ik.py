@@ -27,7 +27,7 @@ from torch import Tensor, nn
 from typing_extensions import Self, Unpack
 
 from torch_psom._checks import check_frames, check_like, check_positive_int, check_tensor
-from torch_psom.grid import find_nodes, grid_mean
+from torch_psom.grid import find_nodes, grid_mean, grid_points
 from torch_psom.logs import SolveLog
 from torch_psom.pairs import PairIndex
 from torch_psom.pose import POSE_DIM, frame_to_vector, invert_frames, transform_vectors
@@ -321,7 +321,7 @@ class _LearnedIK(nn.Module):
             writer: a ``torch.utils.tensorboard.SummaryWriter`` (or anything with its
                 ``add_scalar``/``add_histogram``); logs per iteration the mean, median and max
                 residual and the fraction converged, and at the end histograms of the residuals
-                (and of the errors, with ``fk``). Keeps 4 bytes per target and iteration.
+                (and of the errors, with ``fk``). Keeps 5 bytes per target and iteration.
             fk: ``joints (B, n) -> frames (B, 4, 4)``, the true forward kinematics, to log the
                 position (mm) and orientation (deg) errors of the solutions.
             tag: prefix of the logged series.
@@ -382,7 +382,7 @@ def _orthonormality_defect(psom: PSOM) -> float:
     for a in psom.nodes:
         mid = (a[1:] + a[:-1]) / 2
         centres.append(mid[torch.linspace(0, mid.shape[0] - 1, min(mid.shape[0], 16)).long()])
-    s = torch.stack(torch.meshgrid(*centres, indexing="ij"), -1).reshape(-1, psom.dim)
+    s = grid_points(centres).reshape(-1, psom.dim)
     columns = psom(s)[:, 3:9].unflatten(-1, (2, 3))  # (N, 2, 3): y and z
     eye = torch.eye(2, dtype=columns.dtype, device=columns.device)
     return float((columns @ columns.mT - eye).abs().amax())
@@ -426,8 +426,7 @@ def _data_vectors(
     """The PSOM weights ``(q_1, ..., q_m, 9 + m)``: pose vectors averaged per node, then the
     node's joint values."""
     pose = grid_mean(index, nodes, frame_to_vector(poses), joint_numbers, what)
-    coords = torch.stack(torch.meshgrid(*nodes, indexing="ij"), -1)
-    return torch.cat([pose, coords], -1)
+    return torch.cat([pose, grid_points(nodes)], -1)
 
 
 def _check_psom(name: str, psom: object) -> PSOM:

@@ -14,6 +14,7 @@ from torch import Tensor
 
 from torch_psom._checks import check_positive_int
 from torch_psom.basis import Layout, nodes
+from torch_psom.grid import grid_points
 from torch_psom.robot import check_joint_ranges
 
 
@@ -34,7 +35,7 @@ def _axes(joint_ranges: Tensor, q: int | Sequence[int], layout: Layout) -> list[
 
 def _grid(axes: list[Tensor]) -> Tensor:
     """Row-major grid of the axes: ``(prod q_i, len(axes))``."""
-    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+    return grid_points(axes).reshape(-1, len(axes))
 
 
 def full_grid(joint_ranges: Tensor, q: int | Sequence[int], layout: Layout = "chebyshev") -> Tensor:
