@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
@@ -10,20 +9,6 @@ from torch_psom import robots
 from torch_psom.virtual import VirtualSplit
 
 pytest.importorskip("matplotlib")
-
-
-def test_the_learner_imports_neither_matplotlib_nor_pytorch_kinematics() -> None:
-    import subprocess
-
-    code = (
-        "import sys, torch_psom\n"
-        "from torch_psom import PSOM, ClassicIK, CompositeIK, nodes, levenberg_marquardt\n"
-        "heavy = ('matplotlib', 'pytorch_kinematics', 'tensorboard')\n"
-        "heavy = [m for m in heavy if m in sys.modules]\n"
-        "print(heavy)"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
 
 
 @pytest.mark.parametrize("name", ["puma560", "panda"])

@@ -22,10 +22,16 @@ PUMA_DH = [  # a (m), alpha, d (m): Fu, Gonzalez & Lee, written out independentl
 ]
 
 
-def numpy_dh(table, theta: np.ndarray, modified: bool = False) -> np.ndarray:
-    """Product of DH link transforms, written here from the textbook formulas: (4, 4)."""
+def numpy_dh(
+    table, theta: np.ndarray, modified: bool = False, prismatic: tuple[int, ...] = ()
+) -> np.ndarray:
+    """Product of DH link transforms, written here from the textbook formulas: (4, 4). Rows
+    ``(a, alpha, d)`` or ``(a, alpha, d, theta_offset)``; a joint in ``prismatic`` adds its value
+    to d, the others to theta."""
     T = np.eye(4)
-    for (a, alpha, d), t in zip(table, theta, strict=True):
+    for i, (row, value) in enumerate(zip(table, theta, strict=True)):
+        a, alpha, d, offset = (*row, 0.0) if len(row) == 3 else row
+        d, t = (d + value, offset) if i in prismatic else (d, offset + value)
         ca, sa, ct, st = np.cos(alpha), np.sin(alpha), np.cos(t), np.sin(t)
         if modified:  # Rx(alpha) Tx(a) Rz(theta) Tz(d)
             link = np.array([[ct, -st, 0, a], [st * ca, ct * ca, -sa, -sa * d],
@@ -108,7 +114,114 @@ def test_theta_offsets_of_a_dh_table() -> None:
     np.testing.assert_allclose(robot.fk(t).numpy(), shifted, atol=1e-12)
 
 
-@pytest.mark.parametrize("name", ["puma560", "ur5", "panda"])
+def spong_stanford(q: list[float]) -> np.ndarray:
+    """The Stanford arm's end frame in closed form (Spong, Hutchinson & Vidyasagar, "Robot
+    Modeling and Control", Sec. 3.3, d1 = 0), with the shipped table's base height d1 = 0.412 m
+    and its -90 deg offset on the slide's frame (joint 4 turned by -90 deg in Spong's terms)."""
+    d1, d2, d6 = 0.412, 0.154, 0.263
+    t1, t2, d3, t4, t5, t6 = q
+    t4 -= math.pi / 2
+    c1, s1, c2, s2 = math.cos(t1), math.sin(t1), math.cos(t2), math.sin(t2)
+    c4, s4, c5, s5, c6, s6 = (f(t) for t in (t4, t5, t6) for f in (math.cos, math.sin))
+    return np.array([
+        [c1 * (c2 * (c4 * c5 * c6 - s4 * s6) - s2 * s5 * c6) - s1 * (s4 * c5 * c6 + c4 * s6),
+         c1 * (-c2 * (c4 * c5 * s6 + s4 * c6) + s2 * s5 * s6) - s1 * (-s4 * c5 * s6 + c4 * c6),
+         c1 * (c2 * c4 * s5 + s2 * c5) - s1 * s4 * s5,
+         c1 * s2 * d3 - s1 * d2 + d6 * (c1 * c2 * c4 * s5 + c1 * c5 * s2 - s1 * s4 * s5)],
+        [s1 * (c2 * (c4 * c5 * c6 - s4 * s6) - s2 * s5 * c6) + c1 * (s4 * c5 * c6 + c4 * s6),
+         -s1 * (c2 * (c4 * c5 * s6 + s4 * c6) - s2 * s5 * s6) + c1 * (-s4 * c5 * s6 + c4 * c6),
+         s1 * (c2 * c4 * s5 + s2 * c5) + c1 * s4 * s5,
+         s1 * s2 * d3 + c1 * d2 + d6 * (c1 * s4 * s5 + c2 * c4 * s1 * s5 + c5 * s1 * s2)],
+        [-s2 * (c4 * c5 * c6 - s4 * s6) - c2 * s5 * c6,
+         s2 * (c4 * c5 * s6 + s4 * c6) + c2 * s5 * s6,
+         -s2 * c4 * s5 + c2 * c5,
+         c2 * d3 + d6 * (c2 * c5 - c4 * s2 * s5) + d1],
+        [0.0, 0.0, 0.0, 1.0],
+    ])  # fmt: skip
+
+
+@pytest.mark.parametrize("ranges", ["workspace", "limits"])
+def test_stanford_arm_fk_matches_its_closed_form(ranges: str, generator) -> None:
+    stanford = robots.load("stanford", ranges)
+    assert stanford.joint_types == ["revolute", "revolute", "prismatic"] + ["revolute"] * 3
+    theta = stanford.random_joints(50, generator)
+    for row, t in zip(stanford.fk(theta), theta, strict=True):
+        np.testing.assert_allclose(row.numpy(), spong_stanford(t.tolist()), atol=1e-12, rtol=0)
+    # The slide moves the wrist along the arm's axis by exactly its value (metres).
+    longer = theta.clone()
+    longer[:, 2] += 0.1
+    wrist, moved = stanford.fk(theta, "link3"), stanford.fk(longer, "link3")
+    step = (moved[:, :3, 3] - wrist[:, :3, 3]).norm(dim=-1)
+    torch.testing.assert_close(step, torch.full_like(step, 0.1), atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("convention", ["standard", "modified"])
+def test_from_dh_prismatic_joints_in_both_conventions(convention: str, generator) -> None:
+    table = [(0.1, 0.3, 0.2, 0.1), (0.25, -0.7, 0.05, 0.4), (0.0, 1.1, 0.3, -0.2)]
+    robot = Robot.from_dh(
+        table, [[-1.0, 1.0], [0.1, 0.6], [-1.0, 1.0]], convention=convention,
+        joint_types=["revolute", "prismatic", "revolute"],
+    )  # fmt: skip
+    assert robot.joint_types == ["revolute", "prismatic", "revolute"]
+    theta = robot.random_joints(20, generator)
+    for row, t in zip(robot.fk(theta), theta, strict=True):
+        expected = numpy_dh(table, t.numpy(), convention == "modified", prismatic=(1,))
+        np.testing.assert_allclose(row.numpy(), expected, atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match=r"joint_types: expected 3 of \('revolute', 'prismatic'"):
+        Robot.from_dh(table, [[-1.0, 1.0]] * 3, joint_types=["revolute", "sliding", "revolute"])
+
+
+SLIDER_URDF = """<?xml version="1.0" encoding="utf-8"?>
+<!-- as xacro writes it: an encoding declaration, and a tag the parser does not know -->
+<robot name="slider">
+  <link name="base"/>
+  <link name="carriage"/>
+  <link name="arm"><gazebo_only/></link>
+  <link name="tip"/>
+  <joint name="rail" type="prismatic">
+    <parent link="base"/><child link="carriage"/>
+    <origin xyz="0 0 0.1" rpy="0 0 0"/><axis xyz="1 0 0"/>
+    <limit lower="-0.2" upper="0.3" effort="10" velocity="1"/>
+  </joint>
+  <joint name="turn" type="revolute">
+    <parent link="carriage"/><child link="arm"/>
+    <origin xyz="0 0 0.05" rpy="0.3 0 0"/><axis xyz="0 0 1"/>
+    <limit lower="-1.5" upper="1.5" effort="10" velocity="1"/>
+  </joint>
+  <joint name="tool" type="fixed">
+    <parent link="arm"/><child link="tip"/><origin xyz="0.4 0 0" rpy="0 0 0"/>
+  </joint>
+</robot>
+"""
+
+
+def test_from_urdf_reads_what_xacro_writes_with_a_prismatic_joint(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "slider.urdf"
+    path.write_text(SLIDER_URDF)
+    robot = Robot.from_urdf(path, "tip")
+    # The parser's message about the unknown tag comes once, not once per parse.
+    assert capfd.readouterr().err.count("gazebo_only") == 1
+    assert robot.joint_types == ["prismatic", "revolute"] and robot.dof == 2
+    limits = torch.tensor([[-0.2, 0.3], [-1.5, 1.5]], dtype=torch.float64)
+    torch.testing.assert_close(robot.joint_ranges, limits)
+    d, t, c, s = 0.25, 0.7, math.cos(0.3), math.sin(0.3)
+    roll = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    spin = np.array([math.cos(t), math.sin(t), 0.0])
+    expected = np.array([d, 0.0, 0.15]) + roll @ (0.4 * spin)  # origin: xyz, then rpy
+    T = robot.fk(torch.tensor([d, t], dtype=torch.float64))
+    np.testing.assert_allclose(T[:3, 3].numpy(), expected, atol=1e-12, rtol=0)
+
+
+def test_a_range_wider_than_one_turn_is_warned_about_naming_the_joint() -> None:
+    with pytest.warns(UserWarning, match=r"wider than one turn for joint 2 \(720 deg\)"):
+        Robot.from_dh([(0.1, 0, 0, 0)] * 2, [[-1.0, 1.0], [-2 * math.pi, 2 * math.pi]])
+    with pytest.warns(UserWarning, match=r"joint 1 \(720 deg\), joint 2 \(720 deg\)"):
+        robots.load("ur5", "limits")
+
+
+@pytest.mark.parametrize("name", ["puma560", "ur5", "panda", "stanford"])
 def test_every_shipped_robot_loads_with_finite_orthonormal_fk(name: str, generator) -> None:
     robot = robots.load(name)
     T = robot.fk(robot.random_joints(64, generator))
@@ -120,9 +233,7 @@ def test_every_shipped_robot_loads_with_finite_orthonormal_fk(name: str, generat
 
 
 def test_load_lists_the_names_for_an_unknown_robot() -> None:
-    with pytest.raises(
-        ValueError, match=r"unknown robot 'kuka'; available: \['panda', 'puma560', 'ur5'\]"
-    ):
+    with pytest.raises(ValueError, match=r"unknown robot 'kuka'; available: \['panda', 'puma560'"):
         robots.load("kuka")
     with pytest.raises(ValueError, match="joint_ranges: expected one of"):
         robots.load("puma560", "huge")
@@ -191,7 +302,7 @@ def test_perturbed_robot_is_off_by_about_the_asked_amount(puma: Robot, generator
     assert torch.equal(puma.fk(theta), robots.load("puma560").fk(theta))  # original untouched
 
 
-@pytest.mark.parametrize("name", ["puma560", "ur5", "panda"])
+@pytest.mark.parametrize("name", ["puma560", "ur5", "panda", "stanford"])
 def test_split_identity(name: str, generator) -> None:
     robot = robots.load(name)
     k = robot.dof // 2

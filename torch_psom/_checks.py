@@ -73,6 +73,19 @@ def check_nodes(name: str, a: object) -> Tensor:
     return a
 
 
+def check_joint_ranges(joint_ranges: object, dof: int | None = None) -> Tensor:
+    """Check a joint-range table: ``(n, 2)`` floating, finite, ``low < high`` on every row."""
+    ranges = check_tensor("joint_ranges", joint_ranges, (dof, 2))
+    bad = torch.nonzero(ranges[:, 0] >= ranges[:, 1])
+    if bad.numel():
+        i = int(bad[0, 0])
+        raise ValueError(
+            f"joint_ranges: expected low < high for every joint, got joint {i + 1}: "
+            f"[{ranges[i, 0].item()}, {ranges[i, 1].item()}]"
+        )
+    return ranges
+
+
 def check_positive_int(name: str, value: object, minimum: int = 1) -> int:
     """Check that ``value`` is an int ``>= minimum`` (bools refused)."""
     if isinstance(value, bool) or not isinstance(value, int):

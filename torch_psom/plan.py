@@ -12,10 +12,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from torch_psom._checks import check_positive_int
+from torch_psom._checks import check_joint_ranges, check_positive_int
 from torch_psom.basis import Layout, nodes
 from torch_psom.grid import grid_points
-from torch_psom.robot import check_joint_ranges
 
 
 def _axes(joint_ranges: Tensor, q: int | Sequence[int], layout: Layout) -> list[Tensor]:

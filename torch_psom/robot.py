@@ -9,8 +9,10 @@ float32 and cast afterwards keeps the float32 rounding of its transforms (~1e-8 
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
+import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -20,22 +22,10 @@ from pytorch_kinematics.frame import Frame, Joint, Link
 from torch import Tensor
 
 from torch_psom._batch import flatten_batch, unflatten_batch
-from torch_psom._checks import check_like, check_tensor
+from torch_psom._checks import check_joint_ranges, check_like, check_tensor
 
 Conventions = ("standard", "modified")
-
-
-def check_joint_ranges(joint_ranges: object, dof: int | None = None) -> Tensor:
-    """Check a joint-range table: ``(n, 2)`` floating, finite, ``low < high`` on every row."""
-    ranges = check_tensor("joint_ranges", joint_ranges, (dof, 2))
-    bad = torch.nonzero(ranges[:, 0] >= ranges[:, 1])
-    if bad.numel():
-        i = int(bad[0, 0])
-        raise ValueError(
-            f"joint_ranges: expected low < high for every joint, got joint {i + 1}: "
-            f"[{ranges[i, 0].item()}, {ranges[i, 1].item()}]"
-        )
-    return ranges
+JointTypes = ("revolute", "prismatic")
 
 
 def rotation_matrix(rotvec: Tensor) -> Tensor:
@@ -99,11 +89,17 @@ class Robot:
     """A serial arm: a pytorch-kinematics ``SerialChain`` plus joint ranges.
 
     Args:
-        chain: the serial chain from the base to the end effector, in ``dtype``.
-        joint_ranges: ``(n, 2)`` radians, ``[low, high]`` per joint.
+        chain: the serial chain from the base to the end effector, in ``dtype``; revolute and
+            prismatic joints.
+        joint_ranges: ``(n, 2)`` ``[low, high]`` per joint: radians for a revolute joint, metres
+            for a prismatic one.
         link_names: the ``n`` frame names attached to links 1..n (the frame each joint moves,
             after its fixed offset), where a virtual-robot split may cut.
         name: a label for printing and figures.
+
+    A revolute range wider than one turn is warned about with the joint named: the pose repeats
+    every turn, so such a range holds the same poses several times and a plan over it samples
+    them again and again.
 
     Use :meth:`from_dh`, :meth:`from_urdf`, :meth:`from_mjcf` or :func:`torch_psom.robots.load`.
     """
@@ -124,6 +120,23 @@ class Robot:
             )
         for link in self.link_names:
             self._frame_index(link)
+        self.joint_types = [
+            f.joint.joint_type for f in chain._serial_frames if f.joint.joint_type != "fixed"
+        ]
+        spans = torch.rad2deg(ranges[:, 1] - ranges[:, 0]).tolist()
+        wide = [
+            f"joint {i + 1} ({span:.0f} deg)"
+            for i, (kind, span) in enumerate(zip(self.joint_types, spans, strict=True))
+            if kind == "revolute" and span > 360.0 + 1e-9
+        ]
+        if wide:
+            warnings.warn(
+                f"{name}: joint_ranges wider than one turn for {', '.join(wide)}; the pose "
+                "repeats every 360 deg, so learn and solve over at most one turn "
+                "(Robot.with_joint_ranges)",
+                UserWarning,
+                stacklevel=3,
+            )
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -133,31 +146,44 @@ class Robot:
         joint_ranges: Sequence[Sequence[float]] | Tensor,
         tool: Tensor | None = None,
         convention: str = "standard",
+        joint_types: Sequence[str] | None = None,
         *,
         name: str = "dh_robot",
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
     ) -> Robot:
-        """A revolute arm from its Denavit–Hartenberg table.
+        """An arm from its Denavit–Hartenberg table.
 
         Args:
             dh: ``(n, 4)`` rows ``(a [m], alpha [rad], d [m], theta_offset [rad])``; in the
                 ``modified`` convention row ``i`` holds ``a_(i-1), alpha_(i-1), d_i, theta_i``.
-            joint_ranges: ``(n, 2)`` radians.
+            joint_ranges: ``(n, 2)``: radians for revolute joints, metres for prismatic ones.
             tool: optional ``(4, 4)`` constant frame after the last link.
             convention: ``"standard"`` or ``"modified"`` (Craig).
+            joint_types: ``"revolute"`` or ``"prismatic"`` per joint; all revolute if None. A
+                revolute joint's value adds to the row's theta, a prismatic joint's (metres) to
+                its d; the other stays the row's constant.
 
-        The chain has frames ``base``, then per joint ``joint{i}`` (the rotation) and ``link{i}``
-        (DH frame ``i``), then ``tool`` when given.
+        The chain has frames ``base``, then per joint ``joint{i}`` (the joint's motion along or
+        about its z axis) and ``link{i}`` (DH frame ``i``), then ``tool`` when given.
         """
         if convention not in Conventions:
             raise ValueError(f"convention: expected one of {Conventions}, got {convention!r}")
         table = torch.as_tensor(dh, dtype=torch.float64)
         check_tensor("dh", table, (None, 4))
+        types = ["revolute"] * len(table) if joint_types is None else list(joint_types)
+        if len(types) != len(table) or any(t not in JointTypes for t in types):
+            raise ValueError(
+                f"joint_types: expected {len(table)} of {JointTypes} (one per DH row), got {types}"
+            )
         root = Frame("base", link=Link("base"), joint=Joint(dtype=dtype))
         parent = root
         eye = torch.eye(4, dtype=dtype)
-        for i, (a, alpha, d, theta) in enumerate(table.tolist(), start=1):
+        for i, ((a, alpha, d, theta), kind) in enumerate(
+            zip(table.tolist(), types, strict=True), start=1
+        ):
+            # Rz(q) and Tz(q) both commute with the row's Rz(theta) Tz(d): the joint's motion can
+            # come first (standard) or after Rx(alpha) Tx(a) Rz(theta) (modified).
             fixed = dh_transform(a, alpha, d, theta, convention, dtype)
             before, after = (eye, fixed) if convention == "standard" else (fixed, eye.clone())
             if convention == "modified":
@@ -165,7 +191,7 @@ class Robot:
             joint = Frame(
                 f"joint{i}",
                 link=Link(f"joint{i}"),
-                joint=Joint(f"q{i}", offset=_transform(before), joint_type="revolute", dtype=dtype),
+                joint=Joint(f"q{i}", offset=_transform(before), joint_type=kind, dtype=dtype),
             )
             link = Frame(
                 f"link{i}",
@@ -202,13 +228,15 @@ class Robot:
     ) -> Robot:
         """A serial arm from a URDF file, ``root_link`` to ``end_link``.
 
-        Joint ranges come from the file's ``<limit>`` tags unless given (``(n, 2)`` radians).
-        The transforms are rebuilt in ``dtype`` from the file's numbers (pytorch-kinematics
-        parses in float32).
+        Revolute (and continuous) and prismatic joints. Joint ranges come from the file's
+        ``<limit>`` tags unless given (``(n, 2)``, radians and metres). The file is read as
+        bytes, so an ``<?xml ... encoding="utf-8"?>`` declaration (as xacro writes) is fine. The
+        transforms are rebuilt in ``dtype`` from the file's numbers (pytorch-kinematics parses
+        in float32).
         """
-        text = Path(path).read_text()
-        chain = pk.build_serial_chain_from_urdf(text, end_link, root_link)
-        return cls._from_parsed(chain, joint_ranges, Path(path).stem, dtype, device, text)
+        data = Path(path).read_bytes()
+        chain = pk.build_serial_chain_from_urdf(data, end_link, root_link)
+        return cls._from_parsed(chain, joint_ranges, Path(path).stem, dtype, device, data)
 
     @classmethod
     def from_mjcf(
@@ -237,8 +265,7 @@ class Robot:
         # pytorch-kinematics keys its joint-type map by MuJoCo enums, which numpy ints from the
         # model arrays do not match (pk 0.10, numpy 2): key it by plain ints, which they do.
         mjcf.JOINT_TYPE_MAP = {int(key): kind for key, kind in mjcf.JOINT_TYPE_MAP.items()}
-        text = Path(path).read_text()
-        chain = mjcf.build_serial_chain_from_mjcf(text, end_link, root_link)
+        chain = mjcf.build_serial_chain_from_mjcf(Path(path).read_text(), end_link, root_link)
         return cls._from_parsed(chain, joint_ranges, Path(path).stem, dtype, device, None)
 
     @classmethod
@@ -249,16 +276,17 @@ class Robot:
         name: str,
         dtype: torch.dtype,
         device: torch.device | str,
-        urdf_text: str | None,
+        urdf: bytes | None,
     ) -> Robot:
-        if urdf_text is not None:
-            _rebuild_urdf_offsets(chain, urdf_text, dtype)
+        if urdf is not None:
+            _rebuild_urdf_offsets(chain, urdf, dtype)
         root = chain._root.to(device="cpu", dtype=dtype)  # casts what was not rebuilt (MJCF)
         chain = pk.SerialChain(pk.Chain(root, dtype=dtype), chain._serial_frames[-1].name,
                                dtype=dtype).to(device=device)  # fmt: skip
         joints = [f for f in chain._serial_frames if f.joint.joint_type != "fixed"]
-        if any(f.joint.joint_type != "revolute" for f in joints):
-            raise ValueError("the chain: expected revolute joints only")
+        other = [f.joint.name for f in joints if f.joint.joint_type not in JointTypes]
+        if other:
+            raise ValueError(f"the chain: expected revolute or prismatic joints, got {other}")
         if joint_ranges is None:
             missing = [f.joint.name for f in joints if f.joint.limits is None]
             if missing:
@@ -368,11 +396,14 @@ class Robot:
         return Robot(self.chain, ranges, self.link_names, self.name)
 
 
-def _rebuild_urdf_offsets(chain: pk.SerialChain, urdf_text: str, dtype: torch.dtype) -> None:
+def _rebuild_urdf_offsets(chain: pk.SerialChain, urdf: bytes, dtype: torch.dtype) -> None:
     """Replace the float32 joint origins pytorch-kinematics parsed by ones built in ``dtype``."""
     from pytorch_kinematics.urdf_parser_py.urdf import URDF
+    from pytorch_kinematics.urdf_parser_py.xml_reflection import core
 
-    robot = URDF.from_xml_string(urdf_text)
+    # pytorch-kinematics' own parse has already reported the file's unknown tags: once is enough.
+    with _silenced(core):
+        robot = URDF.from_xml_string(urdf)
     origins = {j.name: j.origin for j in robot.joints}
     axes = {j.name: j.axis for j in robot.joints if j.axis is not None}
     link_origins = {link.name: link.origin for link in robot.links}
@@ -386,6 +417,17 @@ def _rebuild_urdf_offsets(chain: pk.SerialChain, urdf_text: str, dtype: torch.dt
             part.offset = _transform(_origin_matrix(origin, dtype))
         axis = torch.tensor(axes.get(frame.joint.name, [0.0, 0.0, 1.0]), dtype=dtype)
         frame.joint.axis = axis / axis.norm()
+
+
+@contextlib.contextmanager
+def _silenced(core: object) -> Iterator[None]:
+    """Mute the URDF parser's messages (its module-level ``on_error``) within the block."""
+    report = core.on_error  # type: ignore[attr-defined]
+    core.on_error = lambda message: None  # type: ignore[attr-defined]
+    try:
+        yield
+    finally:
+        core.on_error = report  # type: ignore[attr-defined]
 
 
 def _origin_matrix(origin: object, dtype: torch.dtype) -> Tensor:

@@ -38,7 +38,7 @@ def load(
     dtype: torch.dtype = torch.float64,
     device: torch.device | str = "cpu",
 ) -> Robot:
-    """A shipped robot by name (``"puma560"``, ``"ur5"``, ``"panda"``) or a TOML description.
+    """A shipped robot by name (see :func:`available`) or a TOML description.
 
     Args:
         name_or_path: a name from :func:`available` or the path of a ``.toml`` description.
@@ -71,15 +71,24 @@ def _from_description(
     if chosen not in sets:
         raise ValueError(f"joint_ranges: expected one of {sorted(sets)}, got {chosen!r}")
     angle = math.pi / 180 if spec.get("angle_unit", "deg") == "deg" else 1.0
-    ranges = torch.tensor(sets[chosen], dtype=dtype) * angle
+    length = 1e-3 if spec.get("length_unit", "m") == "mm" else 1.0
+    table = sets[chosen]
+    types = spec.get("joint_types", ["revolute"] * len(table))
+    if len(types) != len(table):
+        raise ValueError(
+            f"joint_types: expected one per joint ({len(table)}) in the description, got "
+            f"{len(types)}"
+        )
+    # Revolute ranges are in the file's angle unit, prismatic ones in its length unit.
+    unit = [angle if kind == "revolute" else length for kind in types]
+    ranges = torch.tensor(table, dtype=dtype) * torch.tensor(unit, dtype=dtype)[:, None]
     kind = spec.get("kind")
     if kind == "dh":
-        length = 1e-3 if spec.get("length_unit", "m") == "mm" else 1.0
         dh = [[a * length, alpha * angle, d * length, theta * angle]
               for a, alpha, d, theta in spec["dh"]]  # fmt: skip
         return Robot.from_dh(
-            dh, ranges, convention=spec.get("convention", "standard"), name=spec["name"],
-            dtype=dtype, device=device,
+            dh, ranges, convention=spec.get("convention", "standard"), joint_types=types,
+            name=spec["name"], dtype=dtype, device=device,
         )  # fmt: skip
     if kind in ("urdf", "mjcf"):
         build = Robot.from_urdf if kind == "urdf" else Robot.from_mjcf
