@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 
@@ -14,13 +16,10 @@ def virtual_grids(robot, q: int, k: int = 3):
     from torch_psom import plan
     from torch_psom.virtual import VirtualSplit
 
-    joints = plan.paired_grid(robot.joint_ranges, q, k)
-    end, mid = VirtualSplit(robot, k).measure(joints)
-    shape = (q,) * k
-    return (
-        frame_to_vector(mid).reshape(*shape, 9),
-        frame_to_vector(invert_frames(end) @ mid).reshape(*shape, 9),
-    )
+    split = VirtualSplit(robot, k)
+    zeta = plan.full_grid(robot.joint_ranges[:k], q)  # every node of A's grid once
+    mu = plan.full_grid(robot.joint_ranges[k:], q)
+    return frame_to_vector(split.fk_a(zeta)), frame_to_vector(split.fk_b(mu))
 
 
 def brute_force(a: torch.Tensor, b: torch.Tensor, targets: torch.Tensor, k: int):
@@ -31,24 +30,57 @@ def brute_force(a: torch.Tensor, b: torch.Tensor, targets: torch.Tensor, k: int)
     return flat // Q, flat % Q, best
 
 
-@pytest.mark.parametrize("k", [1, 7])
-@pytest.mark.parametrize("ranges", ["paper", "enlarged"])
-def test_search_finds_the_exact_k_best_pairs(k: int, ranges: str, generator) -> None:
-    from torch_psom import robots
-
-    robot = robots.load("puma560", joint_ranges=ranges)
-    a, b = virtual_grids(robot, q=6)
-    targets = robot.fk(robot.random_joints(300, generator))
+def assert_exact(a: torch.Tensor, b: torch.Tensor, targets: torch.Tensor, k: int) -> None:
+    """The search returns brute force's k best distances, k distinct pairs with those distances,
+    and brute force's pairs wherever the distances are not tied."""
     ia, ib, d2 = PairIndex.of_grids(a, b).search(targets, k)
-    ja, jb, e2 = brute_force(a, b, targets, k)
+    ja, jb, e2 = brute_force(a, b, targets, k + 1)  # one more, to see ties with the k-th
+    ja, jb, e2, after = ja[:, :k], jb[:, :k], e2[:, :k], e2[:, k:]
     torch.testing.assert_close(d2, e2, rtol=0, atol=1e-12)
-    unique = (
-        (e2[:, 1:] - e2[:, :-1]).abs().amin(-1) > 1e-12 if k > 1 else torch.ones(300, dtype=bool)
-    )
-    assert torch.equal(ia[unique], ja[unique]) and torch.equal(ib[unique], jb[unique])
-    # The returned distances are those of the returned pairs.
     moved = transform_vectors(targets[:, None], b.reshape(-1, 9)[ib])
     torch.testing.assert_close((a.reshape(-1, 9)[ia] - moved).square().sum(-1), d2)
+    pairs = ia * b.reshape(-1, 9).shape[0] + ib
+    assert all(len(set(row.tolist())) == k for row in pairs)  # no pair twice
+    gaps = torch.cat([e2, after], 1).diff(dim=1)  # (N, k): to the next distance
+    apart = torch.cat([torch.full_like(e2[:, :1], 1.0), gaps[:, :-1]], 1).minimum(gaps) > 1e-12
+    assert torch.equal(ia[apart], ja[apart]) and torch.equal(ib[apart], jb[apart])
+
+
+@pytest.mark.parametrize("k", [1, 7])
+@pytest.mark.parametrize(
+    ("name", "ranges", "q", "cut"),
+    [("puma560", "paper", 6, 3), ("puma560", "enlarged", 6, 3), ("ur5", "workspace", 6, 3),
+     ("ur5", "limits", 4, 3), ("panda", "limits", 5, 3), ("stanford", "workspace", 5, 3)],
+)  # fmt: skip
+def test_search_finds_the_exact_k_best_pairs(name, ranges, q, cut, k: int, generator) -> None:
+    from torch_psom import robots
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the UR5's limits span two turns
+        robot = robots.load(name, joint_ranges=ranges)
+    a, b = virtual_grids(robot, q=q, k=cut)
+    assert_exact(a, b, robot.fk(robot.random_joints(300, generator)), k)
+
+
+@pytest.mark.parametrize("k", [1, 5, 40])
+def test_search_is_exact_when_many_bounds_tie(k: int, generator) -> None:
+    # A's 60 frames all sit at the origin: for targets without translation every A node has the
+    # same bound, so the order of ties decides which nodes get scored.
+    a = frame_to_vector(random_frames(60, generator, translation=0.0))
+    b = frame_to_vector(random_frames(70, generator, translation=0.3))
+    targets = random_frames(200, generator, translation=0.0)
+    assert_exact(a, b, targets, k)
+    assert_exact(a, b, random_frames(200, generator, translation=0.2), k)
+
+
+def random_frames(n: int, generator: torch.Generator, translation: float) -> torch.Tensor:
+    """``(n, 4, 4)`` frames with random rotations and translations of ``translation`` scale."""
+    from torch_psom.robot import rotation_matrix
+
+    T = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    T[:, :3, :3] = rotation_matrix(3 * torch.randn(n, 3, generator=generator, dtype=torch.float64))
+    T[:, :3, 3] = translation * torch.randn(n, 3, generator=generator, dtype=torch.float64)
+    return T
 
 
 def test_lower_bound_never_exceeds_the_distance(puma, generator) -> None:

@@ -108,7 +108,11 @@ class PairIndex:
         u_a = (self.rotation_a.mT @ (self.a[:, :3] - t[:, None])[..., None])[..., 0]
         gap = ((u_a - self.centre).norm(dim=-1) - self.radius).clamp_min_(0)
         bound = gap.square_().mul_(_BOUND_SAFETY / self.scale)  # (n, P): no pair is closer
+        # One stable order per chunk: each round scores the next A nodes of it, so every node is
+        # scored once, ties included (re-ranking per round can drop or repeat tied nodes).
+        bound, order = bound.sort(dim=-1, stable=True)
         infinity = torch.tensor(float("inf"), dtype=bound.dtype, device=bound.device)
+        bound = torch.cat([bound, infinity.expand(n, 1)], 1)  # (n, P + 1): + the one after the last
         index_a = torch.zeros(n, k, dtype=torch.long, device=transforms.device)
         index_b = torch.zeros_like(index_a)
         cost = infinity.expand(n, k).clone()
@@ -116,20 +120,15 @@ class PairIndex:
         scored = 0
         while pending.numel() > 0 and scored < P:
             upto = min(scored + _ROUND, P)
-            if upto < P:  # the next A nodes by bound, and the bound of the first left out
-                low, ranked = torch.topk(bound[pending], upto + 1, dim=-1, largest=False)
-                next_bound = low[:, upto]
-            else:
-                ranked = bound[pending].argsort(-1)
-                next_bound = infinity.expand(pending.shape[0])
-            ia, ib, d2 = self._score(R[pending], t[pending], ranked[:, scored:upto], k)
+            ia, ib, d2 = self._score(R[pending], t[pending], order[pending, scored:upto], k)
             # Merge with the best so far (node pairs are scored once, so no duplicates).
             merged = torch.cat([cost[pending], d2], 1)
             best, which = torch.topk(merged, k, dim=-1, largest=False)
             index_a[pending] = torch.cat([index_a[pending], ia], 1).gather(1, which)
             index_b[pending] = torch.cat([index_b[pending], ib], 1).gather(1, which)
             cost[pending] = best
-            pending = pending[best[:, -1] > next_bound]
+            # Done where the k-th best is below the bound of every A node not yet scored.
+            pending = pending[best[:, -1] > bound[pending, upto]]
             scored = upto
         return index_a, index_b, cost
 
@@ -142,8 +141,10 @@ class PairIndex:
         # ||m - b||^2 = [-2m, |m|^2, 1] . [b, 1, |b|^2]: norms folded into one matrix product.
         ones = torch.ones_like(moved[..., :1])
         left = torch.cat([-2 * moved, moved.square().sum(-1, keepdim=True), ones], -1)
-        d2 = (left @ self.b_augmented.mT).flatten(1)  # (n, C Q)
-        Q = self.b.shape[0]
+        # A batched product per target (not one folded matrix product), so that a target's
+        # scores do not depend on the other targets of its chunk.
+        n, Q = left.shape[0], self.b.shape[0]
+        d2 = torch.bmm(left, self.b_augmented.mT.expand(n, -1, -1)).flatten(1)  # (n, C Q)
         if k == 1:
             best, flat = d2.min(-1, keepdim=True)
         else:
