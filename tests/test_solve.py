@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torch_psom.solve import LMState, levenberg_marquardt
+from torch_psom.solve import LMState, Status, levenberg_marquardt, multistart
 
 
 def rosenbrock(a: torch.Tensor, b: torch.Tensor):
@@ -56,6 +56,83 @@ def test_iteration_limit_is_not_convergence() -> None:
         rosenbrock(a, b), torch.tensor([[-1.5, 2.0]]).double(), max_iterations=2
     )
     assert not bool(out.converged[0]) and int(out.iterations[0]) == 2
+    assert out.status.tolist() == [Status.MAX_ITERATIONS]
+
+
+def test_a_wrong_sign_jacobian_stalls_and_is_not_converged() -> None:
+    # r = x - 1 with J = -1: every step goes uphill and is rejected; the damping climbs to its
+    # ceiling. Rejected steps, however small, are not convergence.
+    def residual(x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return x - 1.0, -torch.ones(x.shape[0], 1, 1, dtype=x.dtype)
+
+    seen: list[torch.Tensor] = []
+    x0 = torch.tensor([[3.0], [-2.0]], dtype=torch.float64)
+    out = levenberg_marquardt(
+        residual, x0, max_iterations=200, callback=lambda s, i: seen.append(s.damping.clone())
+    )
+    assert out.status.tolist() == [Status.STALLED, Status.STALLED]
+    assert not bool(out.converged.any())
+    assert torch.equal(out.x, x0)  # never moved: no step was accepted
+    assert out.iterations.max() < 200  # gave up once the damping hit its ceiling
+    damping = torch.stack(seen)
+    assert bool((damping <= 1e15 * 1.0).all()) and bool((damping > 0).all())  # J^T J = 1
+
+
+def test_statuses_say_why_each_problem_stopped() -> None:
+    def residual(x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # Problem 0: r = x - 1 (an exact fit). Problem 1: r = (x - 1, 2) (a minimum of cost 2).
+        target = torch.tensor([1.0, 1.0], dtype=x.dtype)[index]
+        offset = torch.tensor([0.0, 2.0], dtype=x.dtype)[index]
+        r = torch.stack([x[:, 0] - target, offset], -1)
+        J = torch.tensor([[1.0], [0.0]], dtype=x.dtype).expand(x.shape[0], 2, 1)
+        return r, J
+
+    x0 = torch.tensor([[5.0], [5.0]], dtype=torch.float64)
+    out = levenberg_marquardt(residual, x0, cost_tolerance=1e-20)
+    assert out.status[0] == Status.COST and out.cost[0] <= 1e-20
+    assert out.status[1] in (Status.COST, Status.GRADIENT, Status.STEP)
+    assert bool(out.converged.all())
+    torch.testing.assert_close(out.x, torch.ones(2, 1, dtype=torch.float64))
+    torch.testing.assert_close(out.cost[1], torch.tensor(2.0, dtype=torch.float64))
+
+
+def test_the_solver_never_writes_into_what_the_residual_returned(generator) -> None:
+    returned: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = []
+    inner = rosenbrock(torch.rand(16, generator=generator, dtype=torch.float64),
+                       torch.full((16,), 10.0, dtype=torch.float64))  # fmt: skip
+
+    def residual(x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r, J = inner(x, index)
+        returned.append((r, J, r.clone(), J.clone()))
+        return r, J
+
+    levenberg_marquardt(residual, torch.zeros(16, 2, dtype=torch.float64), compact_every=1)
+    assert len(returned) > 3
+    assert all(torch.equal(r, r0) and torch.equal(J, J0) for r, J, r0, J0 in returned)
+
+
+def test_multistart_with_bounds_per_problem(generator) -> None:
+    # r = cos(x) - a: each problem's box [2 pi k - 0.5, 2 pi k + 2.5] holds one root, and its
+    # first start, x = 2 pi k, is a stationary point of the cost (the top of cos) left at once.
+    B = 40
+    a = torch.rand(B, generator=generator, dtype=torch.float64) * 1.6 - 0.8
+    centre = (torch.arange(B, dtype=torch.float64) % 5 - 2) * 2 * torch.pi
+    lower, upper = (centre - 0.5)[:, None], (centre + 2.5)[:, None]
+
+    def residual(x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.cos(x) - a[index, None], -torch.sin(x)[..., None]
+
+    def starts(rows: torch.Tensor, count: int) -> torch.Tensor:
+        offsets = torch.tensor([0.0, 1.5, 2.2, -0.3], dtype=torch.float64)[:count]
+        return centre[rows, None, None] + offsets[None, :, None]
+
+    solved = lambda result: result.cost <= 1e-20  # noqa: E731
+    floor = torch.full((B,), 1e-24, dtype=torch.float64)
+    result, restarted = multistart(residual, starts, 4, solved, lower, upper, cost_tolerance=floor)
+    assert bool(restarted.all())  # every first start stopped on the top of cos
+    assert bool(((result.x >= lower) & (result.x <= upper)).all())  # restarts kept their boxes
+    torch.testing.assert_close(torch.cos(result.x[:, 0]), a, atol=1e-10, rtol=0)
+    torch.testing.assert_close(result.x[:, 0], centre + torch.acos(a), atol=1e-8, rtol=0)
 
 
 def test_callback_sees_every_iteration_and_monotone_costs(generator: torch.Generator) -> None:
@@ -77,3 +154,12 @@ def test_callback_sees_every_iteration_and_monotone_costs(generator: torch.Gener
 def test_x0_shape_is_checked() -> None:
     with pytest.raises(ValueError, match=r"x0: expected shape \(\*, \*\)"):
         levenberg_marquardt(lambda x, i: (x, x[:, :, None]), torch.zeros(3))
+
+
+def test_bounds_of_the_wrong_shape_are_refused() -> None:
+    with pytest.raises(ValueError, match=r"lower: expected shape \(2,\) or \(3, 2\), got \(3,\)"):
+        levenberg_marquardt(
+            rosenbrock(torch.zeros(3).double(), torch.ones(3).double()),
+            torch.zeros(3, 2, dtype=torch.float64),
+            lower=torch.zeros(3, dtype=torch.float64),
+        )

@@ -2,9 +2,15 @@
 
 Every problem ``b`` of the batch minimises ``cost_b(x) = 0.5 * ||r_b(x)||^2`` over ``x_b`` in a box.
 Damping, acceptance and termination are ``(B,)`` tensors updated with ``torch.where``: there is
-no Python loop over the batch and no ``.item()`` per iteration. Problems that have stopped are
-frozen by a mask; every ``compact_every`` iterations the working set shrinks to the problems
-still running (one host sync), so stragglers do not make the whole batch pay.
+no Python loop over the batch and no ``.item()`` per iteration. The problems still running form
+a working set that holds its own state; problems that stop are frozen by a mask, and every
+``compact_every`` iterations the working set drops them (one host sync), so stragglers do not
+make the whole batch pay.
+
+Every problem ends with a :class:`Status` saying why it stopped, as theseus' optimizer info
+does: an exact fit (``COST``), a stationary point (``GRADIENT``), a step too small to matter
+(``STEP``), no step that gains (``STALLED``) or the iteration limit. Only the first three are
+convergence: a run of rejected steps never is.
 
 Logging is not done here: an optional ``callback(state, iteration)`` sees the state after each
 iteration (TensorBoard writers in :mod:`torch_psom.ik` are such callbacks).
@@ -14,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import Any, TypedDict
 
 import torch
@@ -23,6 +30,20 @@ from torch_psom._checks import check_tensor
 
 # (x: (b, m), index: (b,) long into the batch) -> (residuals (b, d), Jacobian dr/dx (b, d, m))
 ResidualFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
+
+
+class Status(IntEnum):
+    """Why a problem stopped (``LMResult.status`` holds these as ``long``)."""
+
+    RUNNING = 0
+    COST = 1  # the cost fell to its tolerance or below what it can resolve: no step can gain
+    GRADIENT = 2  # the projected gradient is zero to its tolerance
+    STEP = 3  # an accepted step moved x by less than the step tolerance
+    STALLED = 4  # the damping reached its ceiling and the step still does not lower the cost
+    MAX_ITERATIONS = 5
+
+
+CONVERGED = (Status.COST, Status.GRADIENT, Status.STEP)
 
 
 @dataclass
@@ -55,16 +76,20 @@ class LMResult:
         cost: ``(B,)`` ``0.5 * ||r||^2`` at ``x``.
         grad_norm: ``(B,)`` projected gradient norm at ``x``.
         iterations: ``(B,)`` long, iterations used.
-        converged: ``(B,)`` bool: stopped on a tolerance (cost, gradient or step), not on
-            ``max_iterations`` or a damping blow-up. A converged problem is at a stationary
-            point of its cost, not necessarily at cost zero.
+        status: ``(B,)`` long, a :class:`Status` per problem.
     """
 
     x: Tensor
     cost: Tensor
     grad_norm: Tensor
     iterations: Tensor
-    converged: Tensor
+    status: Tensor
+
+    @property
+    def converged(self) -> Tensor:
+        """``(B,)`` bool: stopped on a tolerance (cost, gradient or step). A converged problem
+        is at a stationary point of its cost, not necessarily at cost zero."""
+        return (self.status >= Status.COST) & (self.status <= Status.STEP)
 
 
 Callback = Callable[[LMState, int], None]
@@ -75,18 +100,13 @@ class Tolerances(TypedDict):
 
     gradient_tolerance: float
     step_tolerance: float
-    reduction_tolerance: float
 
 
 def default_tolerances(dtype: torch.dtype) -> Tolerances:
     """Tolerances suited to ``dtype``'s precision, as keyword arguments of
     :func:`levenberg_marquardt` (the cost floor is :func:`rounding_floor`)."""
     eps = torch.finfo(dtype).eps
-    return Tolerances(
-        gradient_tolerance=10 * eps,
-        step_tolerance=eps**0.75,
-        reduction_tolerance=4 * eps,
-    )
+    return Tolerances(gradient_tolerance=10 * eps, step_tolerance=eps**0.75)
 
 
 def rounding_floor(scale: Tensor) -> Tensor:
@@ -106,9 +126,9 @@ def _projected_gradient(
 
     Shapes: ``J (b, d, m)``, ``r (b, d)``, ``x, lower, upper (b, m)``; returns ``(b, m)`` twice.
     """
-    g = (J.mT @ r[..., None])[..., 0]
+    g = torch.bmm(J.mT, r[..., None])[..., 0]
     blocked = ((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))
-    return torch.where(blocked, torch.zeros_like(g), g), blocked
+    return g.masked_fill(blocked, 0.0), blocked
 
 
 def _free_step(JtJ: Tensor, g: Tensor, blocked: Tensor, damping: Tensor) -> tuple[Tensor, Tensor]:
@@ -118,11 +138,20 @@ def _free_step(JtJ: Tensor, g: Tensor, blocked: Tensor, damping: Tensor) -> tupl
     Returns ``h (b, m)`` and the Cholesky ``info (b,)`` (nonzero: not positive definite).
     """
     free = (~blocked).to(JtJ.dtype)
-    A = JtJ * free[:, :, None] * free[:, None, :]
-    diagonal = damping[:, None] * free + (1 - free)  # identity rows for the blocked
-    L, info = torch.linalg.cholesky_ex(A + torch.diag_embed(diagonal))
+    A = JtJ * (free[:, :, None] * free[:, None, :])
+    A = A + torch.diag_embed(damping[:, None] * free + (1 - free))  # identity rows for blocked
+    L, info = torch.linalg.cholesky_ex(A)
     h = torch.cholesky_solve(-(g * free)[..., None], L)[..., 0]
     return h, info
+
+
+def _box(bound: Tensor | None, fill: float, B: int, m: int, like: Tensor, name: str) -> Tensor:
+    """A bound as ``(B, m)``: ``None`` (``fill``), ``(m,)`` shared or ``(B, m)`` per problem."""
+    if bound is None:
+        return like.new_full((B, m), fill)
+    if bound.shape not in ((m,), (B, m)):
+        raise ValueError(f"{name}: expected shape ({m},) or ({B}, {m}), got {tuple(bound.shape)}")
+    return bound.to(like).expand(B, m)
 
 
 def levenberg_marquardt(
@@ -135,37 +164,47 @@ def levenberg_marquardt(
     cost_tolerance: float | Tensor = 0.0,
     gradient_tolerance: float = 1e-12,
     step_tolerance: float = 1e-12,
-    reduction_tolerance: float = 1e-15,
+    reduction_tolerance: float = 0.0,
     initial_damping: float = 1e-3,
+    damping_range: tuple[float, float] = (1e-15, 1e15),
     compact_every: int = 4,
     callback: Callback | None = None,
 ) -> LMResult:
     """Minimise ``0.5 * ||r_b(x_b)||^2`` for every problem ``b`` of a batch, inside a box.
 
-    Steps solve ``(J^T J + lambda_b I) h = -J^T r`` on the free variables: a variable on a bound
-    whose gradient pushes outward is held there (an active-set projected step), so minima on the
+    Steps solve ``(J^T J + lambda_b I) h = -J^T r`` on the free variables (one Cholesky
+    factorisation per iteration) and are projected into the box: a variable on a bound whose
+    gradient pushes outward is held there (an active-set projected step), so minima on the
     box's faces are found as precisely as interior ones. A step is accepted when the actual
     decrease is a positive fraction of the one the linear model predicts; the damping then
-    shrinks (Nielsen's rule), otherwise it grows.
+    shrinks (Nielsen's rule), otherwise it grows. The damping stays within ``damping_range``
+    times the largest diagonal entry of ``J^T J`` at ``x0``.
 
     Args:
         residual_fn: ``(x (b, m), index (b,)) -> (r (b, d), J (b, d, m))`` for the problems
-            ``index`` of the batch at points ``x``.
+            ``index`` of the batch at points ``x``. The solver never writes into what it
+            returns.
         x0: ``(B, m)`` starting points, clamped into the box.
         lower, upper: ``(m,)`` or ``(B, m)`` bounds; ``None`` for unbounded.
-        max_iterations: iteration limit per problem.
-        cost_tolerance: stop once ``cost <= cost_tolerance`` (an exact fit reached); a float
-            or a ``(B,)`` tensor (the rounding floor of each problem's residual).
-        gradient_tolerance: stop once the projected gradient norm ``<= gradient_tolerance``.
-        step_tolerance: stop once a step, accepted or not, is
-            ``<= step_tolerance * (||x|| + step_tolerance)``: ``x`` cannot move further (at a
-            kink of a piecewise model, such as an LPSOM at a cell border, no step gains).
-        reduction_tolerance: stop once the decrease the linear model predicts for the next step
-            is ``<= reduction_tolerance * cost``: the precision of the dtype is exhausted.
+        max_iterations: iteration limit per problem (status ``MAX_ITERATIONS``).
+        cost_tolerance: ``COST`` once ``cost <= cost_tolerance``: a float or a ``(B,)`` tensor
+            (the rounding floor of each problem's residual, :func:`rounding_floor`). Also
+            ``COST`` once the decrease the model forecasts for a step at a damping that has not
+            grown since the last accepted step is below the cost's resolution,
+            ``4 eps cost + sqrt(2 cost_tolerance) ||r||``: no step can gain (a minimum of
+            nonzero cost, found to the dtype's precision).
+        gradient_tolerance: ``GRADIENT`` once the projected gradient norm is at most this.
+        step_tolerance: ``STEP`` once an accepted step is
+            ``<= step_tolerance * (||x|| + step_tolerance)``. Rejected steps never count.
+        reduction_tolerance: ``COST`` once an accepted step lowers the cost by at most this
+            fraction of it: the cost is as low as this precision asks (0: never).
         initial_damping: ``lambda_0 = initial_damping * max(diag(J^T J))`` per problem.
+        damping_range: the damping's floor and ceiling, relative to ``max(diag(J^T J))`` at
+            ``x0``. A rejected step at the ceiling is ``STALLED``: no step lowers the cost.
         compact_every: shrink the working set to the running problems every this many
             iterations (a host sync each time).
-        callback: ``callback(state, iteration)`` after every iteration.
+        callback: ``callback(state, iteration)`` after every iteration (copies the working set
+            into full-batch tensors each time).
 
     Returns:
         :class:`LMResult` with per-problem values.
@@ -173,85 +212,125 @@ def levenberg_marquardt(
     x0 = check_tensor("x0", x0, (None, None))
     B, m = x0.shape
     device, dtype = x0.device, x0.dtype
-    inf = torch.tensor(float("inf"), dtype=dtype, device=device)
-    lower = (-inf if lower is None else lower).expand(B, m)
-    upper = (inf if upper is None else upper).expand(B, m)
-    x = torch.minimum(torch.maximum(x0, lower), upper).clone()
+    lo = _box(lower, float("-inf"), B, m, x0, "lower")
+    hi = _box(upper, float("inf"), B, m, x0, "upper")
     everyone = torch.arange(B, device=device)
-    cost_tolerance = torch.as_tensor(cost_tolerance, dtype=dtype, device=device).expand(B)
-    r, J = residual_fn(x, everyone)  # (B, d), (B, d, m)
+    x = torch.minimum(torch.maximum(x0, lo), hi)
+    r, J = residual_fn(x, everyone)  # (B, d), (B, d, m): read only
     cost = 0.5 * r.square().sum(-1)
-    g, blocked_all = _projected_gradient(J, r, x, lower, upper)  # kept up to date below
-    grad_norm = g.norm(dim=-1)
-    damping = initial_damping * torch.diagonal(J.mT @ J, dim1=-2, dim2=-1).amax(-1).clamp_min(1e-12)
+    g, blocked = _projected_gradient(J, r, x, lo, hi)
+    tolerance = torch.as_tensor(cost_tolerance, dtype=dtype, device=device).expand(B)
+    rounding = (2 * tolerance).sqrt()  # the residual norm of rounding noise
+    unit = J.square().sum(-2).amax(-1).clamp_min(torch.finfo(dtype).tiny)  # max diag(J^T J)
+    floor, ceiling = damping_range[0] * unit, damping_range[1] * unit
+    damping = (initial_damping * unit).clamp(floor, ceiling)
     nu = torch.full_like(cost, 2.0)
     iterations = torch.zeros(B, dtype=torch.long, device=device)
-    converged = (cost <= cost_tolerance) | (grad_norm <= gradient_tolerance)
-    active = ~converged & torch.isfinite(cost)
-    index = everyone
-    eps = torch.finfo(dtype).eps
+    status = _stopped(cost, tolerance, g, gradient_tolerance)
+    status = status.masked_fill(~torch.isfinite(cost), int(Status.STALLED))
+    out = LMResult(x.clone(), cost.clone(), g.norm(dim=-1), iterations.clone(), status.clone())
 
+    # The working set: rows `index` of the batch, with their own copies of the state.
+    index = everyone
+    tiny, eps = torch.finfo(dtype).tiny, torch.finfo(dtype).eps
     for iteration in range(max_iterations):
         if iteration % compact_every == 0:
-            index = torch.nonzero(active).squeeze(1)
-            if index.numel() == 0:
+            keep = torch.nonzero(status == Status.RUNNING).squeeze(1)  # the only host sync
+            if keep.numel() == 0:
                 break
-        xi, ri, Ji, lo, hi = x[index], r[index], J[index], lower[index], upper[index]
-        gi, blocked = g[index], blocked_all[index]  # (b, m), at xi
-        JtJ = Ji.mT @ Ji  # (b, m, m)
-        h, _ = _free_step(JtJ, gi, blocked, damping[index])
-        # A variable on a bound that the step would push outward is held there too.
-        outward = ((xi <= lo) & (h < 0)) | ((xi >= hi) & (h > 0))
-        blocked = blocked | outward
-        h, info = _free_step(JtJ, gi, blocked, damping[index])
-        x_trial = torch.minimum(torch.maximum(xi + h, lo), hi)
-        h = x_trial - xi
-        # The most any step could gain under the Gauss-Newton model, damping aside: when that
-        # is below the dtype's resolution of the cost, the problem is solved as far as it can be.
-        h_gn, info_gn = _free_step(JtJ, gi, blocked, JtJ.diagonal(dim1=-2, dim2=-1).amax(-1) * eps)
-        best_gain = -0.5 * (gi * h_gn).sum(-1)
+            if keep.numel() < index.numel():
+                _write(out, index, x, cost, g, iterations, status)
+                index = index[keep]
+                x, r, J, cost, g = x[keep], r[keep], J[keep], cost[keep], g[keep]
+                blocked, lo, hi = blocked[keep], lo[keep], hi[keep]
+                tolerance, rounding = tolerance[keep], rounding[keep]
+                damping, nu, floor, ceiling = damping[keep], nu[keep], floor[keep], ceiling[keep]
+                iterations, status = iterations[keep], status[keep]
+        running = status == Status.RUNNING
+        JtJ = torch.bmm(J.mT, J)  # (b, m, m)
+        h, info = _free_step(JtJ, g, blocked, damping)
+        x_free = x + h
+        x_trial = torch.minimum(torch.maximum(x_free, lo), hi)
+        projected = (x_trial != x_free).any(
+            -1
+        )  # the box cut the step: its forecast is not the model's
+        h = x_trial - x
         r_trial, J_trial = residual_fn(x_trial, index)
         cost_trial = 0.5 * r_trial.square().sum(-1)
-        # Predicted decrease of the Gauss-Newton model for the step actually taken (h is zero
-        # on the blocked variables, so the full J^T J gives the free-variable model).
-        predicted = -(gi * h).sum(-1) - 0.5 * (h * (JtJ @ h[..., None])[..., 0]).sum(-1)
-        rho = (cost[index] - cost_trial) / predicted.clamp_min(torch.finfo(dtype).tiny)
-        running = active[index]
-        accept = running & (info == 0) & torch.isfinite(cost_trial) & (rho > 1e-4)
-        accept = accept | (running & (cost_trial <= cost_tolerance[index]))
+        # The decrease the Gauss-Newton model predicts for the step taken (h is zero on the
+        # blocked variables, so the full J^T J gives the free-variable model).
+        predicted = -(g * h).sum(-1) - 0.5 * (h * torch.bmm(JtJ, h[..., None])[..., 0]).sum(-1)
+        decrease = cost - cost_trial
+        rho = decrease / predicted.clamp_min(tiny)
+        # Below the cost's resolution, the model's own forecast for a step taken at a damping
+        # that has not grown since the last accepted step (or the start) says no step can gain.
+        resolution = 4 * eps * cost + rounding * r.norm(dim=-1)
+        exhausted = (nu == 2.0) & ~projected & (predicted <= resolution)
+        accept = running & (info == 0) & torch.isfinite(cost_trial)
+        accept = accept & ((rho > 1e-4) | (cost_trial <= tolerance))
 
         shrink = torch.clamp(1 - (2 * rho - 1) ** 3, min=1 / 3)
-        di, nui = damping[index], nu[index]
-        di_new = torch.where(accept, di * shrink, di * nui)
-        damping[index] = torch.where(running, di_new, di)
-        nu[index] = torch.where(running & ~accept, 2 * nui, torch.where(accept, 2.0, nui))
+        grown = torch.where(accept, damping * shrink, damping * nu)
+        damping = torch.where(running, grown.clamp(floor, ceiling), damping)
+        nu = torch.where(accept, torch.full_like(nu, 2.0), torch.where(running, 2 * nu, nu))
 
-        a2 = accept[:, None]
-        x[index] = torch.where(a2, x_trial, xi)
-        r[index] = torch.where(a2, r_trial, ri)
-        J[index] = torch.where(a2[..., None], J_trial, Ji)
-        cost[index] = torch.where(accept, cost_trial, cost[index])
-        g_new, blocked_new = _projected_gradient(J[index], r[index], x[index], lo, hi)
-        g[index], blocked_all[index] = g_new, blocked_new
-        grad_norm[index] = g_new.norm(dim=-1)
-        iterations[index] += running.long()
+        step_small = h.norm(dim=-1) <= step_tolerance * (x.norm(dim=-1) + step_tolerance)
+        a = accept[:, None]
+        x = torch.where(a, x_trial, x)
+        r = torch.where(a, r_trial, r)
+        J = torch.where(a[..., None], J_trial, J)
+        cost = torch.where(accept, cost_trial, cost)
+        g, blocked = _projected_gradient(J, r, x, lo, hi)
+        iterations = iterations + running.long()
 
-        small_step = h.norm(dim=-1) <= step_tolerance * (xi.norm(dim=-1) + step_tolerance)
-        exhausted = (info_gn == 0) & (best_gain <= reduction_tolerance * cost[index])
-        done = running & (
-            (cost[index] <= cost_tolerance[index])
-            | (grad_norm[index] <= gradient_tolerance)
-            | small_step
-            | exhausted
-        )
-        stalled = running & ~done & (damping[index] > 1e30)
-        converged[index] = converged[index] | done
-        active[index] = running & ~done & ~stalled
+        # Why a running problem stops, in order of precedence; rejected steps never converge.
+        stopped = _stopped(cost, tolerance, g, gradient_tolerance)
+        undecided = stopped == Status.RUNNING
+        flat = accept & (decrease <= reduction_tolerance * (cost + decrease))
+        stopped = torch.where(undecided & accept & step_small, int(Status.STEP), stopped)
+        stopped = torch.where(undecided & ~step_small & flat, int(Status.COST), stopped)
+        stopped = torch.where(undecided & ~flat & exhausted, int(Status.COST), stopped)
+        stalled = undecided & ~accept & ~exhausted & (damping >= ceiling)
+        stopped = torch.where(stalled, int(Status.STALLED), stopped)
+        status = torch.where(running, stopped, status)
 
         if callback is not None:
-            callback(LMState(x, cost, grad_norm, damping, active, iterations), iteration)
+            _write(out, index, x, cost, g, iterations, status)
+            full_damping = torch.zeros_like(out.cost).index_put_((index,), damping)
+            callback(
+                LMState(out.x, out.cost, out.grad_norm, full_damping,
+                        out.status == Status.RUNNING, out.iterations),
+                iteration,
+            )  # fmt: skip
+    status = status.masked_fill(status == Status.RUNNING, int(Status.MAX_ITERATIONS))
+    _write(out, index, x, cost, g, iterations, status)
+    return out
 
-    return LMResult(x=x, cost=cost, grad_norm=grad_norm, iterations=iterations, converged=converged)
+
+def _stopped(cost: Tensor, tolerance: Tensor, g: Tensor, gradient_tolerance: float) -> Tensor:
+    """``(b,)`` long: ``COST`` where the cost is at its tolerance, ``GRADIENT`` where the
+    projected gradient is below its tolerance, ``RUNNING`` elsewhere."""
+    at_floor = cost <= tolerance
+    flat = g.norm(dim=-1) <= gradient_tolerance
+    running = torch.zeros_like(cost, dtype=torch.long)
+    return torch.where(at_floor, int(Status.COST), torch.where(flat, int(Status.GRADIENT), running))
+
+
+def _write(
+    out: LMResult,
+    index: Tensor,
+    x: Tensor,
+    cost: Tensor,
+    g: Tensor,
+    iterations: Tensor,
+    status: Tensor,
+) -> None:
+    """Copy the working set's state into rows ``index`` of the full-batch result."""
+    out.x[index] = x
+    out.cost[index] = cost
+    out.grad_norm[index] = g.norm(dim=-1)
+    out.iterations[index] = iterations
+    out.status[index] = status
 
 
 # (problems (r,) long, count) -> starting points (r, count', m), best first, count' <= count
@@ -284,7 +363,7 @@ def multistart(
         starts: how many starts a problem may use in all.
         solved: ``LMResult -> (B,)`` bool, the problems that need no further start (called on
             the full-batch result so far).
-        lower, upper: bounds, as for :func:`levenberg_marquardt`.
+        lower, upper: ``(m,)`` or ``(B, m)`` bounds, as for :func:`levenberg_marquardt`.
         cost_tolerance: ``(B,)`` per-problem cost floor.
         callback: called on the first round's iterations.
         options: further keyword arguments of :func:`levenberg_marquardt`.
@@ -326,8 +405,8 @@ def multistart(
         more = levenberg_marquardt(
             restart_residual,
             extra.reshape(r * c, m),
-            lower,
-            upper,
+            _rows(lower, problem),
+            _rows(upper, problem),
             cost_tolerance=cost_tolerance[problem],
             **options,
         )
@@ -339,7 +418,13 @@ def multistart(
         result.x[rows] = more.x[pick]
         result.cost[rows] = more.cost[pick]
         result.grad_norm[rows] = more.grad_norm[pick]
-        result.converged[rows] = more.converged[pick]
+        result.status[rows] = more.status[pick]
         result.iterations[retry] += more.iterations.reshape(r, c).sum(1)
         used = upto
     return result, restarted
+
+
+def _rows(bound: Tensor | None, problem: Tensor) -> Tensor | None:
+    """Bounds for the problems ``problem``: shared ``(m,)`` bounds as they are, per-problem
+    ``(B, m)`` ones gathered."""
+    return bound if bound is None or bound.ndim == 1 else bound[problem]
