@@ -92,7 +92,7 @@ RANGES = ((-1.0, 1.0), (-0.8, 0.8), (0.3, 1.8))
 
 def arm_psom(q: int, local: int | None, device: torch.device) -> PSOM:
     """PSOM of the spatial arm: grid ``(q, q, q)``, vectors ``(9 pose numbers, 3 joints)``."""
-    axes = [nodes(lo, hi, q, device=device) for lo, hi in RANGES]
+    axes = [nodes(lo, hi, q, "uniform", device=device) for lo, hi in RANGES]
     S = grid_points(axes)
     return PSOM(axes, torch.cat([frame_to_vector(spatial_arm(S)), S], -1), local=local)
 

@@ -3,8 +3,10 @@ noisy measurements, judged against the true arm.
 
 Gaussian noise on every measured frame (F and F_I): sigma mm per axis on the position and the
 matching angle on the rotation (sigma / 0.5 m radians, the rotation that moves a point 0.5 m
-away, a link's length, by as much). 125, 216 and 512 movements; whole-grid PSOM and 4-node
-LPSOM; uniform and Chebyshev nodes; 1000 test targets of the evaluation protocol.
+away, a link's length, by as much). 125, 216 and 512 movements; the paper's interpolating
+PSOMs (whole grid and 4-node LPSOM, uniform and Chebyshev nodes) beside least squares on the
+degree-1 trigonometric basis and the default fit (which chooses its basis from the data);
+1000 test targets of the evaluation protocol.
 
     python scripts/noise_study.py [--quick]
 
@@ -18,6 +20,7 @@ import itertools
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
@@ -26,6 +29,15 @@ from torch_psom.experiments import TEST_COUNT, draw_targets, evaluate, learn
 
 SIGMAS_MM = (0.0, 0.01, 0.1, 1.0)
 LEVER_M = 0.5  # the matching angle: sigma / LEVER_M radians
+# (name, node layout of the plan, keyword options of fit)
+FITS: list[tuple[str, str, dict[str, Any]]] = [
+    ("lagrange, whole grid", "uniform", {"basis": "lagrange"}),
+    ("lagrange, whole grid", "chebyshev", {"basis": "lagrange"}),
+    ("lagrange, local=4", "uniform", {"local": 4}),
+    ("lagrange, local=4", "chebyshev", {"local": 4}),
+    ("fourier degree 1", "chebyshev", {"basis": "fourier", "degree": 1}),
+    ("default fit", "chebyshev", {}),
+]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -36,25 +48,25 @@ def main(argv: list[str] | None = None) -> None:
     qs, count = ((5,), 200) if args.quick else ((5, 6, 8), TEST_COUNT)
     puma = robots.load("puma560")
     targets = draw_targets(puma, count)
-    jobs = list(itertools.product(qs, (None, 4), ("uniform", "chebyshev"), SIGMAS_MM))
+    jobs = list(itertools.product(qs, FITS, SIGMAS_MM))
     lines = [
-        "| movements | psom | nodes | noise (mm / deg) | pos mean | pos p95 | pos max "
-        "| ori mean | converged | pos mean / noise |",
-        "|---:|:---|:---|---:|---:|---:|---:|---:|---:|---:|",
+        "| movements | fit | nodes | noise (mm / deg) | pos mean | pos p95 | pos max "
+        "| ori mean | converged | pos mean / noise | basis chosen |",
+        "|---:|:---|:---|---:|---:|---:|---:|---:|---:|---:|:---|",
     ]
-    for q, local, layout, sigma in tqdm(jobs, desc="noise study", unit="row"):
+    for q, (name, layout, options), sigma in tqdm(jobs, desc="noise study", unit="row"):
         degrees = math.degrees(sigma / 1000 / LEVER_M)
         model = learn(
-            "composite", puma, q, local=local, layout=layout,
-            position_sigma_mm=sigma, rotation_sigma_deg=degrees, noise_seed=q,
+            "composite", puma, q, layout=layout, position_sigma_mm=sigma,
+            rotation_sigma_deg=degrees, noise_seed=q, **options,
         )  # fmt: skip
         e = evaluate(model, puma, targets)
         ratio = f"{e.position.mean / sigma:.2f}" if sigma > 0 else ""
+        chosen = " / ".join(sorted({r.label for r in model.reports}))
         lines.append(
-            f"| {q**3} | {'whole' if local is None else f'local={local}'} | {layout} "
-            f"| {sigma:g} / {degrees:.3g} | {e.position.mean:.3g} | {e.position.p95:.3g} "
-            f"| {e.position.max:.3g} | {e.orientation.mean:.3g} | {100 * e.converged:.1f} % "
-            f"| {ratio} |"
+            f"| {q**3} | {name} | {layout} | {sigma:g} / {degrees:.3g} | {e.position.mean:.3g} "
+            f"| {e.position.p95:.3g} | {e.position.max:.3g} | {e.orientation.mean:.3g} "
+            f"| {100 * e.converged:.1f} % | {ratio} | {chosen} |"
         )
     command = "python scripts/noise_study.py " + " ".join(argv or sys.argv[1:])
     text = (

@@ -1,9 +1,11 @@
 """Reproduce the paper's Tables I and II and Fig. 4 on the PUMA 560.
 
 Every row learns the arm from simulated measurements of its movement plan and solves the test
-set of the evaluation protocol (``torch_psom.experiments``), with the library's default settings
-and with the paper's own (4-node LPSOM, one start, position in metres). Both workspaces, both
-methods: classic (Table I, 64 ... 15625 movements) and composite (Table II, 8 ... 512).
+set of the evaluation protocol (``torch_psom.experiments``), in three settings: least squares on
+the degree-1 trigonometric basis (``fourier``, what the default fit picks for a rigid arm;
+from 3 nodes per joint), interpolation over the whole grid (``lagrange``) and the paper's own
+(4-node LPSOM, one start, position in metres). Both workspaces, both methods: classic
+(Table I, 64 ... 15625 movements) and composite (Table II, 8 ... 512).
 
     python scripts/reproduce_paper.py [--quick] [--layout chebyshev] [--local 4]
 
@@ -31,6 +33,7 @@ from torch_psom.experiments import (
     Method,
     Row,
     draw_targets,
+    feasible,
     markdown_table,
     table_row,
 )
@@ -46,8 +49,8 @@ def jobs(quick: bool) -> list[tuple[str, Method, int, str]]:
     out: list[tuple[str, Method, int, str]] = []
     for workspace in WORKSPACES:
         for setting in SETTINGS:
-            out += [(workspace, "composite", q, setting) for q in composite_q]
-            out += [(workspace, "classic", q, setting) for q in classic_q]
+            for method, qs in (("composite", composite_q), ("classic", classic_q)):
+                out += [(workspace, method, q, setting) for q in qs if feasible(setting, q)]
     return out
 
 
@@ -85,8 +88,10 @@ def main(argv: list[str] | None = None) -> None:
     header = (
         f"`{command.strip()}`: PUMA 560, {count} test targets (seed 0), {args.layout} nodes"
         f"{'' if args.local is None else f', local={args.local}'}. Errors in mm and degrees; "
-        "`default` is the library's settings, `paper` the paper's (local=4, one start, "
-        "position in metres). The paper's values are its means."
+        "`fourier` is least squares on the degree-1 trigonometric basis (what the default fit "
+        "picks for a rigid arm), `lagrange` interpolation over the whole grid, `paper` the "
+        "paper's settings (local=4, one start, position in metres). The paper's values are "
+        "its means."
     )
     args.out.mkdir(parents=True, exist_ok=True)
     arms = {w: robots.load("puma560", joint_ranges=w) for w in WORKSPACES}

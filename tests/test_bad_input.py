@@ -55,7 +55,7 @@ CASES = [  # call(setup), error type, message pattern
     pytest.param(
         lambda s: PSOM(torch.zeros(3), torch.zeros(3, 2)),
         TypeError,
-        r"nodes: expected a non-empty sequence",
+        r"bases: expected a non-empty sequence",
         id="psom-nodes-not-a-sequence",
     ),
     pytest.param(
@@ -125,15 +125,15 @@ CASES = [  # call(setup), error type, message pattern
         id="psom-forward-float32",
     ),
     pytest.param(
-        lambda s: s["psom"].complete(torch.zeros(2, 12, dtype=F64), -torch.ones(12, dtype=F64)),
+        lambda s: s["psom"].complete(torch.zeros(2, 9, dtype=F64), -torch.ones(9, dtype=F64)),
         ValueError,
         r"p: expected non-negative weights",
         id="psom-complete-negative-p",
     ),
     pytest.param(
-        lambda s: s["psom"].best_match(torch.zeros(2, 11, dtype=F64), torch.ones(12, dtype=F64)),
+        lambda s: s["psom"].best_match(torch.zeros(2, 8, dtype=F64), torch.ones(9, dtype=F64)),
         ValueError,
-        r"x: expected shape \(\.\.\., 12\)",
+        r"x: expected shape \(\.\.\., 9\), got \(2, 8\)",
         id="psom-best-match-shape",
     ),
     pytest.param(
@@ -286,6 +286,59 @@ CASES = [  # call(setup), error type, message pattern
         id="fit-joint-vector-shape",
     ),
     pytest.param(
+        lambda s: CompositeIK.fit(
+            s["joints"][:20], s["end"][:20], s["mid"][:20], 3, basis="fourier"
+        ),
+        ValueError,
+        r"joints: robot A's basis fourier degree 1 \(27 functions\) needs at least 27 "
+        r"movements, got 20",
+        id="fit-too-few-movements",
+    ),
+    pytest.param(
+        lambda s: CompositeIK.fit(s["joints"], s["end"], s["mid"], 3, basis="fourier", degree=0),
+        ValueError,
+        r"degree: expected an int >= 1 or 3 of them, got 0",
+        id="fit-degree",
+    ),
+    pytest.param(
+        lambda s: CompositeIK.fit(s["joints"], s["end"], s["mid"], 3, joint_types=["revolute"]),
+        ValueError,
+        r"joint_types: expected 6 of 'revolute' or 'prismatic'",
+        id="fit-joint-types",
+    ),
+    pytest.param(
+        lambda s: CompositeIK.fit(
+            s["joints"], s["end"], s["mid"], 3, ranges=torch.zeros(6, 3, dtype=F64)
+        ),
+        ValueError,
+        r"ranges: expected shape \(6, 2\), got \(6, 3\)",
+        id="fit-ranges-shape",
+    ),
+    pytest.param(
+        lambda s: CompositeIK.fit(s["joints"], s["end"], s["mid"], cuts=(3, 2)),
+        ValueError,
+        r"cuts: expected strictly increasing links in 1\.\.5 for 6 joints, got \(3, 2\)",
+        id="fit-cuts",
+    ),
+    pytest.param(
+        lambda s: s["model"].update(s["joints"], s["end"], s["mid"], forget=1.5),
+        ValueError,
+        r"forget: expected a number in \[0, 1\], got 1.5",
+        id="update-forget",
+    ),
+    pytest.param(
+        lambda s: s["model"].update(s["joints"], s["end"]),
+        ValueError,
+        r"mid_poses: a CompositeIK learns from F_I too",
+        id="update-without-mid-poses",
+    ),
+    pytest.param(
+        lambda s: s["model"].validate(s["joints"][:, :5], s["end"]),
+        ValueError,
+        r"joints: expected shape \(\*, 6\), got \(27, 5\)",
+        id="validate-shape",
+    ),
+    pytest.param(
         lambda s: CompositeIK.fit(s["joints"], s["end"], s["mid"], 3, position_weight=-1.0),
         ValueError,
         r"position_weight: expected a positive number, got -1.0",
@@ -300,14 +353,14 @@ CASES = [  # call(setup), error type, message pattern
     pytest.param(
         lambda s: s["model"].solve(s["targets"][:, :3]),
         ValueError,
-        r"targets: expected shape \(\*, 4, 4\), got \(4, 3, 4\)",
+        r"targets: expected shape \(\.\.\., 4, 4\), got \(4, 3, 4\)",
         id="solve-shape",
     ),
     pytest.param(
-        lambda s: s["model"].solve(s["targets"][0]),
+        lambda s: s["model"].solve(s["targets"], initial=torch.zeros(4, 5, dtype=F64)),
         ValueError,
-        r"targets: expected shape \(\*, 4, 4\), got \(4, 4\)",
-        id="solve-single-frame",
+        r"initial: expected shape \(4, 6\), got \(4, 5\)",
+        id="solve-initial-shape",
     ),
     pytest.param(
         lambda s: s["model"].solve(edit(s["targets"], nan_at((1, 2, 2)))),
@@ -354,13 +407,13 @@ CASES = [  # call(setup), error type, message pattern
     pytest.param(
         lambda s: CompositeIK(s["psom"], "psom"),
         TypeError,
-        r"psom_b: expected a PSOM, got str",
+        r"psoms\[1\]: expected a PSOM, got str",
         id="constructor-not-a-psom",
     ),
     pytest.param(
         lambda s: ClassicIK(PSOM([nodes(0.0, 1.0, 3)], torch.zeros(3, 4, dtype=F64))),
         ValueError,
-        r"psom: expected reference vectors of 10 components",
+        r"psom: expected reference vectors of 9 components \(a pose vector",
         id="constructor-wrong-components",
     ),
 ]

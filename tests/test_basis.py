@@ -20,7 +20,7 @@ def test_nodes_are_increasing_and_include_both_ends(layout: str, q: int) -> None
 
 
 def test_uniform_nodes_are_equally_spaced() -> None:
-    a = nodes(0.0, 7.0, 8)
+    a = nodes(0.0, 7.0, 8, "uniform")
     torch.testing.assert_close(a, torch.arange(8, dtype=torch.float64))
 
 

@@ -34,7 +34,7 @@ def imported_modules(path: Path) -> set[str]:
 
 
 def test_the_learner_list_is_what_design_md_names() -> None:
-    for module in ("basis", "psom", "solve", "pose", "grid", "pairs", "ik", "logs", "plan"):
+    for module in ("basis", "psom", "fit", "solve", "pose", "grid", "pairs", "ik", "io", "plan"):
         assert module in LEARNER
 
 

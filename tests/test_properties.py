@@ -96,9 +96,13 @@ def measured(puma):
 def test_fit_refuses_a_plan_with_any_one_movement_missing(puma, measured, row: int) -> None:
     joints, end, mid = measured
     keep = torch.arange(27) != row
+    # The paper's PSOM needs the grid: the missing node is named.
     with pytest.raises(ValueError, match=r"lacks 1 node\(s\), e\.g\. \(joint \d="):
+        CompositeIK.fit(joints[keep], end[keep], mid[keep], k=3, basis="lagrange")
+    # The smallest trigonometric basis needs as many movements as it has functions.
+    with pytest.raises(ValueError, match=r"fourier degree 1 \(27 functions\) needs at least 27"):
         CompositeIK.fit(joints[keep], end[keep], mid[keep], k=3)
     full = plan.full_grid(puma.joint_ranges, 2)  # 64 movements
     keep = torch.arange(64) != row
-    with pytest.raises(ValueError, match=r"the joint grid of 2x2x2x2x2x2 nodes lacks 1 node"):
-        ClassicIK.fit(full[keep], puma.fk(full[keep]))
+    with pytest.raises(ValueError, match=r"the arm's grid of 2x2x2x2x2x2 nodes lacks 1 node"):
+        ClassicIK.fit(full[keep], puma.fk(full[keep]), basis="lagrange")

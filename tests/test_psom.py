@@ -193,7 +193,7 @@ def test_more_starts_never_do_worse(generator: torch.Generator) -> None:
 
 def test_dtypes_and_devices(device: torch.device, dtype: torch.dtype) -> None:
     psom = arm_psom(q=6).to(device=device, dtype=dtype)
-    assert psom.weights.dtype == dtype and psom.nodes_0.device.type == device.type
+    assert psom.weights.dtype == dtype and psom.nodes[0].device.type == device.type
     g = torch.Generator().manual_seed(1)
     theta = random_joints(64, g, dtype=dtype).to(device)
     pose = planar_arm(theta)
@@ -227,12 +227,15 @@ def test_inputs_on_another_device_are_refused() -> None:
 def test_state_dict_round_trip(generator: torch.Generator) -> None:
     psom = arm_psom(q=5, layout="chebyshev", local=4)
     keys = set(psom.state_dict())
-    assert keys == {"nodes_0", "nodes_1", "nodes_2", "weights", "_extra_state"}
+    axes = {f"bases.{i}.{name}" for i in range(3) for name in ("nodes", "_extra_state")}
+    assert keys == axes | {"weights"}
     other = arm_psom(q=5, layout="uniform")
     other.load_state_dict(psom.state_dict())
     assert other.local == 4
     s = random_joints(10, generator)
+    # The loaded nodes' constants (denominators, differentiation matrices) were rebuilt.
     assert torch.equal(other(s), psom(s))
+    assert torch.equal(other.jacobian(s), psom.jacobian(s))
 
 
 def _axes() -> list[torch.Tensor]:
@@ -279,7 +282,7 @@ def _axes() -> list[torch.Tensor]:
             "weights: expected a float",
         ),
         (lambda: PSOM(_axes(), torch.zeros(3, 4, 2).double(), local=1), ValueError, "local"),
-        (lambda: PSOM(torch.zeros(3), torch.zeros(3, 2)), TypeError, "nodes: expected a non-empty"),
+        (lambda: PSOM(torch.zeros(3), torch.zeros(3, 2)), TypeError, "bases: expected a non-empty"),
     ],
 )
 def test_bad_construction(make, error: type[Exception], match: str) -> None:

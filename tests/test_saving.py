@@ -7,9 +7,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from torch_psom import ClassicIK, CompositeIK
+from torch_psom import ClassicIK, CompositeIK, io
 from torch_psom.experiments import draw_targets, learn
-from torch_psom.ik import FILE_VERSION
+from torch_psom.grid import grid_points
+from torch_psom.io import VERSION as FILE_VERSION
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +45,7 @@ def test_classic_round_trip_is_bit_identical(puma, targets, tmp_path: Path) -> N
 def test_the_file_is_plain_tensors_and_numbers(model, tmp_path: Path) -> None:
     content = torch.load(model.save(tmp_path / "arm.pt"), weights_only=True)
     assert content["format"] == "torch-psom model" and content["version"] == FILE_VERSION
-    assert content["kind"] == "CompositeIK" and len(content["psoms"]) == 2
+    assert content["kind"] == "CompositeIK" and len(content["body"]["psoms"]) == 2
 
 
 def test_truncated_file_is_refused(model, tmp_path: Path) -> None:
@@ -57,7 +58,7 @@ def test_truncated_file_is_refused(model, tmp_path: Path) -> None:
 def test_corrupted_weights_are_refused(model, tmp_path: Path) -> None:
     path = model.save(tmp_path / "arm.pt")
     content = torch.load(path, weights_only=True)
-    content["psoms"][1]["weights"][3, 2, 1, 0] += 1e-9  # one flipped value, checksum kept
+    content["body"]["psoms"][1]["weights"][3, 2, 1, 0] += 1e-9  # one value changed, same checksum
     torch.save(content, path)
     with pytest.raises(ValueError, match=r"checksum does not match"):
         CompositeIK.load(path)
@@ -118,3 +119,34 @@ def test_load_onto_a_device(model, targets, tmp_path: Path, device: torch.device
     assert loaded.psom_a.weights.device.type == device.type
     result = loaded.solve(targets.to(device))
     torch.testing.assert_close(result.joints.cpu(), model.solve(targets).joints, rtol=0, atol=1e-9)
+
+
+def test_a_version_1_file_still_loads(model, targets, tmp_path: Path) -> None:
+    # Version 1 kept per PSOM its nodes, reference vectors with the joints appended, and local.
+    psoms = [
+        {
+            "nodes": [a.clone() for a in p.nodes],
+            "weights": torch.cat([p.weights, grid_points(p.nodes)], -1),
+            "local": p.local,
+        }
+        for p in model.psoms
+    ]
+    settings = {"position_weight": 2.0, "starts": 3, "max_iterations": 100,
+                "residual_tolerance": None}  # fmt: skip
+    path = tmp_path / "old.pt"
+    torch.save(
+        {"format": "torch-psom model", "version": 1, "kind": "CompositeIK", "psoms": psoms,
+         "settings": settings, "sha256": io.checksum_v1(psoms, settings)},
+        path,
+    )  # fmt: skip
+    loaded = CompositeIK.load(path)
+    assert loaded.psom_a.local == 4 and loaded.starts == 3
+    assert_same_solutions(model, loaded, targets)
+    psoms[0]["weights"][0, 0, 0, 0] += 1e-9
+    torch.save(
+        {"format": "torch-psom model", "version": 1, "kind": "CompositeIK", "psoms": psoms,
+         "settings": settings, "sha256": io.checksum_v1(psoms[1:], settings)},
+        path,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match=r"checksum does not match"):
+        CompositeIK.load(path)

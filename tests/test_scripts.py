@@ -32,17 +32,24 @@ def test_reproduce_paper_quick_writes_tables_figure_and_runs(tmp_path: Path) -> 
     script("reproduce_paper").main(["--quick", "--out", str(out), "--runs", str(runs)])
     table_2 = (out / "table_2.md").read_text()
     rows = re.findall(
-        r"^\| (\d+) \| (default|paper) \| ([\d.e+-]+) \|.*\| ([\d.]+) % \|", table_2, re.M
+        r"^\| (\d+) \| (fourier|lagrange|paper) \| ([\d.e+-]+) \|.*\| ([\d.]+) % \|",
+        table_2,
+        re.M,
     )
     assert [(m, s) for m, s, _, _ in rows] == [
-        ("8", "default"), ("27", "default"), ("64", "default"),
+        ("27", "fourier"), ("64", "fourier"),
+        ("8", "lagrange"), ("27", "lagrange"), ("64", "lagrange"),
         ("8", "paper"), ("27", "paper"), ("64", "paper"),
     ]  # fmt: skip
     means = {(m, s): float(v) for m, s, v, _ in rows}
-    assert means[("64", "default")] < means[("27", "default")] < means[("8", "default")]
-    assert means[("64", "default")] < 10  # the paper: 10 mm
+    # Degree-1 trigonometric least squares is exact from 3 nodes per joint; interpolation
+    # improves with the movements.
+    assert means[("27", "fourier")] < 1e-6 and means[("64", "fourier")] < 1e-6
+    assert means[("64", "lagrange")] < means[("27", "lagrange")] < means[("8", "lagrange")]
+    assert means[("64", "lagrange")] < 10  # the paper: 10 mm
     assert all(0 <= float(c) <= 100 for *_, c in rows)
-    assert "| 64 | default |" in (out / "table_1.md").read_text()
+    table_1 = (out / "table_1.md").read_text()
+    assert "| 64 | lagrange |" in table_1 and "| 729 | fourier |" in table_1
     assert "## classic" in (out / "enlarged.md").read_text()
     assert is_png(out / "fig4.png")
     assert list(runs.glob("reproduce_paper/*/events.out.tfevents.*"))
@@ -66,17 +73,20 @@ def test_demo_quick_prints_the_table_and_writes_pngs_and_a_run(
 def test_noise_study_quick_writes_its_table(tmp_path: Path) -> None:
     script("noise_study").main(["--quick", "--out", str(tmp_path)])
     row = (
-        r"^\| 125 \| (whole|local=4) \| (uniform|chebyshev) \| ([\d.]+) / [\d.e-]+ "
+        r"^\| 125 \| ([a-z0-9=, -]+) \| (uniform|chebyshev) \| ([\d.]+) / [\d.e-]+ "
         r"\| ([\d.e+-]+) \|"
     )
     rows = re.findall(row, (tmp_path / "noise.md").read_text(), re.M)
-    assert len(rows) == 16
-    error = {(p, n, float(s)): float(e) for p, n, s, e in rows}
-    for psom in ("whole", "local=4"):
-        for nodes in ("uniform", "chebyshev"):
-            # More noise, more error; 1 mm of noise costs millimetres.
-            assert error[(psom, nodes, 0.0)] <= error[(psom, nodes, 1.0)]
-            assert 1.0 < error[(psom, nodes, 1.0)] < 20.0
+    assert len(rows) == 24
+    error = {(fit, nodes, float(s)): float(e) for fit, nodes, s, e in rows}
+    for fit, nodes, _ in error:
+        # More noise, more error; 1 mm of noise costs about a millimetre or more.
+        assert error[(fit, nodes, 0.0)] <= error[(fit, nodes, 1.0)]
+        assert 0.3 < error[(fit, nodes, 1.0)] < 20.0
+    # Least squares on the trigonometric basis averages the noise the others interpolate.
+    fourier = error[("fourier degree 1", "chebyshev", 0.1)]
+    assert fourier < 0.5 * error[("lagrange, whole grid", "chebyshev", 0.1)]
+    assert error[("fourier degree 1", "chebyshev", 0.0)] < 1e-6
 
 
 def test_big_batch_reports_identical_small_batch_answers(

@@ -13,4 +13,4 @@ def flatten_batch(x: Tensor, event_ndim: int) -> tuple[Tensor, tuple[int, ...]]:
 
 def unflatten_batch(x: Tensor, batch_shape: tuple[int, ...]) -> Tensor:
     """``(N, *event)`` -> ``(*batch_shape, *event)``."""
-    return x.reshape(*batch_shape, *x.shape[1:])
+    return x.reshape((*batch_shape, *x.shape[1:]))

@@ -1,17 +1,30 @@
-"""One-dimensional Lagrange bases on arbitrary nodes, and node layouts.
+"""One-dimensional bases: the functions a PSOM uses along each of its axes.
 
-A PSOM's basis functions are tensor products of the 1-D Lagrange polynomials of each grid axis
-(Walter & Ritter). This module holds the 1-D part: node layouts and the values and first
-derivatives of the basis at a batch of points.
+A PSOM's basis functions are tensor products of one 1-D basis per axis. Every family here has
+one interface, as ``numpy.polynomial``'s do: values and first derivatives at any points of the
+axis, a domain ``[low, high]``, and the points a search starts from along the axis
+(:meth:`Basis.anchors`). Constants that can be recomputed are non-persistent buffers, so
+``.to()`` moves them and ``state_dict()`` leaves them out.
+
+- :class:`LagrangeBasis`: the Lagrange polynomials of a set of nodes (Walter & Ritter's PSOM):
+  interpolating, the coefficients are values at the nodes. ``local=n'`` gives the LPSOM: at each
+  point only the ``n'`` nodes around it count.
+- :class:`FourierBasis`: ``1, cos t, sin t, ..., cos(d t), sin(d t)`` of the angle's offset from
+  the domain's centre. A rigid revolute chain's forward kinematics is multilinear in
+  ``(cos theta_i, sin theta_i)``: degree 1 is exact for it over any range.
+- :class:`PolynomialBasis`: Chebyshev polynomials ``T_0 ... T_d`` of the domain mapped onto
+  ``[-1, 1]``, for prismatic joints (exact at degree 1 for a rigid chain) and context axes.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Any, Literal
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
+
+from torch_psom._checks import check_nodes, check_positive_int
 
 Layout = Literal["uniform", "chebyshev"]
 LAYOUTS: tuple[str, ...] = ("uniform", "chebyshev")
@@ -21,7 +34,7 @@ def nodes(
     low: float,
     high: float,
     q: int,
-    layout: Layout = "uniform",
+    layout: Layout = "chebyshev",
     *,
     dtype: torch.dtype = torch.float64,
     device: torch.device | str | None = None,
@@ -31,12 +44,13 @@ def nodes(
     Args:
         low, high: the interval, ``low < high``.
         q: number of nodes, ``q >= 2``.
-        layout: ``"uniform"``: equally spaced, as in the paper. ``"chebyshev"``: the
-            Chebyshev–Lobatto points ``(low + high)/2 - (high - low)/2 * cos(pi j / (q - 1))``,
-            the extrema of the Chebyshev polynomial T_(q-1). This family keeps both interval ends
-            (a movement plan must visit the range borders, where IK solutions often lie) and its
-            Lebesgue constant grows only logarithmically in ``q``, so high-degree interpolation
-            amplifies measurement noise far less than on equally spaced nodes.
+        layout: ``"chebyshev"`` (default): the Chebyshev–Lobatto points
+            ``(low + high)/2 - (high - low)/2 * cos(pi j / (q - 1))``, the extrema of the
+            Chebyshev polynomial T_(q-1). This family keeps both interval ends (a movement plan
+            must visit the range borders, where IK solutions often lie) and its Lebesgue constant
+            grows only logarithmically in ``q``, so high-degree interpolation amplifies
+            measurement noise far less than on equally spaced nodes. ``"uniform"``: equally
+            spaced, as in the paper.
     """
     if isinstance(q, bool) or not isinstance(q, int):
         raise TypeError(f"q: expected an int, got {type(q).__name__}")
@@ -64,6 +78,31 @@ def _leave_one_out(diff: Tensor) -> Tensor:
     return prefix * suffix
 
 
+def _lagrange_constants(nodes: Tensor) -> tuple[Tensor, Tensor]:
+    """The denominators ``prod_{j != i} (a_i - a_j)``: ``(..., q)``, and the differentiation
+    matrix ``D_ki = L_i'(a_k)``: ``(..., q, q)``, of nodes ``(..., q)``."""
+    gaps = nodes[..., :, None] - nodes[..., None, :]  # (..., q, q): a_k - a_i
+    # The denominators are the numerators' products taken at s = a_i.
+    denom = _leave_one_out(gaps).diagonal(dim1=-2, dim2=-1)
+    q = nodes.shape[-1]
+    eye = torch.eye(q, dtype=torch.bool, device=nodes.device)
+    safe = torch.where(eye, torch.ones_like(gaps), gaps)
+    # D_ki = denom_k / (denom_i (a_k - a_i)) off the diagonal, D_kk = sum_{j != k} 1/(a_k - a_j).
+    off = denom[..., :, None] / (denom[..., None, :] * safe)
+    diagonal = torch.where(eye, torch.zeros_like(gaps), 1 / safe).sum(-1)
+    return denom, torch.where(eye, torch.diag_embed(diagonal), off)
+
+
+def _lagrange_values(
+    s: Tensor, nodes: Tensor, denom: Tensor, D: Tensor | None
+) -> tuple[Tensor, Tensor | None]:
+    """Values ``(..., q)`` (and derivatives, with ``D``) of the Lagrange basis at ``s (...)``."""
+    values = _leave_one_out(s[..., None] - nodes) / denom
+    if D is None:
+        return values, None
+    return values, (values[..., None, :] @ D)[..., 0, :]
+
+
 def lagrange(s: Tensor, nodes: Tensor, derivative: bool = False) -> tuple[Tensor, Tensor | None]:
     """Lagrange basis values (and first derivatives) at points ``s``.
 
@@ -83,17 +122,264 @@ def lagrange(s: Tensor, nodes: Tensor, derivative: bool = False) -> tuple[Tensor
     Returns:
         ``(values, derivatives)``, each ``(..., q)``; ``derivatives`` is ``None`` unless asked.
     """
-    gaps = nodes[..., :, None] - nodes[..., None, :]  # (..., q, q): a_k - a_i
-    # Denominators prod_{j != i} (a_i - a_j), as the numerators' products taken at s = a_i.
-    denom = _leave_one_out(gaps).diagonal(dim1=-2, dim2=-1)  # (..., q)
-    values = _leave_one_out(s[..., None] - nodes) / denom
-    if not derivative:
-        return values, None
-    q = nodes.shape[-1]
-    eye = torch.eye(q, dtype=torch.bool, device=nodes.device)
-    safe = torch.where(eye, torch.ones_like(gaps), gaps)
-    # D_ki = denom_k / (denom_i (a_k - a_i)) off the diagonal, D_kk = sum_{j != k} 1/(a_k - a_j).
-    off = denom[..., :, None] / (denom[..., None, :] * safe)
-    diagonal = torch.where(eye, torch.zeros_like(gaps), 1 / safe).sum(-1)
-    D = torch.where(eye, torch.diag_embed(diagonal), off)  # (..., q, q)
-    return values, (values[..., None, :] @ D)[..., 0, :]
+    denom, D = _lagrange_constants(nodes)
+    return _lagrange_values(s, nodes, denom, D if derivative else None)
+
+
+class Basis(nn.Module):
+    """One axis of a PSOM: :attr:`size` functions of a coordinate on ``[low, high]``.
+
+    Subclasses implement :meth:`values_and_derivatives`, :attr:`size`, the domain and
+    :meth:`config`.
+    """
+
+    kind: str = ""
+
+    @property
+    def size(self) -> int:
+        """``P``, the number of functions."""
+        raise NotImplementedError
+
+    @property
+    def low(self) -> Tensor:
+        """``()`` the domain's lower end."""
+        raise NotImplementedError
+
+    @property
+    def high(self) -> Tensor:
+        """``()`` the domain's upper end."""
+        raise NotImplementedError
+
+    def values_and_derivatives(
+        self, s: Tensor, derivative: bool = True
+    ) -> tuple[Tensor, Tensor | None]:
+        """``s: (N,)`` -> values ``(N, P)`` and, if asked, derivatives ``(N, P)``."""
+        raise NotImplementedError
+
+    def forward(self, s: Tensor) -> Tensor:
+        """The functions' values at ``s: (N,)``: ``(N, P)``."""
+        return self.values_and_derivatives(s, derivative=False)[0]
+
+    def anchors(self, count: int) -> Tensor:
+        """``(a,)`` points along the axis where a search may start: ``count`` Chebyshev–Lobatto
+        points of the domain (the Lagrange basis: its nodes)."""
+        return nodes(
+            float(self.low), float(self.high), count, dtype=self.low.dtype, device=self.low.device
+        )
+
+    def config(self) -> dict[str, Any]:
+        """What rebuilds the basis (:func:`basis_from_config`): its kind and plain numbers or
+        CPU tensors."""
+        raise NotImplementedError
+
+
+class LagrangeBasis(Basis):
+    """The Lagrange polynomials of ``q`` nodes: interpolation, exact at every node.
+
+    Args:
+        nodes: ``(q,)`` strictly increasing node coordinates (uniform, Chebyshev or any).
+        local: ``None`` for the whole grid (degree ``q - 1``). An int ``n' >= 2`` makes the
+            LPSOM's basis: at a point only the ``n'`` nodes whose central cell holds it count
+            (shifted inward at the borders), degree ``n' - 1``; the other functions are 0 there.
+
+    Buffers: ``nodes`` (persistent); the denominators and differentiation matrices of every
+    window of ``n'`` consecutive nodes (non-persistent, rebuilt on load).
+    """
+
+    kind = "lagrange"
+    nodes: Tensor
+    _denominators: Tensor
+    _differentiation: Tensor
+
+    def __init__(self, nodes: Tensor, local: int | None = None) -> None:
+        super().__init__()
+        check_nodes("nodes", nodes)
+        if local is not None:
+            check_positive_int("local", local, minimum=2)
+        self.local = local
+        self.register_buffer("nodes", nodes.detach().clone())
+        self.register_buffer("_denominators", torch.empty(0), persistent=False)
+        self.register_buffer("_differentiation", torch.empty(0), persistent=False)
+        self._refresh()
+
+    @property
+    def size(self) -> int:
+        return int(self.nodes.shape[0])
+
+    @property
+    def low(self) -> Tensor:
+        return self.nodes[0]
+
+    @property
+    def high(self) -> Tensor:
+        return self.nodes[-1]
+
+    @property
+    def window(self) -> int:
+        """How many nodes count at a point: ``q``, or ``min(local, q)`` for an LPSOM."""
+        return self.size if self.local is None else min(self.local, self.size)
+
+    def _refresh(self) -> None:
+        """Recompute the constants of every window of consecutive nodes."""
+        n = self.window
+        windows = self.nodes.unfold(0, n, 1)  # (q - n + 1, n)
+        denom, D = _lagrange_constants(windows)
+        self._denominators, self._differentiation = denom, D
+
+    def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
+        super()._load_from_state_dict(*args, **kwargs)
+        self._refresh()
+
+    def get_extra_state(self) -> dict[str, int | None]:
+        """``local`` travels in ``state_dict()``: a loaded LPSOM stays an LPSOM."""
+        return {"local": self.local}
+
+    def set_extra_state(self, state: dict[str, int | None]) -> None:
+        self.local = state["local"]
+        self._refresh()
+
+    def extra_repr(self) -> str:
+        return f"q={self.size}, local={self.local}"
+
+    def anchors(self, count: int) -> Tensor:
+        """The nodes (``count`` is ignored): the stored points of the paper's PSOM."""
+        return self.nodes
+
+    def values_and_derivatives(
+        self, s: Tensor, derivative: bool = True
+    ) -> tuple[Tensor, Tensor | None]:
+        q, n = self.size, self.window
+        D = self._differentiation if derivative else None
+        if n == q:  # the whole grid: one window
+            whole = None if D is None else D[0]
+            return _lagrange_values(s, self.nodes, self._denominators[0], whole)
+        if n % 2 == 0:  # even: centre the cell that holds s
+            start = torch.searchsorted(self.nodes, s.contiguous(), right=True) - 1 - (n // 2 - 1)
+        else:  # odd: centre the nearest node
+            start = (s[:, None] - self.nodes).abs().argmin(-1) - n // 2
+        start = start.clamp(0, q - n)
+        index = start[:, None] + torch.arange(n, device=s.device)  # (N, n)
+        local, local_d = _lagrange_values(
+            s, self.nodes[index], self._denominators[start], None if D is None else D[start]
+        )
+        values = s.new_zeros(s.shape[0], q).scatter_(1, index, local)
+        if local_d is None:
+            return values, None
+        return values, s.new_zeros(s.shape[0], q).scatter_(1, index, local_d)
+
+    def config(self) -> dict[str, Any]:
+        return {"kind": self.kind, "nodes": self.nodes.detach().cpu(), "local": self.local}
+
+
+class _DomainBasis(Basis):
+    """A basis on a domain ``[low, high]`` (buffer ``domain: (2,)``) with a ``degree``."""
+
+    domain: Tensor
+
+    def __init__(
+        self,
+        low: float | Tensor,
+        high: float | Tensor,
+        degree: int,
+        *,
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__()
+        self.degree = check_positive_int("degree", degree)
+        domain = torch.as_tensor([float(low), float(high)], dtype=dtype or torch.float64)
+        if not bool(torch.isfinite(domain).all()) or not domain[0] < domain[1]:
+            raise ValueError(f"low, high: expected finite low < high, got {domain.tolist()}")
+        self.register_buffer("domain", domain.to(device))
+
+    @property
+    def low(self) -> Tensor:
+        return self.domain[0]
+
+    @property
+    def high(self) -> Tensor:
+        return self.domain[1]
+
+    def get_extra_state(self) -> dict[str, int]:
+        return {"degree": self.degree}
+
+    def set_extra_state(self, state: dict[str, int]) -> None:
+        self.degree = int(state["degree"])
+
+    def extra_repr(self) -> str:
+        return f"degree={self.degree}, domain=[{float(self.low):.6g}, {float(self.high):.6g}]"
+
+    def config(self) -> dict[str, Any]:
+        low, high = self.domain.tolist()
+        return {"kind": self.kind, "low": low, "high": high, "degree": self.degree}
+
+
+class FourierBasis(_DomainBasis):
+    """``1, cos t, sin t, cos 2t, sin 2t, ..., cos(d t), sin(d t)`` with ``t = s - c``, the
+    offset from the domain's centre ``c``: ``2 d + 1`` functions.
+
+    The offset spans the same functions as the angle itself (``cos(s - c)`` and ``sin(s - c)``
+    are combinations of ``cos s`` and ``sin s``) and keeps them well apart over narrow ranges.
+    Degree 1 represents any rigid revolute joint exactly; higher degrees what bends with it.
+    """
+
+    kind = "fourier"
+
+    @property
+    def size(self) -> int:
+        return 2 * self.degree + 1
+
+    def values_and_derivatives(
+        self, s: Tensor, derivative: bool = True
+    ) -> tuple[Tensor, Tensor | None]:
+        k = torch.arange(1, self.degree + 1, dtype=s.dtype, device=s.device)
+        angle = (s - 0.5 * (self.low + self.high))[:, None] * k  # (N, d)
+        cos, sin = torch.cos(angle), torch.sin(angle)
+        one = torch.ones_like(s[:, None])
+        values = torch.cat([one, torch.stack([cos, sin], -1).flatten(1)], 1)  # (N, 2d + 1)
+        if not derivative:
+            return values, None
+        slopes = torch.stack([-k * sin, k * cos], -1).flatten(1)
+        return values, torch.cat([torch.zeros_like(one), slopes], 1)
+
+
+class PolynomialBasis(_DomainBasis):
+    """Chebyshev polynomials ``T_0 ... T_d`` of ``x = (2 s - low - high) / (high - low)``:
+    ``d + 1`` functions, well conditioned on the domain, which they map onto ``[-1, 1]``."""
+
+    kind = "polynomial"
+
+    @property
+    def size(self) -> int:
+        return self.degree + 1
+
+    def values_and_derivatives(
+        self, s: Tensor, derivative: bool = True
+    ) -> tuple[Tensor, Tensor | None]:
+        scale = 2 / (self.high - self.low)
+        x = (s - 0.5 * (self.low + self.high)) * scale
+        T = [torch.ones_like(x), x]
+        dT = [torch.zeros_like(x), torch.ones_like(x)]
+        for _ in range(2, self.degree + 1):  # T_(j+1) = 2 x T_j - T_(j-1), and its derivative
+            T.append(2 * x * T[-1] - T[-2])
+            dT.append(2 * T[-2] + 2 * x * dT[-1] - dT[-2])
+        values = torch.stack(T[: self.size], 1)
+        if not derivative:
+            return values, None
+        return values, torch.stack(dT[: self.size], 1) * scale
+
+
+BASES: dict[str, type[Basis]] = {
+    cls.kind: cls for cls in (LagrangeBasis, FourierBasis, PolynomialBasis)
+}
+
+
+def basis_from_config(config: dict[str, Any], dtype: torch.dtype = torch.float64) -> Basis:
+    """Rebuild a basis from :meth:`Basis.config`, in ``dtype``."""
+    kind = config.get("kind")
+    if kind == "lagrange":
+        return LagrangeBasis(config["nodes"].to(dtype), config["local"])
+    if kind in ("fourier", "polynomial"):
+        family = FourierBasis if kind == "fourier" else PolynomialBasis
+        return family(config["low"], config["high"], config["degree"], dtype=dtype)
+    raise ValueError(f"basis: expected a kind in {sorted(BASES)}, got {kind!r}")

@@ -16,10 +16,9 @@ from typing import Any, Literal, TypeVar
 
 import torch
 from torch import Tensor
-from typing_extensions import Unpack
 
 from torch_psom.basis import Layout
-from torch_psom.ik import ClassicIK, CompositeIK, IKResult, Settings
+from torch_psom.ik import ClassicIK, CompositeIK, IKResult, Stats
 from torch_psom.plan import full_grid, paired_grid
 from torch_psom.pose import orientation_error_deg, position_error_mm
 from torch_psom.robot import Robot
@@ -42,29 +41,6 @@ PAPER_COMPOSITE = {
     343: (1.6, 6.4, 0.11),
     512: (0.9, 2.9, 0.11),
 }
-
-
-@dataclass
-class Stats:
-    """Summary of errors ``(N,)``: mean, standard deviation, median, 95th percentile, max."""
-
-    mean: float
-    std: float
-    median: float
-    p95: float
-    max: float
-
-    @classmethod
-    def of(cls, values: Tensor) -> Stats:
-        """The statistics of ``values: (N,)``."""
-        v = values.double().cpu()
-        return cls(
-            mean=float(v.mean()),
-            std=float(v.std()) if v.numel() > 1 else 0.0,
-            median=float(v.median()),
-            p95=float(torch.quantile(v, 0.95)),
-            max=float(v.max()),
-        )
 
 
 @dataclass
@@ -115,11 +91,21 @@ def draw_targets(
 
 def movements(method: Method, robot: Robot, q: int, k: int | None = None) -> int:
     """How many movements a plan of ``q`` nodes per joint needs."""
+    return int(max(q**m for m in _part_joints(method, robot, k)))
+
+
+def feasible(setting: str, q: int) -> bool:
+    """Whether ``SETTINGS[setting]`` can be learned from a plan of ``q`` nodes per joint: the
+    degree-1 trigonometric basis needs 3 nodes per joint."""
+    return setting != "fourier" or q >= 3
+
+
+def _part_joints(method: Method, robot: Robot, k: int | None) -> list[int]:
     n = robot.dof
     if method == "classic":
-        return int(q**n)
+        return [n]
     k = n // 2 if k is None else k
-    return int(max(q**k, q ** (n - k)))
+    return [k, n - k]
 
 
 def learn(
@@ -128,12 +114,11 @@ def learn(
     q: int,
     *,
     k: int | None = None,
-    local: int | None = None,
     layout: Layout = "uniform",
     position_sigma_mm: float = 0.0,
     rotation_sigma_deg: float = 0.0,
     noise_seed: int = 0,
-    **settings: Unpack[Settings],
+    **options: Any,
 ) -> ClassicIK | CompositeIK:
     """Move ``robot`` through the plan for ``method`` with ``q`` nodes per joint, measure it,
     and learn its IK from the measurements alone.
@@ -144,11 +129,11 @@ def learn(
         robot: the arm being learned (its FK simulates the sensors).
         q: nodes per joint.
         k: the split for ``"composite"``; ``n // 2`` if None (3 for the PUMA).
-        local: ``None`` or the LPSOM subgrid size.
         layout: ``"uniform"`` (the paper) or ``"chebyshev"`` nodes.
         position_sigma_mm, rotation_sigma_deg: Gaussian sensor noise on every measured frame
             (:func:`torch_psom.virtual.add_sensor_noise`), drawn with ``noise_seed``.
-        settings: solve settings, see :class:`torch_psom.ik.Settings`.
+        options: keyword options of ``fit`` (``basis``, ``degree``, ``nodes``, ``local``,
+            ``ridge``) and the solve settings (:class:`torch_psom.ik.Settings`).
     """
     generator = torch.Generator().manual_seed(noise_seed)
     noise = {"position_sigma_mm": position_sigma_mm, "rotation_sigma_deg": rotation_sigma_deg}
@@ -157,11 +142,11 @@ def learn(
         end = robot.fk(joints)
         if position_sigma_mm > 0 or rotation_sigma_deg > 0:
             end = add_sensor_noise(end, position_sigma_mm, rotation_sigma_deg, generator)
-        return ClassicIK.fit(joints, end, local, **settings)
+        return ClassicIK.fit(joints, end, joint_types=robot.joint_types, **options)
     k = robot.dof // 2 if k is None else k
     joints = paired_grid(robot.joint_ranges, q, k, layout)
     end, mid = VirtualSplit(robot, k).measure(joints, **noise, generator=generator)
-    return CompositeIK.fit(joints, end, mid, k, local, **settings)
+    return CompositeIK.fit(joints, end, mid, k, joint_types=robot.joint_types, **options)
 
 
 def evaluate(
@@ -180,9 +165,11 @@ def evaluate(
     )
 
 
-# The two settings every table row is run with: keyword arguments of learn().
+# The settings the tables are run with: keyword arguments of learn(). "fourier" is what the
+# default fit chooses for a rigid arm whenever it has enough movements (3^joints per PSOM).
 SETTINGS: dict[str, dict[str, Any]] = {
-    "default": {},
+    "fourier": {"basis": "fourier", "degree": 1},  # least squares, degree-1 trigonometric
+    "lagrange": {"basis": "lagrange"},  # interpolation over the whole grid
     "paper": {"local": 4, "starts": 1, "position_weight": 1.0},  # LPSOM, one start, metres
 }
 # Nodes per joint of the paper's rows: Table I (classic, 6 joints), Table II (composite, k = 3).

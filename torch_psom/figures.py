@@ -134,7 +134,8 @@ def error_histogram(position_mm: Tensor, orientation_deg: Tensor, title: str = "
 
 def error_curves(rows: list[Row]) -> Figure:
     """Mean position and orientation error against movements, log axes, one line per method,
-    workspace and setting (the paper's Fig. 4; its own values as crosses)."""
+    workspace and setting (solid: ``fourier``, dash-dot: ``lagrange``, dashed: the paper's
+    settings), as the paper's Fig. 4 with its own values as crosses."""
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 5.4))
     keys = sorted({(r.method, r.workspace, r.setting) for r in rows})
@@ -145,7 +146,7 @@ def error_curves(rows: list[Row]) -> Figure:
             key=lambda r: r.movements,
         )
         x = [r.movements for r in line]
-        style = "-" if setting == "default" else "--"
+        style = {"fourier": "-", "lagrange": "-."}.get(setting, "--")
         marker = "o" if workspace == "paper" else "s"
         label = f"{method}, {workspace} workspace, {setting}"
         for ax, stat in zip(axes, ("position", "orientation"), strict=True):

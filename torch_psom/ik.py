@@ -1,24 +1,32 @@
 """Inverse kinematics learned from measured movements: Algorithms 1 and 2 of the paper.
 
-:class:`ClassicIK` (Algorithm 1) is one PSOM over all ``n`` joints whose data vectors are the
-end pose ``F`` and the joints. :class:`CompositeIK` (Algorithm 2) cuts the arm at a point ``I``
-of link ``k`` into two virtual robots: NA over joints ``1..k`` stores ``(F_I, zeta)``, NB over
-joints ``k+1..n`` stores ``(F^-1 F_I, mu)``. A target ``T`` is reached where
-``NA(zeta) = T NB(mu)`` (Eq. 4): the solve moves NB's poses by ``T`` (NB'), starts at the closest
-pair of stored nodes and minimises ``||NA(zeta) - NB'(mu)||^2`` over both at once.
+:class:`ClassicIK` (Algorithm 1) is one PSOM over all ``n`` joints that maps them to the end pose
+``F``. :class:`CompositeIK` (Algorithm 2) cuts the arm at points ``I_1 ... I_c`` of links
+``k_1 < ... < k_c`` into ``c + 1`` virtual robots: the first maps joints ``1..k_1`` to ``F_I1``,
+each middle one joints ``k_j+1..k_(j+1)`` to ``F_Ij^-1 F_I(j+1)``, the last joints ``k_c+1..n`` to
+``F^-1 F_Ic``. A target ``T`` is reached where ``N_1 ... N_c = T N_(c+1)`` (Eq. 4; ``c = 1`` is the
+paper's ``NA = T NB``): the solve moves the last PSOM's poses by ``T``, starts at the closest pair
+of stored poses and minimises the residual over all joints at once. The classic solve is the
+same with nothing on the right: ``N_1 = T``.
 
-Both fit from raw measurements (they find the grid themselves), solve batches of targets on any
-device in bounded memory, restart the targets a first start leaves in a false minimum from the
-next-best starts, and log their iterations to TensorBoard when given a ``SummaryWriter``.
+Both fit from raw measurements by least squares (:mod:`torch_psom.fit`), choosing their basis
+from the data unless told; solve batches of targets of any leading shape on any device in
+bounded memory; restart the targets a first start leaves in a false minimum; flag the targets
+they cannot reach; measure themselves on held-out movements (:meth:`~_LearnedIK.validate`);
+fold new movements in (:meth:`~_LearnedIK.update`); and log to TensorBoard.
+
+What ``converged`` means: the model reaches the target, as far as its own rigidity allows. How
+far the model is from the real arm is what :meth:`~_LearnedIK.validate` measures.
 """
 
 from __future__ import annotations
 
-import hashlib
+import itertools
+import math
 import os
-import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from enum import IntEnum
 from pathlib import Path
 from typing import Any, TypedDict
 
@@ -26,47 +34,154 @@ import torch
 from torch import Tensor, nn
 from typing_extensions import Self, Unpack
 
+from torch_psom import io
+from torch_psom._batch import flatten_batch, unflatten_batch
 from torch_psom._checks import check_frames, check_like, check_positive_int, check_tensor
-from torch_psom.grid import find_nodes, grid_mean, grid_points
-from torch_psom.logs import SolveLog
+from torch_psom.basis import basis_from_config
+from torch_psom.fit import Axis, FitReport, fit_psom, fold, refit
+from torch_psom.grid import grid_points
+from torch_psom.logs import SolveLog, write_solve
 from torch_psom.pairs import PairIndex
-from torch_psom.pose import POSE_DIM, frame_to_vector, invert_frames, transform_vectors
+from torch_psom.pose import (
+    POSE_DIM,
+    compose_vectors,
+    frame_errors,
+    frame_to_vector,
+    invert_frames,
+    transform_vectors,
+    vector_to_frame,
+)
 from torch_psom.psom import PSOM
 from torch_psom.solve import (
-    ResidualFn,
-    StartsFn,
+    LMResult,
+    Status,
     default_tolerances,
+    levenberg_marquardt,
     multistart,
     rounding_floor,
 )
 
-# Saved models: what the file says it is, and the newest layout this version reads.
-FILE_FORMAT = "torch-psom model"
-FILE_VERSION = 1
-
-# Targets solved together. Memory grows with the chunk, not the batch: measured peaks are about
-# 7 kB per target for CompositeIK at 512 movements and 18 kB for ClassicIK at 4096 (whose coarse
-# model restarts more), so at most ~300 MB for any batch.
+# Targets solved together. Memory grows with the chunk, not the batch (about 7 kB per target
+# for CompositeIK at 512 movements and 18 kB for ClassicIK at 4096), so at most ~300 MB.
 _SOLVE_CHUNK = 2**14
+# Solver iterations given to a target the start search proves out of reach: enough to return
+# the closest solution near the closest pair of stored poses.
+_UNREACHABLE_ITERATIONS = 10
+# A target is out of reach when its closest pair of stored poses is farther apart than this
+# many times the distance within which the stored poses cover the model's reach.
+_COVER_SAFETY = 2.0
+# Joint values this far outside the learned ranges (relative to the span) are refused.
+_RANGE_SLACK = 1e-9
+
+
+class IKStatus(IntEnum):
+    """Why a target's solve ended (``IKResult.status`` holds these as ``long``)."""
+
+    CONVERGED = 0  # the model reaches the target (residual within IKResult.tolerance)
+    STALLED = 1  # a stationary point above the tolerance that no further start escaped
+    ITERATION_LIMIT = 2  # the best start ran out of iterations above the tolerance
+    UNREACHABLE = 3  # out of the model's reach, or it needs joints outside the learned ranges
 
 
 @dataclass
 class IKResult:
-    """Solutions for ``B`` targets.
+    """Solutions for targets of leading shape ``(...)``.
 
     Attributes:
-        joints: ``(B, n)`` joint values (radians), inside the learned ranges.
-        converged: ``(B,)`` bool: the target is reached as closely as the learned model allows
-            (:meth:`~_LearnedIK.reached`). False for unreachable targets and false minima.
-        residual: ``(B,)`` weighted pose-vector distance left, ``sqrt(sum p_j r_j^2)`` (metres
+        joints: ``(..., n)`` joint values (radians; metres for prismatic joints), inside the
+            learned ranges.
+        converged: ``(...)`` bool: the learned model reaches the target, its residual within
+            ``tolerance``. It says nothing of how far the model is from the real arm: that is
+            :meth:`~_LearnedIK.validate`'s measure.
+        status: ``(...)`` long, an :class:`IKStatus` per target.
+        position_mm: ``(...)`` distance between the model's end frame at ``joints`` and the
+            target (mm), as pytorch-kinematics' ``err_pos``.
+        orientation_deg: ``(...)`` rotation angle between them (degrees), as its ``err_rot``.
+        residual: ``(...)`` weighted pose-vector distance left, ``sqrt(sum p_j r_j^2)`` (metres
             for position, unitless rotation entries).
-        iterations: ``(B,)`` long, solver iterations used, summed over the starts tried.
+        tolerance: ``(...)`` the residual below which ``converged`` is True for each target.
+        iterations: ``(...)`` long, solver iterations used, summed over the starts tried.
+        restarted: ``(...)`` bool: the first start left the target unreached and further
+            starts were tried.
     """
 
     joints: Tensor
     converged: Tensor
+    status: Tensor
+    position_mm: Tensor
+    orientation_deg: Tensor
     residual: Tensor
+    tolerance: Tensor
     iterations: Tensor
+    restarted: Tensor
+
+
+@dataclass
+class Stats:
+    """Summary of errors ``(N,)``: mean, standard deviation, median, 95th percentile, max."""
+
+    mean: float
+    std: float
+    median: float
+    p95: float
+    max: float
+
+    @classmethod
+    def of(cls, values: Tensor) -> Stats:
+        """The statistics of ``values: (N,)``."""
+        v = values.double().cpu()
+        return cls(
+            mean=float(v.mean()),
+            std=float(v.std()) if v.numel() > 1 else 0.0,
+            median=float(v.median()),
+            p95=float(torch.quantile(v, 0.95)),
+            max=float(v.max()),
+        )
+
+    def __str__(self) -> str:
+        return (
+            f"mean {self.mean:.3g}, std {self.std:.3g}, median {self.median:.3g}, "
+            f"p95 {self.p95:.3g}, max {self.max:.3g}"
+        )
+
+
+@dataclass
+class Validation:
+    """The learned forward map against measured movements (:meth:`_LearnedIK.validate`).
+
+    Attributes:
+        position_mm: ``(M,)`` distance between the model's end frame and the measured ``F``.
+        orientation_deg: ``(M,)`` rotation angle between them.
+        parts: per virtual robot, ``(position_mm (M,), orientation_deg (M,))`` of its output
+            against the measured one, when the frames ``F_I`` were given; else empty.
+    """
+
+    position_mm: Tensor
+    orientation_deg: Tensor
+    parts: list[tuple[Tensor, Tensor]]
+
+    @property
+    def position(self) -> Stats:
+        """Statistics of the position errors (mm)."""
+        return Stats.of(self.position_mm)
+
+    @property
+    def orientation(self) -> Stats:
+        """Statistics of the orientation errors (degrees)."""
+        return Stats.of(self.orientation_deg)
+
+    def summary(self) -> str:
+        """The statistics as text, one line each."""
+        lines = [
+            f"{self.position_mm.shape[0]} movements, end frame: position (mm) {self.position}",
+            f"{'':>{len(str(self.position_mm.shape[0])) + 22}}orientation (deg) {self.orientation}",
+        ]
+        for j, (p, o) in enumerate(self.parts):
+            lines.append(
+                f"virtual robot {j + 1}: position (mm) mean {p.mean():.3g}, max {p.max():.3g}; "
+                f"orientation (deg) mean {o.mean():.3g}, max {o.max():.3g}"
+            )
+        return "\n".join(lines)
 
 
 class Settings(TypedDict, total=False):
@@ -77,9 +192,9 @@ class Settings(TypedDict, total=False):
             entries. 1 balances them (Section III); the default 4 favours position where the
             model cannot match both: at 64-4096 PUMA movements it halves the largest position
             error for 3 % more orientation error, and it changes nothing at 512.
-        starts: starting nodes (pairs) a target may use; the extra ones only for targets the
-            best one leaves unreached. Default 32 (the enlarged workspace needs more than 8); 1 is
-            the paper's setting.
+        starts: starting pairs a target may use; the extra ones only for targets the best one
+            leaves unreached. Default 32 (the enlarged workspace needs more than 8); 1 is the
+            paper's setting.
         max_iterations: solver iterations per start. Default 100.
         residual_tolerance: a fixed residual below which a target counts as reached. Default
             None: per target, the residual the model's own non-rigidity explains (see
@@ -94,24 +209,47 @@ class Settings(TypedDict, total=False):
 
 @dataclass
 class _Problem:
-    """One chunk of targets as least squares (see :func:`torch_psom.solve.multistart`).
+    """One chunk of targets as least squares over all joints.
 
     Attributes:
-        residual: the residuals and their Jacobian at ``x (r, n)`` for targets ``rows (r,)``.
-        starts: ``(rows, count) -> (r, count, n)`` starting joints, best first.
-        compared: ``(x, rows) -> (left (r, 9), right (r, 9))``, the two pose vectors whose
-            weighted difference is the residual.
+        evaluate: ``(x (r, n), rows (r,), jacobian) -> (left (r, 9), right (r, 9), J (r, 9, n)
+            | None, end (r, 9) | None)``: the two pose vectors whose weighted difference is the
+            residual, ``d(left - right)/dx``, and the last PSOM's vector (composite) before it
+            is moved by the target.
+        starts: ``(rows, count) -> (r, count', n)`` starting joints from the closest pairs,
+            best first.
+        closest: ``(rows) -> (r,)`` squared distance of each target's closest pair.
     """
 
-    residual: ResidualFn
-    starts: StartsFn
-    compared: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
+    evaluate: Callable[[Tensor, Tensor, bool], tuple[Tensor, Tensor, Tensor | None, Tensor | None]]
+    starts: Callable[[Tensor, int], Tensor]
+    closest: Callable[[Tensor], Tensor]
 
 
 class _LearnedIK(nn.Module):
-    """What both algorithms share: settings, checks, chunked multistart solving, logging."""
+    """What both algorithms share: the PSOMs of the virtual robots, settings, the fit's
+    reports and factors, chunked multistart solving, validation, online updates, saving.
 
-    def __init__(self, **settings: Unpack[Settings]) -> None:
+    Args:
+        psoms: the PSOMs in joint order; with ``right=True`` the last one is on the right-hand
+            side of the relation (moved by the target).
+        reports: the fit's :class:`~torch_psom.fit.FitReport` per PSOM, or None.
+        factors: the fit's triangular factor per PSOM (for :meth:`update`), or None.
+        joint_types: ``"revolute"`` or ``"prismatic"`` per joint (all revolute if None).
+        settings: see :class:`Settings`.
+    """
+
+    _right = False  # whether the last PSOM is on the right of the relation (CompositeIK)
+
+    def __init__(
+        self,
+        psoms: Sequence[PSOM],
+        *,
+        reports: Sequence[FitReport] | None = None,
+        factors: Sequence[Tensor] | None = None,
+        joint_types: Sequence[str] | None = None,
+        **settings: Unpack[Settings],
+    ) -> None:
         super().__init__()
         unknown = sorted(set(settings) - set(Settings.__annotations__))
         if unknown:
@@ -133,16 +271,21 @@ class _LearnedIK(nn.Module):
                 f"residual_tolerance: expected a positive number or None, got {tolerance!r}"
             )
         self._given_tolerance = tolerance
-        self._defect: tuple[tuple[object, ...], float] | None = None  # (weights' identity, value)
+        self.parts = nn.ModuleList(psoms)
+        ref = psoms[0].weights
+        for j, f in enumerate(factors or [ref.new_zeros(0, 0)] * len(psoms)):
+            self.register_buffer(f"factor_{j}", f.detach().clone().to(ref))
+        self.reports = list(reports) if reports is not None else []
+        n = sum(p.dim for p in psoms)
+        self.joint_types = list(joint_types) if joint_types is not None else ["revolute"] * n
+        if len(self.joint_types) != n:
+            raise ValueError(f"joint_types: expected {n}, got {len(self.joint_types)}")
+        self._cache: dict[str, tuple[tuple[object, ...], Any]] = {}
 
     @property
     def psoms(self) -> tuple[PSOM, ...]:
         """The PSOMs of the model, in joint order."""
-        raise NotImplementedError
-
-    def _problem(self, targets: Tensor) -> _Problem:
-        """Residuals and starts for the targets ``(b, 4, 4)`` of one chunk."""
-        raise NotImplementedError
+        return tuple(self.parts)  # type: ignore[arg-type]
 
     @property
     def dof(self) -> int:
@@ -151,27 +294,62 @@ class _LearnedIK(nn.Module):
 
     @property
     def joint_ranges(self) -> Tensor:
-        """``(n, 2)`` the learned ranges: first and last node of each joint (radians)."""
+        """``(n, 2)`` the learned ranges (radians; metres for prismatic joints)."""
         lower, upper = self._bounds()
         return torch.stack([lower, upper], -1)
 
-    def reach_defect(self) -> float:
-        """How far the model's reach may differ from a rigid arm's: an eighth of the largest
-        ``|G - I|`` of its interpolated rotation columns at the centres of the grid cells
-        (0.005 at 64 PUMA movements, 3e-7 at 512). See :meth:`reached`. Cached until the
-        weights change (in place, by ``load_state_dict``, or by ``.to()``)."""
+    def _columns(self) -> list[slice]:
+        """The joints of each PSOM."""
+        out, start = [], 0
+        for p in self.psoms:
+            out.append(slice(start, start + p.dim))
+            start += p.dim
+        return out
+
+    def _bounds(self) -> tuple[Tensor, Tensor]:
+        bounds = [p.bounds() for p in self.psoms]
+        return torch.cat([b[0] for b in bounds]), torch.cat([b[1] for b in bounds])
+
+    def _cached(self, name: str, compute: Callable[[], Any]) -> Any:
+        """``compute()``, kept until the weights change (in place, by ``load_state_dict``,
+        ``.to()`` or :meth:`update`)."""
         key = tuple(
-            (p.weights.data_ptr(), p.weights._version, p.weights.device) for p in self.psoms
+            (p.weights.data_ptr(), p.weights._version, p.weights.device, self.position_weight)
+            for p in self.psoms
         )
-        if self._defect is None or self._defect[0] != key:
-            self._defect = (key, max(_orthonormality_defect(p) for p in self.psoms) / 8)
-        return self._defect[1]
+        if name not in self._cache or self._cache[name][0] != key:
+            self._cache[name] = (key, compute())
+        return self._cache[name][1]
+
+    def _root_p(self) -> Tensor:
+        """``(9,)`` square roots of the pose components' weights."""
+        ref = self.psoms[0].weights
+        root_p = torch.ones(POSE_DIM, dtype=ref.dtype, device=ref.device)
+        root_p[:3] = self.position_weight**0.5
+        return root_p
+
+    # ------------------------------------------------------------------ convergence
+    def reach_defect(self) -> float:
+        """How far the model's reach may differ from the arm's, summed over the PSOMs: the
+        larger of an eighth of the largest ``|G - I|`` of a PSOM's rotation columns at the
+        centres of its anchor cells (0.005 at 64 PUMA movements on a Lagrange grid, 3e-7 at
+        512) and its fit's error estimate (:attr:`~torch_psom.fit.FitReport.error_estimate`:
+        rounding for a trigonometric fit of a rigid arm, a quarter of the sensor noise at 512
+        noisy movements). See :meth:`reached`."""
+        return float(self._cached("defect", self._compute_defect))
+
+    def _compute_defect(self) -> float:
+        estimates = [r.error_estimate for r in self.reports] or [0.0] * len(self.psoms)
+        return sum(
+            max(_orthonormality_defect(p) / 8, e)
+            for p, e in zip(self.psoms, estimates, strict=True)
+        )
 
     def reached(
         self, left: Tensor, right: Tensor, residual: Tensor, defect: float, slack: float = 4.0
-    ) -> Tensor:
+    ) -> tuple[Tensor, Tensor]:
         """Whether residuals ``(r,)`` between pose vectors ``left, right: (r, 9)`` mean the
-        target is reached: ``(r,)`` bool.
+        target is reached, and the tolerance they were judged with: ``(r,)`` bool, ``(r,)``.
 
         The interpolated rotation columns are not exactly orthonormal, and no joint values can
         remove the part of the residual that a rigid motion cannot: for small defects it is
@@ -183,221 +361,585 @@ class _LearnedIK(nn.Module):
 
             residual <= slack / 2 * (||G_l - G_r||_F + defect) + 100 eps,
 
-        or when its residual is below ``residual_tolerance``, if that is set. Solves restart
-        targets above ``slack=2`` and report those above ``slack=4`` unconverged.
+        or below ``residual_tolerance``, if that is set. Solves restart targets above
+        ``slack=2`` and report those above ``slack=4`` unconverged.
         """
         if self._given_tolerance is not None:
-            return residual <= self._given_tolerance
-        cols_l, cols_r = left[:, 3:9].unflatten(-1, (2, 3)), right[:, 3:9].unflatten(-1, (2, 3))
-        mismatch = (cols_l @ cols_l.mT - cols_r @ cols_r.mT).flatten(1).norm(dim=-1)
-        eps = torch.finfo(residual.dtype).eps
-        return residual <= slack / 2 * (mismatch + defect) + 100 * eps
+            tolerance = torch.full_like(residual, self._given_tolerance)
+        else:
+            cols_l = left[:, 3:9].unflatten(-1, (2, 3))
+            cols_r = right[:, 3:9].unflatten(-1, (2, 3))
+            mismatch = (cols_l @ cols_l.mT - cols_r @ cols_r.mT).flatten(1).norm(dim=-1)
+            eps = torch.finfo(residual.dtype).eps
+            tolerance = slack / 2 * (mismatch + defect) + 100 * eps
+        return residual <= tolerance, tolerance
 
-    def _bounds(self) -> tuple[Tensor, Tensor]:
-        bounds = [p.bounds() for p in self.psoms]
-        return torch.cat([b[0] for b in bounds]), torch.cat([b[1] for b in bounds])
+    def _cover(self) -> float:
+        """How close the stored poses (anchors) come to every pose of the model's reach, on
+        each side of the relation, summed: the largest distance from the model's pose at the
+        centre of an anchor cell to the nearest anchor's, in the solve's metric."""
+        return float(self._cached("cover", self._compute_cover))
 
-    def _root_p(self) -> Tensor:
-        """``(9,)`` square roots of the pose components' weights."""
+    def _compute_cover(self) -> float:
+        root_p = self._root_p()
+        sides = [self.psoms[:-1], self.psoms[-1:]] if self._right else [self.psoms]
+        total = 0.0
+        for parts in sides:
+            centres = [_cell_centres(p) for p in parts]
+            anchors = _composed_vectors(parts, [p.anchor_points() for p in parts]) * root_p
+            samples = _composed_vectors(parts, centres) * root_p
+            distance = torch.cdist(samples, anchors).amin(-1)  # (S,)
+            total += float(distance.max())
+        return total
+
+    # ------------------------------------------------------------------ solving
+    def solve(
+        self,
+        targets: Tensor,
+        writer: Any = None,
+        *,
+        initial: Tensor | None = None,
+        fk: Callable[[Tensor], Tensor] | None = None,
+        tag: str = "solve",
+        global_step: int = 0,
+        trace: bool = False,
+    ) -> IKResult:
+        """Joint values that reach each target frame.
+
+        Args:
+            targets: ``(..., 4, 4)`` desired end-effector frames (one ``(4, 4)`` frame is a
+                batch of one), in the model's dtype and device.
+            writer: a ``torch.utils.tensorboard.SummaryWriter`` (or anything with its
+                ``add_scalar``/``add_histogram``): logs at ``global_step`` the converged,
+                restarted and per-status fractions, the iterations, histograms of the residuals
+                against the model (and of the errors against the arm, with ``fk``).
+            initial: ``(..., n)`` joints to start from (a controller's previous solution):
+                no start search; further starts only where the target is not reached from it.
+            fk: ``joints (B, n) -> frames (B, 4, 4)``, the true forward kinematics, to log the
+                position (mm) and orientation (deg) errors of the solutions.
+            tag: prefix of the logged series.
+            global_step: the step the series are logged at, so that the solves of a training
+                loop line up (and two solves into one writer do not overlap).
+            trace: also log the residual statistics of every solver iteration of the first
+                start under ``{tag}/trace/`` (steps are iterations; 5 bytes per target and
+                iteration are kept until the solve ends).
+
+        Returns:
+            :class:`IKResult`. A target out of reach gets the closest solution found, with
+            ``converged=False`` and status ``UNREACHABLE``; it is never an exception.
+        """
         ref = self.psoms[0].weights
-        root_p = torch.ones(POSE_DIM, dtype=ref.dtype, device=ref.device)
-        root_p[:3] = self.position_weight**0.5
-        return root_p
+        check_tensor("targets", targets, ("...", 4, 4))
+        flat, batch = flatten_batch(targets, 2)
+        flat = check_frames("targets", flat)
+        check_like("targets", flat, ref, "the model's buffers")
+        start = None
+        if initial is not None:
+            check_tensor("initial", initial, (*batch, self.dof))
+            check_like("initial", initial, ref, "the model's buffers")
+            start = initial.reshape(-1, self.dof)
+        log = SolveLog() if writer is not None and trace else None
+        defect = self.reach_defect()
+        parts = [
+            self._solve_chunk(chunk, defect, log, None if start is None else start[rows])
+            for chunk, rows in zip(
+                flat.split(_SOLVE_CHUNK),
+                torch.arange(flat.shape[0], device=flat.device).split(_SOLVE_CHUNK),
+                strict=True,
+            )
+        ]
+        out = IKResult(*(torch.cat(p) for p in zip(*parts, strict=True)))
+        if writer is not None:
+            write_solve(
+                writer, tag, out, global_step, None if fk is None else (flat, fk(out.joints))
+            )
+            if log is not None:
+                log.write_trace(writer, tag)
+        return IKResult(
+            *(unflatten_batch(getattr(out, f), batch) for f in IKResult.__dataclass_fields__)
+        )
 
-    def _pose_weights(self, psom: PSOM) -> Tensor:
-        """A contiguous copy of the pose components of ``psom``'s reference vectors."""
-        return psom.weights[..., :POSE_DIM].contiguous()
+    def _solve_chunk(
+        self, targets: Tensor, defect: float, log: SolveLog | None, initial: Tensor | None
+    ) -> tuple[Tensor, ...]:
+        """Solve ``targets: (b, 4, 4)``; the fields of :class:`IKResult` in order."""
+        problem = self._problem(targets)
+        b = targets.shape[0]
+        everyone = torch.arange(b, device=targets.device)
+        lower, upper = self._bounds()
+        root_p = self._root_p()
 
+        def residual(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
+            left, right, J, _ = problem.evaluate(x, rows, True)
+            return root_p * (left - right), J  # type: ignore[return-value]
+
+        def judge(x: Tensor, cost: Tensor, rows: Tensor, slack: float) -> tuple[Tensor, Tensor]:
+            left, right, _, _ = problem.evaluate(x, rows, False)
+            return self.reached(left, right, (2 * cost).sqrt(), defect, slack)
+
+        scale = (root_p.square() * (1 + frame_to_vector(targets).square())).sum(-1)
+        floor = rounding_floor(scale)
+        tolerances = default_tolerances(targets.dtype)
+
+        # Out of reach: the closest pair of stored poses is farther apart than the stored poses
+        # cover the reach of the model. Those get a short solve to their closest solution.
+        unreachable = torch.zeros(b, dtype=torch.bool, device=targets.device)
+        cover = _COVER_SAFETY * self._cover()
+        if initial is None:
+            unreachable = problem.closest(everyone).sqrt() > cover
+        hopeless = torch.nonzero(unreachable).squeeze(1)
+        hopeful = torch.nonzero(~unreachable).squeeze(1)
+
+        def starts(rows: Tensor, count: int) -> Tensor:
+            if initial is None:
+                return problem.starts(hopeful[rows], count)
+            first = initial[rows, None]
+            return first if count == 1 else torch.cat([first, problem.starts(rows, count - 1)], 1)
+
+        def solved(result: LMResult) -> Tensor:
+            done = judge(result.x, result.cost, hopeful, 2.0)[0]
+            if initial is not None:  # no search was needed so far: prove the hopeless now
+                lost = torch.nonzero(~done).squeeze(1)
+                if lost.numel() > 0:
+                    far = problem.closest(hopeful[lost]).sqrt() > cover
+                    unreachable[hopeful[lost[far]]] = True
+                    done[lost[far]] = True
+            return done
+
+        def on_hopeful(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
+            return residual(x, hopeful[rows])
+
+        callback = None
+        if log is not None:
+            callback = log.new_chunk(lambda x, cost: judge(x, cost, hopeful, 4.0)[0])
+        x = torch.empty(b, self.dof, dtype=targets.dtype, device=targets.device)
+        cost = torch.empty(b, dtype=targets.dtype, device=targets.device)
+        status = torch.empty(b, dtype=torch.long, device=targets.device)
+        iterations = torch.zeros(b, dtype=torch.long, device=targets.device)
+        restarted = torch.zeros(b, dtype=torch.bool, device=targets.device)
+        if hopeful.numel() > 0:
+            result, again = multistart(
+                on_hopeful, starts, self.starts, solved, lower, upper,
+                cost_tolerance=floor[hopeful], callback=callback,
+                max_iterations=self.max_iterations, **tolerances,
+            )  # fmt: skip
+            x[hopeful], cost[hopeful], status[hopeful] = result.x, result.cost, result.status
+            iterations[hopeful], restarted[hopeful] = result.iterations, again
+        if hopeless.numel() > 0:
+
+            def on_hopeless(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
+                return residual(x, hopeless[rows])
+
+            short = levenberg_marquardt(
+                on_hopeless, problem.starts(hopeless, 1)[:, 0], lower, upper,
+                cost_tolerance=floor[hopeless], max_iterations=_UNREACHABLE_ITERATIONS,
+                **tolerances,
+            )  # fmt: skip
+            x[hopeless], cost[hopeless], status[hopeless] = short.x, short.cost, short.status
+            iterations[hopeless] = short.iterations
+
+        left, right, J, end = problem.evaluate(x, everyone, True)
+        residual_norm = (2 * cost).sqrt()
+        converged, tolerance = self.reached(left, right, residual_norm, defect)
+        # Pressing on the learned ranges: a joint on a bound that the gradient pushes outward.
+        g = (J.mT @ (root_p * (left - right))[..., None])[..., 0]  # type: ignore[union-attr]
+        pressing = (((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))).any(-1)
+        why = torch.where(
+            unreachable | pressing,
+            int(IKStatus.UNREACHABLE),
+            torch.where(
+                status == Status.MAX_ITERATIONS,
+                int(IKStatus.ITERATION_LIMIT),
+                int(IKStatus.STALLED),
+            ),
+        )
+        why = torch.where(converged, int(IKStatus.CONVERGED), why)
+        model = vector_to_frame(left)
+        if end is not None:  # composite: F = F_Ic (F^-1 F_Ic)^-1
+            model = model @ invert_frames(vector_to_frame(end))
+        position_mm, orientation_deg = frame_errors(model, targets)
+        return (
+            x, converged, why, position_mm, orientation_deg, residual_norm, tolerance,
+            iterations, restarted,
+        )  # fmt: skip
+
+    def _problem(self, targets: Tensor) -> _Problem:
+        """Residuals, starts and the closest pairs' distances for ``targets: (b, 4, 4)``."""
+        psoms = self.psoms
+        columns = self._columns()
+        weights = [p.weights[..., :POSE_DIM].contiguous() for p in psoms]
+        left_parts = len(psoms) - 1 if self._right else len(psoms)
+        goal = frame_to_vector(targets)  # (b, 9)
+
+        def evaluate(
+            x: Tensor, rows: Tensor, jacobian: bool
+        ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+            outs = [
+                p._evaluate(x[:, c], jacobian=jacobian, weights=w)  # (r, 1 + m_j, 9)
+                for p, c, w in zip(psoms, columns, weights, strict=True)
+            ]
+            left = outs[0][:, 0]
+            slopes = [outs[0][:, 1:]] if jacobian else []
+            for out in outs[1:left_parts]:  # N_1 ... N_c, composed left to right
+                before = torch.cat(slopes, 1) if jacobian else None
+                left, d_before, d_part = compose_vectors(
+                    left, out[:, 0], before, out[:, 1:] if jacobian else None
+                )
+                slopes = [d_before, d_part] if jacobian else []  # type: ignore[list-item]
+            if not self._right:
+                J = torch.cat(slopes, 1).mT * self._root_p()[:, None] if jacobian else None
+                return left, goal[rows], J, None
+            T = targets[rows]
+            end = outs[-1]
+            right = transform_vectors(T, end[:, 0])  # the last PSOM moved by the target
+            J = None
+            if jacobian:
+                moved = transform_vectors(T[:, None], end[:, 1:], translate=False)
+                J = torch.cat([*slopes, -moved], 1).mT * self._root_p()[:, None]  # (r, 9, n)
+            return left, right, J, end[:, 0]
+
+        index = self._cached("search", self._search_index)
+        scaled = targets.to(dtype=index.a.dtype, copy=True)
+        scaled[:, :3, 3] *= self._root_p()[:3].to(index.a.dtype)
+        points = [self._cached("left_points", lambda: _product_points(psoms[:left_parts]))]
+        if self._right:
+            points.append(psoms[-1].anchor_points())
+        best: list[tuple[Tensor, Tensor, Tensor]] = []  # every target's closest pair, once
+
+        def search(rows: Tensor, count: int) -> tuple[Tensor, Tensor, Tensor]:
+            if count > 1:
+                return index.search(scaled[rows], count)
+            if not best:
+                best.append(index.search(scaled, 1))
+            return best[0][0][rows], best[0][1][rows], best[0][2][rows]
+
+        def starts(rows: Tensor, count: int) -> Tensor:
+            pairs = search(rows, count)[: len(points)]  # (r, count') per side
+            return torch.cat([p[i] for p, i in zip(points, pairs, strict=True)], -1)
+
+        def closest(rows: Tensor) -> Tensor:
+            return search(rows, 1)[2][:, 0].to(targets.dtype)
+
+        return _Problem(evaluate, starts, closest)
+
+    def _search_index(self) -> PairIndex:
+        """The start search over the stored poses (anchors), positions scaled as in the cost.
+        It scores in float32 for float64 models (it is memory-bound; its start pairs match
+        float64's for all 10^4 PUMA targets tried, and the solve refines in the model's dtype)."""
+        psoms = self.psoms
+        ref = psoms[0].weights
+        search = torch.float32 if ref.dtype == torch.float64 else ref.dtype
+        scale = torch.ones(POSE_DIM, dtype=ref.dtype, device=ref.device)
+        scale[:3] = self.position_weight**0.5
+        left_parts = len(psoms) - 1 if self._right else len(psoms)
+        left = _composed_vectors(
+            psoms[:left_parts], [p.anchor_points() for p in psoms[:left_parts]]
+        )
+        if self._right:
+            right = psoms[-1].anchor_values()[:, :POSE_DIM]
+        else:  # nothing on the right: the identity, moved by the target, is the target
+            right = frame_to_vector(torch.eye(4, dtype=ref.dtype, device=ref.device))[None]
+        return PairIndex.of_grids((left * scale).to(search), (right * scale).to(search))
+
+    # ------------------------------------------------------------------ measuring
+    def forward_frames(self, joints: Tensor) -> Tensor:
+        """The learned forward kinematics: the model's end frame at ``joints: (..., n)``:
+        ``(..., 4, 4)`` (rotations orthonormalised from the pose vectors)."""
+        flat, batch = flatten_batch(self._check_joints("joints", joints), 1)
+        frames = self._part_frames(flat)
+        return unflatten_batch(_end_frame(frames, self._right), batch)
+
+    def _part_frames(self, joints: Tensor) -> list[Tensor]:
+        """Each PSOM's output as orthonormal frames ``(M, 4, 4)`` at ``joints: (M, n)``."""
+        return [
+            vector_to_frame(p(joints[:, c])[:, :POSE_DIM])
+            for p, c in zip(self.psoms, self._columns(), strict=True)
+        ]
+
+    def validate(
+        self, joints: Tensor, end_poses: Tensor, mid_poses: Tensor | None = None
+    ) -> Validation:
+        """How far the learned model is from the arm, on held-out movements.
+
+        The movements may be any joint values inside the learned ranges (not a grid): hold out
+        some of a log, or move the arm to random poses. On a coarse model of the PUMA's
+        enlarged workspace (64 movements) the mean this reports from 300 random movements is
+        within a factor 1.5 of the true mean IK error on random targets, so it answers what
+        ``converged`` cannot: how good the model is.
+
+        Args:
+            joints: ``(M, n)`` joint values of the movements.
+            end_poses: ``(M, 4, 4)`` the measured end-effector frames ``F``.
+            mid_poses: ``(M, 4, 4)`` (one cut) or ``(M, c, 4, 4)`` the measured ``F_I``: also
+                judge each virtual robot against its measured output.
+
+        Returns:
+            :class:`Validation`: per movement ``position_mm (M,)`` and ``orientation_deg (M,)``
+            of the model's end frame against ``F``, and their statistics.
+        """
+        joints = check_tensor("joints", joints, (None, self.dof))
+        check_like("joints", joints, self.psoms[0].weights, "the model's buffers")
+        self._check_inside(joints)
+        M = joints.shape[0]
+        F = check_frames("end_poses", end_poses, M)
+        check_like("end_poses", F, joints, "joints")
+        frames = self._part_frames(joints)
+        position_mm, orientation_deg = frame_errors(_end_frame(frames, self._right), F)
+        parts = []
+        if mid_poses is not None:
+            measured = self._part_outputs(F, self._check_mid(mid_poses, M, joints))
+            parts = [frame_errors(a, b) for a, b in zip(frames, measured, strict=True)]
+        return Validation(position_mm, orientation_deg, parts)
+
+    def _check_joints(self, name: str, joints: Tensor) -> Tensor:
+        check_tensor(name, joints, ("...", self.dof))
+        check_like(name, joints, self.psoms[0].weights, "the model's buffers")
+        return joints
+
+    def _check_inside(self, joints: Tensor) -> None:
+        """Refuse joint values outside the learned ranges, naming the first."""
+        lower, upper = self._bounds()
+        slack = _RANGE_SLACK * (upper - lower)
+        outside = (joints < lower - slack) | (joints > upper + slack)
+        if bool(outside.any()):
+            row, j = (int(v) for v in torch.nonzero(outside)[0])
+            raise ValueError(
+                f"joints: row {row} has joint {j + 1} = {float(joints[row, j]):.6g}, outside the "
+                f"learned range [{float(lower[j]):.6g}, {float(upper[j]):.6g}] "
+                f"({int(outside.any(-1).sum())} row(s) outside)"
+            )
+
+    def _check_mid(self, mid_poses: Tensor, M: int, joints: Tensor) -> Tensor:
+        """``F_I`` as ``(M, c, 4, 4)``, checked."""
+        cuts = len(self.psoms) - 1 if self._right else 0
+        if cuts == 0:
+            raise ValueError("mid_poses: a ClassicIK has no cut points; give end_poses only")
+        shape: tuple[int, ...] = (M, 4, 4) if cuts == 1 and mid_poses.ndim == 3 else (M, cuts, 4, 4)
+        check_tensor("mid_poses", mid_poses, shape)
+        check_like("mid_poses", mid_poses, joints, "joints")
+        flat = check_frames("mid_poses", mid_poses.reshape(-1, 4, 4))
+        return flat.reshape(M, cuts, 4, 4)
+
+    def _part_outputs(self, F: Tensor, F_I: Tensor) -> list[Tensor]:
+        """What each virtual robot outputs, from measured ``F (M, 4, 4)`` and ``F_I (M, c, 4,
+        4)``: ``F_I1``, ``F_Ij^-1 F_I(j+1)``, ..., ``F^-1 F_Ic`` (``F`` alone for the classic)."""
+        if not self._right:
+            return [F]
+        cuts = F_I.shape[1]
+        outs = [F_I[:, 0]]
+        outs += [invert_frames(F_I[:, j]) @ F_I[:, j + 1] for j in range(cuts - 1)]
+        outs.append(invert_frames(F) @ F_I[:, -1])
+        return outs
+
+    # ------------------------------------------------------------------ online updates
+    def update(
+        self,
+        joints: Tensor,
+        end_poses: Tensor,
+        mid_poses: Tensor | None = None,
+        *,
+        forget: float = 1.0,
+    ) -> Self:
+        """Fold new movements into the fitted model, in place (recursive least squares).
+
+        With ``forget=1.0`` a fit followed by an update equals one fit on the union with the
+        same basis (the same learned forward map to rounding). ``forget < 1`` scales the old
+        information down first, so a model follows an arm that drifts; ``forget=0.0`` keeps
+        only the new movements. The basis, ranges and settings stay as fitted.
+
+        Args:
+            joints: ``(M, n)`` joint values, inside the learned ranges.
+            end_poses: ``(M, 4, 4)`` measured ``F``.
+            mid_poses: ``(M, 4, 4)`` or ``(M, c, 4, 4)`` measured ``F_I`` (CompositeIK).
+            forget: in ``[0, 1]``.
+
+        Raises:
+            ValueError: a model without factors (more than
+                :data:`~torch_psom.fit.MAX_FACTOR` basis functions, or built by hand), joints
+                outside the ranges, or bad shapes and frames.
+        """
+        if not (isinstance(forget, (int, float)) and 0.0 <= forget <= 1.0):
+            raise ValueError(f"forget: expected a number in [0, 1], got {forget!r}")
+        joints = check_tensor("joints", joints, (None, self.dof))
+        check_like("joints", joints, self.psoms[0].weights, "the model's buffers")
+        self._check_inside(joints)
+        M = joints.shape[0]
+        F = check_frames("end_poses", end_poses, M)
+        check_like("end_poses", F, joints, "joints")
+        if not self._right:
+            F_I = F[:, None]
+        elif mid_poses is None:
+            raise ValueError("mid_poses: a CompositeIK learns from F_I too: give it")
+        else:
+            F_I = self._check_mid(mid_poses, M, joints)
+        outputs = self._part_outputs(F, F_I)
+        for j, (psom, c, measured) in enumerate(
+            zip(self.psoms, self._columns(), outputs, strict=True)
+        ):
+            factor = getattr(self, f"factor_{j}")
+            if factor.numel() == 0:
+                raise ValueError(
+                    f"update: PSOM {j + 1} keeps no least-squares factor (it has {psom.size} "
+                    "basis functions, or was not built by fit): refit on all movements instead"
+                )
+            ridge = self.reports[j].ridge if self.reports else 0.0
+            folded = fold(factor, psom.design(joints[:, c]), frame_to_vector(measured), forget)
+            factor.copy_(folded)
+            psom.weights.copy_(refit(factor, psom.size, ridge).reshape(psom.weights.shape))
+            if self.reports:
+                self.reports[j].movements = forget * self.reports[j].movements + M
+        return self
+
+    # ------------------------------------------------------------------ state and files
     def get_extra_state(self) -> dict[str, Any]:
-        """The settings, carried by ``state_dict()``."""
+        """The settings, joint types and fit reports, carried by ``state_dict()``."""
         return {
             "position_weight": self.position_weight,
             "starts": self.starts,
             "max_iterations": self.max_iterations,
             "residual_tolerance": self._given_tolerance,
+            "joint_types": list(self.joint_types),
+            "reports": [r.to_dict() for r in self.reports],
         }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
-        """Restore the settings of :meth:`get_extra_state`."""
+        """Restore what :meth:`get_extra_state` returned."""
         self.position_weight = float(state["position_weight"])
         self.starts = int(state["starts"])
         self.max_iterations = int(state["max_iterations"])
         self._given_tolerance = state["residual_tolerance"]
+        self.joint_types = list(state.get("joint_types", self.joint_types))
+        self.reports = [FitReport.from_dict(r) for r in state.get("reports", [])]
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
+        # Factors are as large as their PSOM's basis allows: take the saved size.
+        for j in range(len(self.psoms)):
+            key = f"{prefix}factor_{j}"
+            if key in state_dict:
+                setattr(self, f"factor_{j}", torch.empty_like(state_dict[key]))
+        super()._load_from_state_dict(state_dict, prefix, *args)
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the model to ``path``: the PSOMs' nodes, reference vectors and ``local``, the
-        settings, the model's kind and a format version, as plain tensors and numbers that
-        ``torch.load(weights_only=True)`` reads.
-
-        The file is written next to ``path`` under a temporary name, flushed to disk and then
-        renamed over ``path``: a crash mid-save leaves any previous model there intact.
-        """
-        path = Path(path)
-        psoms = [
-            {
-                "nodes": [a.detach().cpu() for a in p.nodes],
-                "weights": p.weights.detach().cpu(),
-                "local": p.local,
-            }
-            for p in self.psoms
-        ]
-        settings = self.get_extra_state()
-        content = {
-            "format": FILE_FORMAT,
-            "version": FILE_VERSION,
-            "kind": type(self).__name__,
-            "psoms": psoms,
-            "settings": settings,
-            "sha256": _checksum(psoms, settings),
+        """Write the model to ``path`` (:mod:`torch_psom.io`, format version 2): per PSOM its
+        bases, reference vectors, fit report and factor, and the joint types and settings, as
+        plain tensors and numbers that ``torch.load(weights_only=True)`` reads. A crash
+        mid-save leaves any previous model there intact."""
+        body = {
+            "psoms": [
+                {
+                    "bases": [b.config() for b in p.axes],
+                    "weights": p.weights.detach().cpu(),
+                    "factor": getattr(self, f"factor_{j}").detach().cpu(),
+                }
+                for j, p in enumerate(self.psoms)
+            ],
+            "state": self.get_extra_state(),
         }
-        path.parent.mkdir(parents=True, exist_ok=True)
-        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        try:
-            with os.fdopen(handle, "wb") as f:
-                torch.save(content, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(temporary, path)
-        except BaseException:
-            Path(temporary).unlink(missing_ok=True)
-            raise
-        return path
+        return io.write(path, type(self).__name__, body)
+
+    @classmethod
+    def _build(cls, psoms: list[PSOM], **options: Any) -> Self:
+        """The model of these PSOMs (each class takes them its own way)."""
+        raise NotImplementedError
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> Self:
-        """A model written by :meth:`save`, onto ``map_location``; its solutions are
-        bit-identical to the saved model's.
+        """A model written by :meth:`save` (format version 1 or 2), onto ``map_location``;
+        its solutions are bit-identical to the saved model's.
 
         Raises:
             ValueError: the file is missing, truncated or corrupted, is not a torch-psom model,
                 holds another kind of model (a ClassicIK file given to ``CompositeIK.load``),
                 or was written by a newer version of the format.
         """
-        path = Path(path)
-        if not path.is_file():
-            raise ValueError(f"path: no model file at {str(path)!r}")
+        version, body = io.read(path, cls.__name__, "cpu")
         try:
-            content = torch.load(path, map_location=map_location, weights_only=True)
-        except Exception as error:  # torch raises many kinds for bad bytes
-            raise ValueError(
-                f"path: {str(path)!r} is not a readable torch-psom model file (truncated, "
-                f"corrupted or another kind of file): {type(error).__name__}: {error}"
-            ) from None
-        if not isinstance(content, dict) or content.get("format") != FILE_FORMAT:
-            raise ValueError(f"path: {str(path)!r} is a torch file but not a torch-psom model")
-        version = content.get("version")
-        if not isinstance(version, int) or not 1 <= version <= FILE_VERSION:
-            raise ValueError(
-                f"path: {str(path)!r} has format version {version!r}; this torch-psom reads "
-                f"versions up to {FILE_VERSION}: upgrade torch-psom to load it"
-            )
-        if content.get("kind") != cls.__name__:
-            raise ValueError(
-                f"path: {str(path)!r} holds a {content.get('kind')!r}, not a {cls.__name__}; "
-                f"load it with {content.get('kind')}.load"
-            )
-        try:
-            intact = content["sha256"] == _checksum(content["psoms"], content["settings"])
-            if not intact:
-                raise ValueError("its checksum does not match its contents (corrupted)")
-            psoms = [PSOM(p["nodes"], p["weights"], p["local"]) for p in content["psoms"]]
-            model = cls(*psoms, **content["settings"])
+            if version == 1:  # Lagrange nodes; reference vectors (pose, then the joints)
+                psoms = [
+                    PSOM(p["nodes"], p["weights"][..., :POSE_DIM], p["local"])
+                    for p in body["psoms"]
+                ]
+                model = cls._build(psoms, **body["settings"])
+            else:
+                psoms, factors = [], []
+                for p in body["psoms"]:
+                    dtype = p["weights"].dtype
+                    bases = [basis_from_config(c, dtype) for c in p["bases"]]
+                    psoms.append(PSOM(bases, p["weights"]))
+                    factors.append(p["factor"])
+                state = body["state"]
+                settings = {k: state[k] for k in Settings.__annotations__}
+                model = cls._build(
+                    psoms,
+                    reports=[FitReport.from_dict(r) for r in state["reports"]] or None,
+                    factors=factors,
+                    joint_types=state["joint_types"],
+                    **settings,
+                )
         except (KeyError, TypeError, ValueError, AttributeError) as error:
             raise ValueError(f"path: {str(path)!r} holds an inconsistent model: {error}") from None
         return model.to(map_location)
 
-    def solve(
-        self,
-        targets: Tensor,
-        writer: Any = None,
-        *,
-        fk: Callable[[Tensor], Tensor] | None = None,
-        tag: str = "solve",
-    ) -> IKResult:
-        """Joint values that reach each target frame.
 
-        Args:
-            targets: ``(B, 4, 4)`` desired end-effector frames, in the model's dtype and device.
-            writer: a ``torch.utils.tensorboard.SummaryWriter`` (or anything with its
-                ``add_scalar``/``add_histogram``); logs per iteration the mean, median and max
-                residual and the fraction converged, and at the end histograms of the residuals
-                (and of the errors, with ``fk``). Keeps 5 bytes per target and iteration.
-            fk: ``joints (B, n) -> frames (B, 4, 4)``, the true forward kinematics, to log the
-                position (mm) and orientation (deg) errors of the solutions.
-            tag: prefix of the logged series.
+def _end_frame(frames: list[Tensor], right: bool) -> Tensor:
+    """The end frame from the PSOMs' output frames: ``F_I1 (F_I1^-1 F_I2) ... (F^-1 F_Ic)^-1``,
+    or the classic PSOM's own."""
+    out = frames[0]
+    for f in frames[1 : len(frames) - 1 if right else len(frames)]:
+        out = out @ f
+    return out @ invert_frames(frames[-1]) if right else out
 
-        Returns:
-            :class:`IKResult`. A target out of reach gets the closest solution found, with
-            ``converged=False``; it is never an exception.
-        """
-        ref = self.psoms[0].weights
-        targets = check_frames("targets", targets)
-        check_like("targets", targets, ref, "the model's buffers")
-        log = SolveLog() if writer is not None else None
-        defect = self.reach_defect()
-        parts = [self._solve_chunk(chunk, defect, log) for chunk in targets.split(_SOLVE_CHUNK)]
-        joints, converged, residual, iterations, restarted = (
-            torch.cat(p) for p in zip(*parts, strict=True)
+
+def _product_points(psoms: Sequence[PSOM]) -> Tensor:
+    """The joints of every combination of the PSOMs' anchors, first PSOM slowest:
+    ``(A_1 ... A_k, m_1 + ... + m_k)``."""
+    points = psoms[0].anchor_points()
+    for p in psoms[1:]:
+        more = p.anchor_points()
+        points = torch.cat(
+            [points.repeat_interleave(more.shape[0], 0), more.repeat(points.shape[0], 1)], 1
         )
-        out = IKResult(joints, converged, residual, iterations)
-        if writer is not None and log is not None:
-            log.write(writer, tag, out, restarted, None if fk is None else (targets, fk(joints)))
-        return out
+    return points
 
-    def _solve_chunk(
-        self, targets: Tensor, defect: float, log: SolveLog | None
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        """Solve ``targets: (b, 4, 4)``: joints, converged, residual, iterations, restarted."""
-        problem = self._problem(targets)
-        everyone = torch.arange(targets.shape[0], device=targets.device)
 
-        def reached(x: Tensor, cost: Tensor, slack: float = 4.0) -> Tensor:
-            residual = (2 * cost).sqrt()
-            return self.reached(*problem.compared(x, everyone), residual, defect, slack)
+def _composed_vectors(psoms: Sequence[PSOM], points: Sequence[Tensor]) -> Tensor:
+    """The pose vectors of ``N_1 ... N_k`` over every combination of the points ``(S_j, m_j)``
+    of each PSOM, first PSOM slowest: ``(S_1 ... S_k, 9)``."""
+    out = psoms[0](points[0])[:, :POSE_DIM]
+    for p, s in zip(psoms[1:], points[1:], strict=True):
+        more = p(s)[:, :POSE_DIM]
+        out = compose_vectors(
+            out.repeat_interleave(more.shape[0], 0), more.repeat(out.shape[0], 1)
+        )[0]
+    return out
 
-        root_p = self._root_p()
-        scale = (root_p.square() * (1 + frame_to_vector(targets).square())).sum(-1)
-        lower, upper = self._bounds()
-        result, restarted = multistart(
-            problem.residual,
-            problem.starts,
-            self.starts,
-            lambda r: reached(r.x, r.cost, slack=2.0),
-            lower,
-            upper,
-            cost_tolerance=rounding_floor(scale),
-            callback=None if log is None else log.new_chunk(targets.shape[0], reached),
-            max_iterations=self.max_iterations,
-            **default_tolerances(targets.dtype),
-        )
-        converged = reached(result.x, result.cost)
-        residual = (2 * result.cost).sqrt()
-        return result.x, converged, residual, result.iterations, restarted
+
+def _cell_centres(psom: PSOM) -> Tensor:
+    """The centres of the anchor grid's cells (at most 16 per axis): ``(S, m)``."""
+    centres = []
+    for a in psom.anchor_axes():
+        mid = (a[1:] + a[:-1]) / 2
+        centres.append(mid[torch.linspace(0, mid.shape[0] - 1, min(mid.shape[0], 16)).long()])
+    return grid_points(centres).reshape(-1, psom.dim)
 
 
 def _orthonormality_defect(psom: PSOM) -> float:
     """Largest ``|[y z]^T [y z] - I|`` of the interpolated rotation columns at the centres of
-    the grid cells (at most 16 per axis)."""
-    centres = []
-    for a in psom.nodes:
-        mid = (a[1:] + a[:-1]) / 2
-        centres.append(mid[torch.linspace(0, mid.shape[0] - 1, min(mid.shape[0], 16)).long()])
-    s = grid_points(centres).reshape(-1, psom.dim)
-    columns = psom(s)[:, 3:9].unflatten(-1, (2, 3))  # (N, 2, 3): y and z
+    the anchor grid's cells."""
+    columns = psom(_cell_centres(psom))[:, 3:9].unflatten(-1, (2, 3))  # (N, 2, 3): y and z
     eye = torch.eye(2, dtype=columns.dtype, device=columns.device)
     return float((columns @ columns.mT - eye).abs().amax())
 
 
-def _checksum(psoms: list[dict[str, Any]], settings: dict[str, Any]) -> str:
-    """SHA-256 of a saved model's tensors (dtype, shape and bytes), LPSOM sizes and settings."""
-    digest = hashlib.sha256()
-    for p in psoms:
-        for t in [*p["nodes"], p["weights"]]:
-            digest.update(f"{t.dtype}{tuple(t.shape)}".encode())
-            digest.update(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
-        digest.update(repr(p["local"]).encode())
-    digest.update(repr(sorted(settings.items())).encode())
-    return digest.hexdigest()
+def _check_psom(name: str, psom: object) -> PSOM:
+    if not isinstance(psom, PSOM):
+        raise TypeError(f"{name}: expected a PSOM, got {type(psom).__name__}")
+    if psom.out_features != POSE_DIM:
+        raise ValueError(
+            f"{name}: expected reference vectors of {POSE_DIM} components (a pose vector: "
+            f"position, then the last two rotation columns), got {psom.out_features}"
+        )
+    return psom
 
 
 def _check_measurements(
@@ -407,135 +949,270 @@ def _check_measurements(
     M = joints.shape[0]
     checked = {}
     for name, T in frames.items():
-        if isinstance(T, Tensor) and T.ndim == 3 and T.shape[0] != M:
+        if isinstance(T, Tensor) and T.ndim >= 3 and T.shape[0] != M:
             raise ValueError(
                 f"{name}: expected one frame per row of joints ({M}), got {T.shape[0]}"
             )
-        checked[name] = check_frames(name, T, M)
+        if isinstance(T, Tensor) and T.ndim == 4:  # (M, c, 4, 4): several cut points
+            check_tensor(name, T, (M, None, 4, 4))
+            check_frames(name, T.reshape(-1, 4, 4))
+            checked[name] = T
+        else:
+            checked[name] = check_frames(name, T, M)
         check_like(name, checked[name], joints, "joints")
     return joints, checked
 
 
-def _data_vectors(
-    index: Tensor,
-    nodes: list[Tensor],
-    poses: Tensor,
-    joint_numbers: list[int],
-    what: str,
+def _learned_ranges(
+    joints: Tensor, ranges: Tensor | Sequence[Sequence[float]] | None, types: Sequence[str]
 ) -> Tensor:
-    """The PSOM weights ``(q_1, ..., q_m, 9 + m)``: pose vectors averaged per node, then the
-    node's joint values."""
-    pose = grid_mean(index, nodes, frame_to_vector(poses), joint_numbers, what)
-    return torch.cat([pose, grid_points(nodes)], -1)
-
-
-def _check_psom(name: str, psom: object) -> PSOM:
-    if not isinstance(psom, PSOM):
-        raise TypeError(f"{name}: expected a PSOM, got {type(psom).__name__}")
-    if psom.out_features != POSE_DIM + psom.dim:
+    """``(n, 2)``: the given ranges (checked to hold every movement) or the joints' spans."""
+    n = joints.shape[1]
+    if ranges is None:
+        low, high = joints.amin(0), joints.amax(0)
+        flat = torch.nonzero(high <= low)
+        if flat.numel():
+            j = int(flat[0, 0])
+            raise ValueError(
+                f"joints: joint {j + 1} takes one value only ({float(low[j]):.6g}): nothing to "
+                "learn along it"
+            )
+        return torch.stack([low, high], -1)
+    table = torch.as_tensor(ranges, dtype=joints.dtype, device=joints.device)
+    check_tensor("ranges", table, (n, 2))
+    bad = torch.nonzero(table[:, 0] >= table[:, 1])
+    if bad.numel():
+        j = int(bad[0, 0])
+        raise ValueError(f"ranges: expected low < high, got joint {j + 1}: {table[j].tolist()}")
+    slack = _RANGE_SLACK * (table[:, 1] - table[:, 0])
+    outside = (joints < table[:, 0] - slack) | (joints > table[:, 1] + slack)
+    if bool(outside.any()):
+        row, j = (int(v) for v in torch.nonzero(outside)[0])
         raise ValueError(
-            f"{name}: expected reference vectors of {POSE_DIM + psom.dim} components (a pose "
-            f"vector, then the {psom.dim} joints), got {psom.out_features}"
+            f"joints: row {row} has joint {j + 1} = {float(joints[row, j]):.6g}, outside the "
+            f"given range {table[j].tolist()} ({int(outside.any(-1).sum())} row(s) outside)"
         )
-    return psom
+    return table
+
+
+def _types(joint_types: Sequence[str] | None, n: int) -> list[str]:
+    types = ["revolute"] * n if joint_types is None else list(joint_types)
+    if len(types) != n or any(t not in ("revolute", "prismatic") for t in types):
+        raise ValueError(
+            f"joint_types: expected {n} of 'revolute' or 'prismatic' (one per joint), got {types}"
+        )
+    return types
+
+
+def _slice_option(name: str, value: Any, columns: slice, n: int) -> Any:
+    """A per-joint option (a sequence of ``n``) cut to one PSOM's joints; others as they are."""
+    if isinstance(value, (int, float)) or value is None:
+        return value
+    values = list(value)
+    if len(values) != n:
+        raise ValueError(
+            f"{name}: expected an int or {n} values (one per joint), got {len(values)}"
+        )
+    return values[columns]
+
+
+class _Fit(TypedDict, total=False):
+    """The basis options of ``fit`` (see :meth:`CompositeIK.fit`)."""
+
+    basis: str | None
+    degree: int | Sequence[int] | None
+    nodes: int | Sequence[int] | Sequence[Tensor] | None
+    local: int | None
+    ridge: float
+    tolerance: float
+
+
+def _fit_parts(
+    joints: Tensor,
+    outputs: list[Tensor],
+    columns: list[slice],
+    names: list[str],
+    ranges: Tensor,
+    types: list[str],
+    position_weight: float,
+    options: _Fit,
+) -> tuple[list[PSOM], list[FitReport], list[Tensor]]:
+    """Fit one PSOM per virtual robot: joints ``columns[j]`` -> pose vectors of
+    ``outputs[j]``."""
+    n = joints.shape[1]
+    metric = joints.new_ones(POSE_DIM)
+    metric[:3] = position_weight
+    psoms, reports, factors = [], [], []
+    for c, out, name in zip(columns, outputs, names, strict=True):
+        axes = [
+            Axis(types[j], float(ranges[j, 0]), float(ranges[j, 1]), f"joint {j + 1}")
+            for j in range(n)[c]
+        ]
+        for axis in axes:
+            too_wide = axis.kind == "revolute" and axis.high - axis.low > 2 * math.pi + 1e-9
+            if too_wide and options.get("basis") == "lagrange":
+                raise ValueError(
+                    f"ranges: {axis.name} spans {math.degrees(axis.high - axis.low):.0f} deg, "
+                    "more than one turn: a Lagrange basis over it would learn the same poses "
+                    "again and again; learn at most one turn, or use basis='fourier' (periodic)"
+                )
+        fitted = fit_psom(
+            joints[:, c],
+            frame_to_vector(out),
+            axes,
+            what=name,
+            metric=metric,
+            basis=options.get("basis"),
+            degree=_slice_option("degree", options.get("degree"), c, n),
+            nodes_=_slice_option("nodes", options.get("nodes"), c, n),
+            local=options.get("local"),
+            ridge=float(options.get("ridge", 0.0)),
+            tolerance=float(options.get("tolerance", 1e-6)),
+        )
+        psoms.append(fitted.psom)
+        reports.append(fitted.report)
+        factors.append(fitted.factor)
+    return psoms, reports, factors
 
 
 class ClassicIK(_LearnedIK):
-    """Algorithm 1: one PSOM over all ``n`` joints, data vectors ``(pose of F, joints)``.
+    """Algorithm 1: one PSOM over all ``n`` joints mapping them to the end pose ``F``.
 
     Args:
-        psom: a PSOM over the ``n`` joints with reference vectors ``(q_1, ..., q_n, 9 + n)``.
+        psom: a PSOM over the ``n`` joints with pose-vector reference vectors
+            ``(P_1, ..., P_n, 9)``.
+        reports, factors, joint_types: see :class:`_LearnedIK` (set by :meth:`fit`).
         settings: see :class:`Settings`.
 
     Build from measurements with :meth:`fit`.
     """
 
-    def __init__(self, psom: PSOM, **settings: Unpack[Settings]) -> None:
-        super().__init__(**settings)
-        self.psom = _check_psom("psom", psom)
+    def __init__(
+        self,
+        psom: PSOM,
+        *,
+        reports: Sequence[FitReport] | None = None,
+        factors: Sequence[Tensor] | None = None,
+        joint_types: Sequence[str] | None = None,
+        **settings: Unpack[Settings],
+    ) -> None:
+        super().__init__(
+            [_check_psom("psom", psom)], reports=reports, factors=factors,
+            joint_types=joint_types, **settings,
+        )  # fmt: skip
 
     @property
-    def psoms(self) -> tuple[PSOM, ...]:
-        return (self.psom,)
+    def psom(self) -> PSOM:
+        """The PSOM over all joints."""
+        return self.psoms[0]
+
+    @classmethod
+    def _build(cls, psoms: list[PSOM], **options: Any) -> Self:
+        (psom,) = psoms
+        return cls(psom, **options)
+
+    @property
+    def fit_report(self) -> FitReport | None:
+        """How the PSOM was fitted: the basis chosen and the leave-one-out errors."""
+        return self.reports[0] if self.reports else None
 
     @classmethod
     def fit(
         cls,
         joints: Tensor,
         end_poses: Tensor,
-        local: int | None = None,
         *,
-        tolerance: float = 1e-6,
-        **settings: Unpack[Settings],
+        ranges: Tensor | Sequence[Sequence[float]] | None = None,
+        joint_types: Sequence[str] | None = None,
+        **options: Unpack[_FitAndSettings],
     ) -> ClassicIK:
-        """Learn from movements on a full grid of the ``n`` joints.
+        """Learn from movements of the arm: any set of them (a full grid, a grid with repeats
+        or gaps, scattered movements), the end frame measured in each.
 
         Args:
-            joints: ``(M, n)`` the joint values of the movements, rows in any order.
+            joints: ``(M, n)`` joint values of the movements, rows in any order.
             end_poses: ``(M, 4, 4)`` the measured end-effector frames ``F``.
-            local: ``None`` for a whole-grid PSOM, ``n'`` for an LPSOM (the paper: 4).
-            tolerance: joint values closer than this (radians) are one grid node.
-            settings: see :class:`Settings`.
+            ranges: ``(n, 2)`` the learned ranges; the joints' spans if None.
+            joint_types: ``"revolute"``/``"prismatic"`` per joint; all revolute if None.
+            options: the basis (see :meth:`CompositeIK.fit`) and :class:`Settings`.
 
         Raises:
-            ValueError: the rows do not form a full grid (naming the joint and values at
-                fault), or bad shapes and frames.
+            ValueError: too few or badly placed movements for the basis, bad shapes and frames.
         """
         joints, frames = _check_measurements(joints, {"end_poses": end_poses})
-        nodes, index = find_nodes(joints, tolerance)
-        numbers = list(range(1, joints.shape[1] + 1))
-        weights = _data_vectors(index, nodes, frames["end_poses"], numbers, "the joint grid")
-        return cls(PSOM(nodes, weights, local), **settings)
-
-    def _problem(self, targets: Tensor) -> _Problem:
-        psom, n = self.psom, self.dof
-        W = self._pose_weights(psom)
-        root_p = self._root_p()
-        goal = frame_to_vector(targets)  # (b, 9)
-
-        def residual(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
-            T = psom._evaluate(x, jacobian=True, weights=W)  # (r, 1 + n, 9)
-            return root_p * (T[:, 0] - goal[rows]), root_p[:, None] * T[:, 1:].mT
-
-        def compared(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
-            return psom._evaluate(x, jacobian=False, weights=W)[:, 0], goal[rows]
-
-        p = torch.cat([root_p.square(), root_p.new_zeros(n)])
-        query = torch.cat([goal, goal.new_zeros(goal.shape[0], n)], -1)
-
-        def starts(rows: Tensor, count: int) -> Tensor:
-            return psom.node_coordinates(psom._nearest_nodes(query[rows], p, count)[0])
-
-        return _Problem(residual, starts, compared)
+        n = joints.shape[1]
+        types = _types(joint_types, n)
+        table = _learned_ranges(joints, ranges, types)
+        fit_options, settings = _split_options(options)
+        weight = float(settings.get("position_weight", 4.0))
+        psoms, reports, factors = _fit_parts(
+            joints, [frames["end_poses"]], [slice(0, n)], ["the arm"], table, types,
+            weight, fit_options,
+        )  # fmt: skip
+        return cls(psoms[0], reports=reports, factors=factors, joint_types=types, **settings)
 
 
 class CompositeIK(_LearnedIK):
-    """Algorithm 2: the arm cut at link ``k`` into virtual robots A and B, one PSOM each.
+    """Algorithm 2: the arm cut at links ``k_1 < ... < k_c`` into ``c + 1`` virtual robots,
+    one PSOM each.
 
     Args:
-        psom_a: NA over joints ``1..k``, reference vectors ``(..., 9 + k)``: pose of ``F_I``,
-            then the joints.
-        psom_b: NB over joints ``k+1..n``, reference vectors ``(..., 9 + n - k)``: pose of
-            ``F^-1 F_I``, then the joints.
+        psoms: the PSOMs in joint order, pose-vector reference vectors ``(..., 9)``: the first
+            maps joints ``1..k_1`` to ``F_I1``, middle ones ``k_j+1..k_(j+1)`` to
+            ``F_Ij^-1 F_I(j+1)``, the last ``k_c+1..n`` to ``F^-1 F_Ic``.
+        reports, factors, joint_types: see :class:`_LearnedIK` (set by :meth:`fit`).
         settings: see :class:`Settings`.
 
     Build from measurements with :meth:`fit`.
     """
 
-    def __init__(self, psom_a: PSOM, psom_b: PSOM, **settings: Unpack[Settings]) -> None:
-        super().__init__(**settings)
-        self.psom_a = _check_psom("psom_a", psom_a)
-        self.psom_b = _check_psom("psom_b", psom_b)
-        check_like("psom_b.weights", psom_b.weights, psom_a.weights, "psom_a.weights")
+    _right = True
+
+    def __init__(
+        self,
+        *psoms: PSOM,
+        reports: Sequence[FitReport] | None = None,
+        factors: Sequence[Tensor] | None = None,
+        joint_types: Sequence[str] | None = None,
+        **settings: Unpack[Settings],
+    ) -> None:
+        if len(psoms) < 2:
+            raise ValueError(f"psoms: expected at least 2 PSOMs (one cut), got {len(psoms)}")
+        checked = [_check_psom(f"psoms[{j}]", p) for j, p in enumerate(psoms)]
+        for j, p in enumerate(checked[1:], start=1):
+            check_like(f"psoms[{j}].weights", p.weights, checked[0].weights, "psoms[0].weights")
+        super().__init__(
+            checked, reports=reports, factors=factors, joint_types=joint_types, **settings
+        )
+
+    @classmethod
+    def _build(cls, psoms: list[PSOM], **options: Any) -> Self:
+        return cls(*psoms, **options)
 
     @property
-    def psoms(self) -> tuple[PSOM, ...]:
-        return (self.psom_a, self.psom_b)
+    def psom_a(self) -> PSOM:
+        """The first virtual robot's PSOM (joints ``1..k_1``)."""
+        return self.psoms[0]
+
+    @property
+    def psom_b(self) -> PSOM:
+        """The last virtual robot's PSOM (joints ``k_c+1..n``)."""
+        return self.psoms[-1]
+
+    @property
+    def cuts(self) -> tuple[int, ...]:
+        """The links cut, ``(k_1, ..., k_c)``."""
+        return tuple(c.stop for c in self._columns()[:-1])
 
     @property
     def k(self) -> int:
-        """The number of joints of virtual robot A."""
-        return self.psom_a.dim
+        """The number of joints of the first virtual robot (the single cut's ``k``)."""
+        return self.cuts[0]
+
+    @property
+    def fit_reports(self) -> list[FitReport]:
+        """How each PSOM was fitted: the basis chosen and the leave-one-out errors."""
+        return list(self.reports)
 
     @classmethod
     def fit(
@@ -543,85 +1220,102 @@ class CompositeIK(_LearnedIK):
         joints: Tensor,
         end_poses: Tensor,
         mid_poses: Tensor,
-        k: int,
-        local: int | None = None,
+        k: int | None = None,
         *,
-        tolerance: float = 1e-6,
-        **settings: Unpack[Settings],
+        cuts: Sequence[int] | None = None,
+        ranges: Tensor | Sequence[Sequence[float]] | None = None,
+        joint_types: Sequence[str] | None = None,
+        **options: Unpack[_FitAndSettings],
     ) -> CompositeIK:
-        """Learn both virtual robots from movements of the real arm.
+        """Learn every virtual robot from movements of the real arm: any set of them (a paired
+        grid, with repeats or gaps, jittered, scattered), ``F`` and ``F_I`` measured in each.
 
         Args:
-            joints: ``(M, n)`` joint values of the movements, rows in any order; joints
-                ``1..k`` must run through a full grid and so must joints ``k+1..n``
-                (:func:`torch_psom.plan.paired_grid` plans the fewest such movements).
-                Repeated nodes are averaged.
+            joints: ``(M, n)`` joint values of the movements, rows in any order.
             end_poses: ``(M, 4, 4)`` the measured end-effector frames ``F``.
             mid_poses: ``(M, 4, 4)`` the measured frames ``F_I`` of the point ``I`` on link
-                ``k``.
-            k: the link cut, ``1 <= k <= n - 1``.
-            local: ``None`` for whole-grid PSOMs, ``n'`` for LPSOMs (the paper: 4).
-            tolerance: joint values closer than this (radians) are one grid node.
-            settings: see :class:`Settings`.
+                ``k``, or ``(M, c, 4, 4)`` for ``cuts``.
+            k: the link cut, ``1 <= k <= n - 1``; or ``cuts=(k_1, ..., k_c)``.
+            cuts: strictly increasing links to cut at.
+            ranges: ``(n, 2)`` the learned ranges; the joints' spans if None.
+            joint_types: ``"revolute"``/``"prismatic"`` per joint; all revolute if None.
+            options: the basis and the solve settings (:class:`Settings`). The basis:
+                ``basis=None`` (default) chooses per virtual robot by leave-one-out error among
+                ``"fourier"`` degrees 1-3 and, on a grid, the Lagrange basis of its nodes, and
+                records the choice (:attr:`fit_reports`). ``basis="fourier"`` with ``degree=``
+                (an int or one per joint): trigonometric on revolute joints, polynomial on
+                prismatic ones; degree 1 is exact for a rigid arm. ``basis="lagrange"`` with
+                ``nodes=`` (``None``: the grid's own; an int or one per joint: Chebyshev nodes
+                over the ranges; or node tensors) and ``local=`` (the paper's LPSOM: 4).
+                ``ridge=`` regularises; ``tolerance=`` (radians) groups grid nodes.
 
         Raises:
-            ValueError: either half of the joints does not form a full grid (naming the joint
-                and values at fault), ``k`` out of range, or bad shapes and frames.
+            ValueError: too few or badly placed movements (naming the joints or regions that
+                lack data, and how many movements the basis needs), cuts out of range, or bad
+                shapes and frames.
         """
         joints, frames = _check_measurements(
             joints, {"end_poses": end_poses, "mid_poses": mid_poses}
         )
         n = joints.shape[1]
+        chosen = _cuts(k, cuts, n)
+        F, F_I = frames["end_poses"], frames["mid_poses"]
+        if F_I.ndim == 3:
+            F_I = F_I[:, None]
+        if F_I.shape[1] != len(chosen):
+            raise ValueError(
+                f"mid_poses: expected one frame per cut ({len(chosen)}), got {F_I.shape[1]}"
+            )
+        types = _types(joint_types, n)
+        table = _learned_ranges(joints, ranges, types)
+        bounds = [0, *chosen, n]
+        columns = [slice(a, b) for a, b in itertools.pairwise(bounds)]
+        names = _part_names(len(columns))
+        outputs = [F_I[:, 0]]
+        outputs += [invert_frames(F_I[:, j]) @ F_I[:, j + 1] for j in range(len(chosen) - 1)]
+        outputs.append(invert_frames(F) @ F_I[:, -1])
+        fit_options, settings = _split_options(options)
+        weight = float(settings.get("position_weight", 4.0))
+        psoms, reports, factors = _fit_parts(
+            joints, outputs, columns, names, table, types, weight, fit_options
+        )
+        return cls(*psoms, reports=reports, factors=factors, joint_types=types, **settings)
+
+
+class _FitAndSettings(_Fit, Settings, total=False):
+    """The keyword options of ``fit``: the basis (:class:`_Fit`) and :class:`Settings`."""
+
+
+def _split_options(options: Mapping[str, Any]) -> tuple[_Fit, Settings]:
+    """Basis options and solve settings; anything else is refused by the model's constructor."""
+    fit_keys = set(_Fit.__annotations__)
+    fit = _Fit(**{k: v for k, v in options.items() if k in fit_keys})  # type: ignore[typeddict-item]
+    settings = Settings(**{k: v for k, v in options.items() if k not in fit_keys})  # type: ignore[typeddict-item]
+    return fit, settings
+
+
+def _cuts(k: int | None, cuts: Sequence[int] | None, n: int) -> tuple[int, ...]:
+    """The links cut, checked: ``k`` (one cut) or ``cuts`` (strictly increasing, in 1..n-1)."""
+    if (k is None) == (cuts is None):
+        raise ValueError("k, cuts: expected one of them (k for one cut, cuts for several)")
+    if k is not None:
         check_positive_int("k", k)
         if not 1 <= k <= n - 1:
             raise ValueError(f"k: expected 1 <= k <= {n - 1} for {n} joints, got {k}")
-        nodes, index = find_nodes(joints, tolerance)
-        F, F_I = frames["end_poses"], frames["mid_poses"]
-        numbers = list(range(1, n + 1))
-        weights_a = _data_vectors(index[:, :k], nodes[:k], F_I, numbers[:k], "robot A's grid")
-        weights_b = _data_vectors(
-            index[:, k:], nodes[k:], invert_frames(F) @ F_I, numbers[k:], "robot B's grid"
+        return (k,)
+    chosen = tuple(cuts)  # type: ignore[arg-type]
+    for value in chosen:
+        check_positive_int("cuts", value)
+    steps_ok = all(a < b for a, b in itertools.pairwise(chosen))
+    if not chosen or not steps_ok or chosen[0] < 1 or chosen[-1] > n - 1:
+        raise ValueError(
+            f"cuts: expected strictly increasing links in 1..{n - 1} for {n} joints, got {chosen}"
         )
-        return cls(PSOM(nodes[:k], weights_a, local), PSOM(nodes[k:], weights_b, local), **settings)
-
-    def _problem(self, targets: Tensor) -> _Problem:
-        psom_a, psom_b, k = self.psom_a, self.psom_b, self.k
-        W_a, W_b = self._pose_weights(psom_a), self._pose_weights(psom_b)
-        root_p = self._root_p()
-
-        def residual(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
-            A = psom_a._evaluate(x[:, :k], jacobian=True, weights=W_a)  # (r, 1 + k, 9)
-            B = psom_b._evaluate(x[:, k:], jacobian=True, weights=W_b)  # (r, 1 + n - k, 9)
-            T = targets[rows]
-            moved = transform_vectors(T, B[:, 0])  # NB'(mu)
-            moved_jacobian = transform_vectors(T[:, None], B[:, 1:], translate=False)
-            J = torch.cat([A[:, 1:], -moved_jacobian], 1).mT  # (r, 9, n)
-            return root_p * (A[:, 0] - moved), root_p[:, None] * J
-
-        def compared(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
-            A = psom_a._evaluate(x[:, :k], jacobian=False, weights=W_a)[:, 0]
-            B = psom_b._evaluate(x[:, k:], jacobian=False, weights=W_b)[:, 0]
-            return A, transform_vectors(targets[rows], B)
-
-        # The search weighs position like the cost: scale positions, and the targets' shifts.
-        # It scores in float32 (a third faster: it is memory-bound); its start pairs match
-        # float64's for all 10^4 PUMA targets tried, and the solve refines in the model's dtype.
-        search = torch.float32 if W_a.dtype == torch.float64 else W_a.dtype
-        scale = root_p[:3]
-        index = PairIndex.of_grids(
-            _scale_positions(W_a, scale).to(search), _scale_positions(W_b, scale).to(search)
-        )
-        scaled_targets = targets.to(dtype=search, copy=True)
-        scaled_targets[:, :3, 3] *= scale.to(search)
-
-        def starts(rows: Tensor, count: int) -> Tensor:
-            ia, ib, _ = index.search(scaled_targets[rows], count)
-            return torch.cat([psom_a.node_coordinates(ia), psom_b.node_coordinates(ib)], -1)
-
-        return _Problem(residual, starts, compared)
+    return chosen
 
 
-def _scale_positions(vectors: Tensor, scale: Tensor) -> Tensor:
-    out = vectors.clone()
-    out[..., :3] *= scale
-    return out
+def _part_names(count: int) -> list[str]:
+    """The virtual robots' names: A and B for one cut, numbered otherwise."""
+    if count == 2:
+        return ["robot A", "robot B"]
+    return [f"virtual robot {j + 1}" for j in range(count)]

@@ -87,3 +87,44 @@ def orientation_error_deg(T_a: Tensor, T_b: Tensor) -> Tensor:
     )
     sin = skew.norm(dim=-1) / 2
     return torch.atan2(sin, cos) * (180.0 / math.pi)
+
+
+def compose_vectors(
+    u: Tensor, v: Tensor, du: Tensor | None = None, dv: Tensor | None = None
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """Pose vector of ``F_u F_v`` for frames coded by ``u, v: (..., 9)``, and its derivatives.
+
+    ``R_u = [y_u x z_u, y_u, z_u]`` takes its first column by cross product, unnormalised: exact
+    for rotations, a polynomial (hence smooth) in interpolated vectors. The result is
+    ``(t_u + R_u t_v, R_u y_v, R_u z_v)``: linear in ``v``, quadratic in ``u``.
+
+    Args:
+        u, v: ``(..., 9)`` pose vectors.
+        du: ``(..., k, 9)`` derivatives of ``u`` along ``k`` directions, or None.
+        dv: ``(..., l, 9)`` derivatives of ``v`` along ``l`` directions, or None.
+
+    Returns:
+        ``(w (..., 9), dw along du (..., k, 9) | None, dw along dv (..., l, 9) | None)``.
+    """
+    t, y, z = u[..., :3], u[..., 3:6], u[..., 6:9]
+    R = torch.stack([torch.linalg.cross(y, z, dim=-1), y, z], -1)  # (..., 3, 3), columns
+    blocks = v.unflatten(-1, (3, 3))  # (..., 3, 3): rows t_v, y_v, z_v
+    moved = (blocks @ R.mT).flatten(-2)  # rows times R^T: R applied to each block
+    w = moved + torch.cat([t, torch.zeros_like(u[..., 3:])], -1)
+    dw_v = None if dv is None else (dv.unflatten(-1, (3, 3)) @ R.mT[..., None, :, :]).flatten(-2)
+    dw_u = None
+    if du is not None:
+        dt, dy, dz = du[..., :3], du[..., 3:6], du[..., 6:9]  # (..., k, 3) each
+        y_, z_ = y[..., None, :], z[..., None, :]
+        dx = torch.linalg.cross(dy, z_.expand_as(dy), dim=-1) + torch.linalg.cross(
+            y_.expand_as(dz), dz, dim=-1
+        )
+        dR = torch.stack([dx, dy, dz], -1)  # (..., k, 3, 3): derivative of R's columns
+        dw_u = (blocks[..., None, :, :] @ dR.mT).flatten(-2)
+        dw_u = dw_u + torch.cat([dt, torch.zeros_like(du[..., 3:])], -1)
+    return w, dw_u, dw_v
+
+
+def frame_errors(T_a: Tensor, T_b: Tensor) -> tuple[Tensor, Tensor]:
+    """Position (mm) and orientation (degrees) errors between frames ``(..., 4, 4)``."""
+    return position_error_mm(T_a, T_b), orientation_error_deg(T_a, T_b)

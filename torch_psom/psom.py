@@ -1,29 +1,40 @@
 """The Parametrized Self-Organizing Map (Walter & Ritter) as a batched ``nn.Module``.
 
-A PSOM stores reference vectors ``w_a`` on an ``m``-dimensional rectangular grid of nodes and
-interpolates them with tensor-product Lagrange polynomials, Eq. (8) of the paper:
-``w(s) = sum_a H(a, s) w_a``. Any components of ``w`` can be fixed and the rest completed by
-minimising the weighted distance of Eq. (7) over ``s`` (associative completion, Eq. (6)).
-With ``local=n'`` it is an LPSOM: each query interpolates only the ``n' x ... x n'`` subgrid
-around its current ``s``.
+A PSOM maps grid coordinates ``s`` (a robot's joints) to data vectors ``w(s)`` through a tensor
+product of one 1-D basis per axis (:mod:`torch_psom.basis`) and its reference vectors, Eq. (8)
+of the paper: ``w(s) = sum_a H(a, s) w_a``. With Lagrange bases the reference vectors are the
+data at the grid's nodes and ``w`` interpolates them, the paper's PSOM; ``local=n'`` makes it an
+LPSOM. With trigonometric or polynomial bases they are coefficients fitted by least squares
+(:mod:`torch_psom.fit`). Any components of ``w`` can be fixed and the rest completed by
+minimising the weighted distance of Eq. (7) over ``s`` (associative completion, Eq. (6)),
+starting from the best of the PSOM's anchors: its nodes, or a grid of points along each axis.
+
+Evaluation goes through the design matrix: the tensor product of the per-axis values (and, for
+the Jacobian, derivatives) times the reference vectors, one batched product per query. A
+query's result does not depend on the other queries of its batch.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 from torch import Tensor, nn
 
 from torch_psom._batch import flatten_batch, unflatten_batch
-from torch_psom._checks import check_like, check_nodes, check_positive_int, check_tensor
-from torch_psom.basis import lagrange
+from torch_psom._checks import check_like, check_positive_int, check_tensor
+from torch_psom.basis import Basis, LagrangeBasis
+from torch_psom.grid import grid_points
 from torch_psom.solve import default_tolerances, multistart, rounding_floor
 
-# Elements (not bytes) of the largest intermediate one evaluation chunk may hold: small enough
-# to stay in cache (2^22 ran 2.6 times slower on 2 cores at 8^3 nodes).
+# Elements of the largest intermediate one evaluation chunk may hold: small enough to stay in
+# cache.
 _CHUNK_ELEMENTS = 2**20
+# Anchors per axis of a basis without nodes: 8 for PSOMs of up to 4 axes, fewer beyond, so that
+# a grid of anchors stays near 4096 points.
+_ANCHOR_BUDGET = 4096
 
 
 @dataclass
@@ -36,6 +47,7 @@ class Completion:
         residual: ``(...)`` weighted distance ``sqrt(sum_j p_j (w_j(s) - x_j)^2)``.
         converged: ``(...)`` bool, the minimisation stopped at a stationary point.
         iterations: ``(...)`` long, solver iterations used.
+        status: ``(...)`` long, the solver's :class:`~torch_psom.solve.Status` of the best start.
     """
 
     s: Tensor
@@ -43,60 +55,92 @@ class Completion:
     residual: Tensor
     converged: Tensor
     iterations: Tensor
+    status: Tensor
 
 
 class PSOM(nn.Module):
-    """A PSOM over an ``m``-dimensional grid of ``q_1 x ... x q_m`` nodes in ``R^d``.
+    """A PSOM over ``m`` axes with ``P_1 x ... x P_m`` basis functions, in ``R^d``.
 
     Args:
-        nodes: ``m`` tensors, ``nodes[i]: (q_i,)`` strictly increasing coordinates of axis ``i``
-            (uniform, Chebyshev or any other spacing).
-        weights: ``(q_1, ..., q_m, d)`` reference vectors, ``weights[i_1, ..., i_m]`` stored at
-            the node ``(nodes[0][i_1], ..., nodes[m-1][i_m])``.
-        local: ``None`` interpolates over the whole grid (degree ``q_i - 1`` per axis). An int
-            ``n' >= 2`` makes an LPSOM: each query uses the ``n'`` nodes per axis whose central
-            cell holds it (shifted inward at the borders), degree ``n' - 1``.
+        bases: ``m`` per-axis bases (:class:`~torch_psom.basis.Basis`), or ``m`` node tensors
+            ``(q_i,)`` (strictly increasing; uniform, Chebyshev or any spacing) for the paper's
+            Lagrange PSOM.
+        weights: ``(P_1, ..., P_m, d)`` reference vectors. For Lagrange bases
+            ``weights[i_1, ..., i_m]`` is the vector stored at the node
+            ``(nodes[0][i_1], ..., nodes[m-1][i_m])``.
+        local: with node tensors only: ``None`` interpolates over the whole grid (degree
+            ``q_i - 1`` per axis); an int ``n' >= 2`` makes an LPSOM, each query using the
+            ``n'`` nodes per axis whose central cell holds it (shifted inward at the borders).
 
-    Nodes and weights are registered buffers (``nodes_0 ... nodes_{m-1}``, ``weights``), so
-    ``.to()``, ``.double()`` and ``state_dict()`` carry them; ``local`` is the module's extra
-    state.
+    The bases' buffers and ``weights`` are registered buffers, so ``.to()``, ``.double()`` and
+    ``state_dict()`` carry them.
     """
 
     weights: Tensor
 
-    def __init__(self, nodes: Sequence[Tensor], weights: Tensor, local: int | None = None) -> None:
+    def __init__(
+        self, bases: Sequence[Basis] | Sequence[Tensor], weights: Tensor, local: int | None = None
+    ) -> None:
         super().__init__()
-        if isinstance(nodes, Tensor) or not isinstance(nodes, Sequence) or len(nodes) == 0:
-            got = type(nodes).__name__
-            raise TypeError(f"nodes: expected a non-empty sequence of (q_i,) tensors, got {got}")
-        for i, a in enumerate(nodes):
-            check_nodes(f"nodes[{i}]", a)
-            check_like(f"nodes[{i}]", a, nodes[0], "nodes[0]")
-        m = len(nodes)
-        sizes = tuple(int(a.shape[0]) for a in nodes)
+        if isinstance(bases, Tensor) or not isinstance(bases, Sequence) or len(bases) == 0:
+            got = type(bases).__name__
+            raise TypeError(
+                f"bases: expected a non-empty sequence of bases or (q_i,) node tensors, got {got}"
+            )
+        axes: list[Basis] = []
+        for i, b in enumerate(bases):
+            if isinstance(b, Basis):
+                if local is not None:
+                    raise ValueError("local: give it to the LagrangeBasis, not with bases")
+                axes.append(b)
+            elif isinstance(b, Tensor):
+                check_tensor(f"nodes[{i}]", b, (None,))
+                axes.append(_lagrange(f"nodes[{i}]", b, local))
+            else:
+                raise TypeError(
+                    f"bases[{i}]: expected a Basis or a (q,) tensor, got {type(b).__name__}"
+                )
+        m = len(axes)
+        sizes = tuple(b.size for b in axes)
         check_tensor("weights", weights, (*([None] * m), None))
         if tuple(weights.shape[:m]) != sizes:
             raise ValueError(
-                f"weights: expected shape {(*sizes, 'd')} to match the nodes, "
+                f"weights: expected shape {(*sizes, 'd')} to match the bases, "
                 f"got {tuple(weights.shape)}"
             )
-        check_like("weights", weights, nodes[0], "nodes[0]")
-        if local is not None:
-            check_positive_int("local", local, minimum=2)
-        self.local = local
-        for i, a in enumerate(nodes):
-            self.register_buffer(f"nodes_{i}", a.detach().clone())
+        for i, b in enumerate(axes):
+            check_like("weights", weights, b.low, f"bases[{i}]")
+        self.bases = nn.ModuleList(axes)
         self.register_buffer("weights", weights.detach().clone())
+        self._anchor_cache: tuple[tuple[object, ...], Tensor] | None = None
+
+    @property
+    def axes(self) -> list[Basis]:
+        """The ``m`` per-axis bases."""
+        return cast(list[Basis], list(self.bases))
 
     @property
     def nodes(self) -> list[Tensor]:
-        """The ``m`` node vectors, ``(q_i,)`` each."""
-        return [getattr(self, f"nodes_{i}") for i in range(self.dim)]
+        """The node vectors ``(q_i,)`` of a Lagrange PSOM."""
+        if not self.is_lagrange:
+            raise ValueError("nodes: only a PSOM of Lagrange bases has nodes; see anchor_axes")
+        return [cast(LagrangeBasis, b).nodes for b in self.axes]
+
+    @property
+    def is_lagrange(self) -> bool:
+        """Every axis is a :class:`~torch_psom.basis.LagrangeBasis` (the paper's PSOM)."""
+        return all(isinstance(b, LagrangeBasis) for b in self.axes)
+
+    @property
+    def local(self) -> int | None:
+        """The LPSOM subgrid size of a Lagrange PSOM, ``None`` for the whole grid."""
+        locals_ = {getattr(b, "local", None) for b in self.axes}
+        return locals_.pop() if len(locals_) == 1 else None
 
     @property
     def dim(self) -> int:
         """``m``, the number of grid axes."""
-        return self.weights.ndim - 1
+        return len(self.bases)
 
     @property
     def out_features(self) -> int:
@@ -105,25 +149,23 @@ class PSOM(nn.Module):
 
     @property
     def grid_shape(self) -> tuple[int, ...]:
-        """``(q_1, ..., q_m)``."""
+        """``(P_1, ..., P_m)``, the number of basis functions per axis."""
         return tuple(self.weights.shape[:-1])
 
+    @property
+    def size(self) -> int:
+        """``P = P_1 ... P_m``, the number of tensor-product basis functions."""
+        return _prod(self.grid_shape)
+
     def bounds(self, margin: float = 0.0) -> tuple[Tensor, Tensor]:
-        """The grid's box ``(lower (m,), upper (m,))``, widened by ``margin`` times each span."""
-        lower = torch.stack([a[0] for a in self.nodes])
-        upper = torch.stack([a[-1] for a in self.nodes])
+        """The domain's box ``(lower (m,), upper (m,))``, widened by ``margin`` times each span."""
+        lower = torch.stack([b.low for b in self.axes])
+        upper = torch.stack([b.high for b in self.axes])
         span = upper - lower
         return lower - margin * span, upper + margin * span
 
-    def get_extra_state(self) -> dict[str, int | None]:
-        """``local`` travels in ``state_dict()``: a loaded LPSOM stays an LPSOM."""
-        return {"local": self.local}
-
-    def set_extra_state(self, state: dict[str, int | None]) -> None:
-        self.local = state["local"]
-
     def extra_repr(self) -> str:
-        return f"grid_shape={self.grid_shape}, out_features={self.out_features}, local={self.local}"
+        return f"grid_shape={self.grid_shape}, out_features={self.out_features}"
 
     # ------------------------------------------------------------------ evaluation
     def forward(self, s: Tensor) -> Tensor:
@@ -141,83 +183,98 @@ class PSOM(nn.Module):
         T = self._evaluate(s_flat, jacobian=True)  # (N, 1 + m, d)
         return unflatten_batch(T[:, 0], batch), unflatten_batch(T[:, 1:].mT, batch)
 
+    def design(self, s: Tensor) -> Tensor:
+        """The design matrix at points ``s: (N, m)``: ``(N, P)``, row ``j`` holding every
+        tensor-product basis function at ``s_j`` (row-major over the axes, as ``weights``), so
+        that ``w(s) = design(s) @ weights.reshape(P, d)``. Least squares fits on it."""
+        s = self._check_points("s", s)
+        check_tensor("s", s, (None, self.dim))
+        return self._channels(s, jacobian=False)[:, 0]
+
     def _check_points(self, name: str, s: Tensor) -> Tensor:
         check_tensor(name, s, ("...", self.dim))
         check_like(name, s, self.weights, "the PSOM's buffers")
         return s
 
+    def _channels(self, s: Tensor, jacobian: bool) -> Tensor:
+        """``s: (n, m)`` -> ``(n, C, P)``: the design row (channel 0) and, with ``jacobian``,
+        its derivative along each axis (channel ``1 + i``)."""
+        axes = self.axes
+        values, slopes = axes[0].values_and_derivatives(s[:, 0], jacobian)
+        T = values[:, None] if slopes is None else torch.stack([values, slopes], 1)  # (n, C, P_1)
+        for i in range(1, len(axes)):
+            values, slopes = axes[i].values_and_derivatives(s[:, i], jacobian)
+            # The earlier channels take axis i's values; the value channel opens d/ds_i.
+            grown = (T[..., :, None] * values[:, None, None, :]).flatten(-2)
+            if slopes is not None:
+                opened = (T[:, :1, :, None] * slopes[:, None, None, :]).flatten(-2)
+                grown = torch.cat([grown, opened], 1)
+            T = grown
+        return T
+
     def _evaluate(self, s: Tensor, jacobian: bool, weights: Tensor | None = None) -> Tensor:
         """``s: (N, m)`` -> ``(N, 1 + m, d)`` (``w``, then ``dw/ds_i``) or ``(N, 1, d)``,
-        chunked over ``N`` to bound the intermediates. ``weights: (q_1, ..., q_m, d')``
+        chunked over ``N`` to bound the intermediates. ``weights: (P_1, ..., P_m, d')``
         replaces the stored ones (e.g. a contiguous copy of some of their components)."""
-        W = self.weights if weights is None else weights
-        sizes = self._subgrid_sizes()
-        if self.local is None:  # shared grid: bases once, the contraction in chunks
-            bases = [lagrange(s[:, i], a, derivative=jacobian) for i, a in enumerate(self.nodes)]
-            per_query = (2 if jacobian else 1) * W.shape[-1] * _prod(sizes[1:])
-            chunk = max(1, _CHUNK_ELEMENTS // per_query)
-            outs = [
-                _contract(W, [(v[rows], None if d is None else d[rows]) for v, d in bases])
-                for rows in _slices(s.shape[0], chunk)
-            ]
-        else:  # a subgrid per query: gather, bases and contraction in chunks
-            per_query = (1 + self.dim if jacobian else 1) * W.shape[-1] * _prod(sizes)
-            chunk = max(1, _CHUNK_ELEMENTS // per_query)
-            outs = [self._evaluate_local(part, jacobian, W) for part in s.split(chunk)]
+        W = (self.weights if weights is None else weights).reshape(self.size, -1)  # (P, d')
+        per_query = (1 + self.dim if jacobian else 1) * (self.size + W.shape[1])
+        chunk = max(1, _CHUNK_ELEMENTS // per_query)
+        outs = [
+            # One product per query (not a folded matrix product): batch-independent results.
+            torch.bmm(channels, W.expand(channels.shape[0], -1, -1))
+            for channels in (self._channels(part, jacobian) for part in s.split(chunk))
+        ]
         return torch.cat(outs) if len(outs) > 1 else outs[0]
 
-    def _evaluate_local(self, s: Tensor, jacobian: bool, W: Tensor) -> Tensor:
-        """LPSOM: ``s: (n, m)`` -> ``(n, 1 + m, d)`` or ``(n, 1, d)`` on each query's subgrid."""
-        W, axis_nodes = self._subgrid(s, W)
-        bases = [lagrange(s[:, i], a, derivative=jacobian) for i, a in enumerate(axis_nodes)]
-        return _contract(W, bases)
+    # ------------------------------------------------------------------ anchors and search
+    def anchor_axes(self) -> list[Tensor]:
+        """Per axis the points ``(a_i,)`` a search starts from: a Lagrange basis's nodes, else
+        Chebyshev–Lobatto points (8 per axis up to 4 axes, so that the grid stays near 4096
+        points beyond)."""
+        count = max(3, min(8, round(_ANCHOR_BUDGET ** (1 / self.dim))))
+        return [b.anchors(count) for b in self.axes]
 
-    def _subgrid_sizes(self) -> tuple[int, ...]:
-        if self.local is None:
-            return self.grid_shape
-        return tuple(min(self.local, q) for q in self.grid_shape)
+    def anchor_values(self, weights: Tensor | None = None) -> Tensor:
+        """``w`` at every anchor, row-major over the anchor grid: ``(A, d)`` (the reference
+        vectors themselves for a Lagrange PSOM). Cached until the weights change."""
+        if weights is not None:
+            return self._evaluate(self.anchor_points(), jacobian=False, weights=weights)[:, 0]
+        key = (self.weights.data_ptr(), self.weights._version, self.weights.device)
+        if self._anchor_cache is None or self._anchor_cache[0] != key:
+            if self.is_lagrange:
+                values = self.weights.reshape(-1, self.out_features)
+            else:
+                values = self._evaluate(self.anchor_points(), jacobian=False)[:, 0]
+            self._anchor_cache = (key, values)
+        return self._anchor_cache[1]
 
-    def _subgrid(self, s: Tensor, W: Tensor) -> tuple[Tensor, list[Tensor]]:
-        """Per query, the local subgrid of ``W: (q_1, ..., q_m, d)`` around ``s: (n, m)``:
-        weights ``(n, n_1, ..., n_m, d)`` and node vectors ``(n, n_i)``."""
-        n = s.shape[0]
-        flat_index = s.new_zeros((n,) + (1,) * self.dim, dtype=torch.long)
-        axis_nodes = []
-        stride = 1
-        for i in reversed(range(self.dim)):
-            a = self.nodes[i]
-            q, size = a.shape[0], min(int(self.local or 0), a.shape[0])
-            if size % 2 == 0:  # even: centre the cell that holds s
-                cell = torch.searchsorted(a, s[:, i].contiguous(), right=True) - 1
-                start = cell - (size // 2 - 1)
-            else:  # odd: centre the nearest node
-                nearest = (s[:, i, None] - a).abs().argmin(-1)
-                start = nearest - size // 2
-            start = start.clamp(0, q - size)
-            idx = start[:, None] + torch.arange(size, device=s.device)  # (n, size)
-            axis_nodes.append(a[idx])
-            shape = [n] + [1] * self.dim
-            shape[1 + i] = size
-            flat_index = flat_index + idx.reshape(shape) * stride
-            stride *= q
-        axis_nodes.reverse()
-        return W.reshape(-1, W.shape[-1])[flat_index], axis_nodes  # (n, n_1, ..., n_m, d)
+    def anchor_points(self) -> Tensor:
+        """Every anchor's grid coordinates, row-major: ``(A, m)``."""
+        return grid_points(self.anchor_axes()).reshape(-1, self.dim)
 
-    # ------------------------------------------------------------------ search
+    def anchor_coordinates(self, flat_index: Tensor) -> Tensor:
+        """Grid coordinates of anchors by flat (row-major) index: ``(...)`` -> ``(..., m)``."""
+        coords = []
+        rest = flat_index
+        for a in reversed(self.anchor_axes()):
+            coords.append(a[rest % a.shape[0]])
+            rest = rest // a.shape[0]
+        return torch.stack(coords[::-1], -1)
+
     def best_match(self, x: Tensor, p: Tensor, k: int | None = None) -> Tensor:
-        """Grid coordinates of the node(s) whose reference vectors are closest to ``x``, Eq. (7).
+        """Grid coordinates of the anchor(s) whose vectors are closest to ``x``, Eq. (7).
 
         Args:
             x: ``(..., d)`` queries (components with ``p_j = 0`` are ignored).
             p: ``(d,)`` non-negative weights of the distance.
-            k: ``None`` for the best node, or the number of best nodes to return, best first.
+            k: ``None`` for the best anchor, or the number of best anchors to return, best first.
 
         Returns:
             ``(..., m)`` for ``k=None``, else ``(..., k, m)``.
         """
         x_flat, batch = flatten_batch(self._check_query(x, p), 1)
-        index, _ = self._nearest_nodes(x_flat, p, 1 if k is None else k)
-        s = self.node_coordinates(index)  # (N, k, m)
+        index, _ = self._nearest_anchors(x_flat, p, 1 if k is None else k)
+        s = self.anchor_coordinates(index)  # (N, k, m)
         return unflatten_batch(s[:, 0] if k is None else s, batch)
 
     def _check_query(self, x: Tensor, p: Tensor) -> Tensor:
@@ -229,42 +286,36 @@ class PSOM(nn.Module):
             raise ValueError("p: expected non-negative weights with at least one positive")
         return x
 
-    def _nearest_nodes(self, x: Tensor, p: Tensor, k: int) -> tuple[Tensor, Tensor]:
-        """``x: (N, d)`` -> flat node indices ``(N, k)`` and squared distances ``(N, k)``,
+    def _nearest_anchors(self, x: Tensor, p: Tensor, k: int) -> tuple[Tensor, Tensor]:
+        """``x: (N, d)`` -> flat anchor indices ``(N, k)`` and squared distances ``(N, k)``,
         chunked so that at most ``_CHUNK_ELEMENTS`` distances exist at once."""
         check_positive_int("k", k)
         root_p = p.sqrt()
-        W = self.weights.reshape(-1, self.out_features) * root_p  # (Q, d)
+        W = self.anchor_values() * root_p  # (A, d)
         k = min(k, W.shape[0])
-        W_sq = W.square().sum(-1)  # (Q,)
+        W_sq = W.square().sum(-1)  # (A,)
         chunk = min(x.shape[0], max(1, _CHUNK_ELEMENTS // W.shape[0]))
-        # One score buffer reused by every chunk: repeated large temporaries fragment the heap.
-        score = W.new_empty(chunk, W.shape[0])  # (chunk, Q)
         costs = W.new_empty(x.shape[0], k)
         indices = torch.empty(x.shape[0], k, dtype=torch.long, device=W.device)
         for start in range(0, x.shape[0], chunk):
             part = x[start : start + chunk] * root_p  # (n, d)
-            n = part.shape[0]
             # ||x - w||^2 = ||x||^2 - 2 x.w + ||w||^2; the first term does not change the order.
-            torch.addmm(W_sq, part, W.mT, alpha=-2.0, out=score[:n])
+            # A batched product per query, so that its scores do not depend on the others.
+            score = torch.baddbmm(
+                W_sq.expand(part.shape[0], 1, -1),
+                part[:, None],
+                W.mT.expand(part.shape[0], -1, -1),
+                alpha=-2.0,
+            )[:, 0]
             torch.topk(
-                score[:n],
+                score,
                 k,
                 dim=-1,
                 largest=False,
-                out=(costs[start : start + n], indices[start : start + n]),
+                out=(costs[start : start + chunk], indices[start : start + chunk]),
             )
         costs += (x * root_p).square().sum(-1, keepdim=True)
         return indices, costs.clamp_min_(0)
-
-    def node_coordinates(self, flat_index: Tensor) -> Tensor:
-        """Grid coordinates of nodes by flat (row-major) index: ``(...)`` -> ``(..., m)``."""
-        coords = []
-        rest = flat_index
-        for a in reversed(self.nodes):
-            coords.append(a[rest % a.shape[0]])
-            rest = rest // a.shape[0]
-        return torch.stack(coords[::-1], -1)
 
     def complete(
         self,
@@ -277,16 +328,16 @@ class PSOM(nn.Module):
     ) -> Completion:
         """Associative completion, Eq. (6): the point of the manifold closest to ``x`` under ``p``.
 
-        Starts at the best-matching node and minimises the weighted distance over ``s`` inside
-        the grid's box (widened by ``margin``) with the batched Levenberg–Marquardt of
+        Starts at the best-matching anchor and minimises the weighted distance over ``s`` inside
+        the domain's box (widened by ``margin``) with the batched Levenberg–Marquardt of
         :mod:`torch_psom.solve`. Queries left off the manifold (cost above rounding) are
-        started again from their next ``starts - 1`` best nodes; the lowest cost wins.
+        started again from their next ``starts - 1`` best anchors; the lowest cost wins.
 
         Args:
             x: ``(..., d)`` queries; components with ``p_j = 0`` are free (the outputs).
             p: ``(d,)`` non-negative weights; ``p_j > 0`` marks the inputs.
-            starts: how many best-matching nodes a query may start from.
-            margin: fraction of each axis' span by which ``s`` may leave the grid's box.
+            starts: how many best-matching anchors a query may start from.
+            margin: fraction of each axis' span by which ``s`` may leave the domain's box.
             max_iterations: solver iterations per start; the tolerances follow the dtype
                 (:func:`default_tolerances`).
 
@@ -302,7 +353,7 @@ class PSOM(nn.Module):
             return root_p * (T[:, 0] - x_flat[rows]), root_p[:, None] * T[:, 1:].mT
 
         def start_points(rows: Tensor, count: int) -> Tensor:
-            return self.node_coordinates(self._nearest_nodes(x_flat[rows], p, count)[0])
+            return self.anchor_coordinates(self._nearest_anchors(x_flat[rows], p, count)[0])
 
         floor = rounding_floor((p * (1 + x_flat.square())).sum(-1))
         lower, upper = self.bounds(margin)
@@ -323,11 +374,21 @@ class PSOM(nn.Module):
             residual=unflatten_batch((2 * result.cost).sqrt(), batch),
             converged=unflatten_batch(result.converged, batch),
             iterations=unflatten_batch(result.iterations, batch),
+            status=unflatten_batch(result.status, batch),
         )
 
 
-def _slices(total: int, size: int) -> list[slice]:
-    return [slice(start, start + size) for start in range(0, total, size)]
+def _lagrange(name: str, nodes: Tensor, local: int | None) -> LagrangeBasis:
+    """A Lagrange basis whose errors name the argument ``name``."""
+    try:
+        return LagrangeBasis(nodes, local)
+    except ValueError as error:
+        message = str(error)
+        if message.startswith("nodes:"):
+            message = name + message[len("nodes") :]
+        raise ValueError(message) from None
+    except TypeError as error:
+        raise TypeError(str(error).replace("nodes:", f"{name}:", 1)) from None
 
 
 def _prod(values: Sequence[int]) -> int:
@@ -335,29 +396,3 @@ def _prod(values: Sequence[int]) -> int:
     for v in values:
         out *= v
     return out
-
-
-def _contract(W: Tensor, bases: list[tuple[Tensor, Tensor | None]]) -> Tensor:
-    """Tensor-product contraction of ``W`` with per-axis bases, with forward-mode derivatives.
-
-    Args:
-        W: ``(q_1, ..., q_m, d)`` shared, or ``(n, q_1, ..., q_m, d)`` per query.
-        bases: per axis ``(values (n, q_i), derivatives (n, q_i) | None)``.
-
-    Returns:
-        ``(n, C, d)``: channel 0 is ``w(s)``; with derivatives, channel ``1 + i`` is ``dw/ds_i``.
-    """
-    n = bases[0][0].shape[0]
-    values, derivs = bases[0]
-    G = values[:, None] if derivs is None else torch.stack([values, derivs], 1)  # (n, C, q_1)
-    T = G @ W.reshape(*W.shape[: W.ndim - len(bases) - 1], W.shape[-len(bases) - 1], -1)
-    for values, derivs in bases[1:]:
-        T = T.reshape(n, T.shape[1], values.shape[-1], -1)  # (n, C, q_i, rest)
-        if derivs is None:
-            T = torch.einsum("nq,ncqr->ncr", values, T)
-            continue
-        # The value channel opens d/ds_i; the earlier derivative channels take the values.
-        head = torch.einsum("ncq,nqr->ncr", torch.stack([values, derivs], 1), T[:, 0])
-        tail = torch.einsum("nq,ncqr->ncr", values, T[:, 1:])
-        T = torch.cat([head[:, :1], tail, head[:, 1:]], 1)  # (n, C + 1, rest)
-    return T

@@ -1,0 +1,502 @@
+"""Least squares of a PSOM's reference vectors from measured samples, and the choice of basis.
+
+A PSOM ``w(s) = design(s) @ W`` is linear in its reference vectors ``W``, so fitting it to
+samples ``(s_i, y_i)`` is least squares: ``min ||Phi W - Y||^2 (+ ridge ||W||^2)`` with the design
+``Phi`` evaluated at the measured ``s_i`` (nothing is snapped to a grid). It takes any set of
+movements: an exact grid, a grid with repeats or gaps, jittered or scattered movements. On an
+exact grid with the Lagrange basis of its own nodes the solution is the grid's means: the
+paper's interpolating PSOM, computed as such.
+
+The solution comes from the triangular factor ``F`` of ``[Phi Y]`` (a QR decomposition, as
+recursive least squares keeps it): ``F^T F = [Phi Y]^T [Phi Y]``. ``F`` is what online updates
+fold new movements into (``F <- qr([sqrt(forget) F; Phi_new Y_new])``), and it gives every
+sample's leverage ``h_i`` cheaply, hence the leave-one-out residuals ``e_i / (1 - h_i)`` that
+choose the basis and its degree, as scikit-learn's ``RidgeCV`` chooses its ``alpha_``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torch_psom.basis import Basis, FourierBasis, LagrangeBasis, PolynomialBasis, nodes
+from torch_psom.grid import Grid, find_grid, grid_mean
+from torch_psom.psom import PSOM
+
+# The most basis functions a least-squares fit takes (its QR costs M P^2), and the most whose
+# factor (P + d)^2 a model keeps for online updates.
+MAX_FUNCTIONS = 2048
+MAX_FACTOR = 1024
+# The degrees the default fit tries, simplest first.
+DEGREES = (1, 2, 3)
+# A simpler basis is kept unless a later one's leave-one-out error (RMS) is lower than this
+# fraction of it, less a nanometre: more functions must pay for themselves.
+PREFER = 1.1
+NANOMETRE = 1e-9
+# A basis the movements determine no better than this (smallest over largest pivot of the
+# factor) is refused: some joint or region lacks data.
+RANK_TOLERANCE = 1e-10
+# Elements of the largest block one QR step takes.
+_QR_ELEMENTS = 2**22
+
+
+@dataclass
+class Axis:
+    """One input of a PSOM as the fit sees it.
+
+    Attributes:
+        kind: ``"revolute"`` (radians), ``"prismatic"`` (metres) or ``"context"`` (the user's
+            unit: payload, temperature, ...).
+        low, high: the learned range.
+        name: for messages, e.g. ``"joint 3"``.
+    """
+
+    kind: str
+    low: float
+    high: float
+    name: str
+
+
+@dataclass
+class Candidate:
+    """One basis the fit tried.
+
+    Attributes:
+        label: e.g. ``"fourier degree 1"``, ``"lagrange 8x8x8 (the grid's nodes)"``.
+        functions: ``P``, the number of tensor-product functions.
+        loo_rms: RMS over the movements of the weighted leave-one-out residual, in the solve's
+            metric (metres for position, scaled by the position weight's square root, and
+            rotation entries); ``inf`` where it is undefined (a basis that interpolates).
+        loo_position_mm: mean leave-one-out position error (mm); ``nan`` where undefined.
+        loo_rotation: mean leave-one-out error of the six rotation entries; ``nan`` likewise.
+        note: why the candidate was not usable, if it was not.
+    """
+
+    label: str
+    functions: int
+    loo_rms: float = math.inf
+    loo_position_mm: float = math.nan
+    loo_rotation: float = math.nan
+    note: str = ""
+
+
+@dataclass
+class FitReport:
+    """How one PSOM was fitted: the basis chosen from ``candidates`` and why.
+
+    Attributes:
+        label: the chosen basis.
+        movements: how many movements it was fitted to (updates add theirs, scaled by
+            ``forget``).
+        ridge: the ridge factor used (relative to the mean of ``diag(Phi^T Phi)``).
+        residual_rms: RMS over the movements of the weighted residual the fit leaves (the
+            solve's metric): sensor noise, what the basis cannot represent, and rounding.
+        candidates: every basis tried, in order of preference.
+    """
+
+    label: str
+    movements: float
+    ridge: float
+    residual_rms: float
+    candidates: list[Candidate] = field(default_factory=list)
+
+    @property
+    def chosen(self) -> Candidate:
+        """The candidate that was chosen."""
+        return next(c for c in self.candidates if c.label == self.label)
+
+    @property
+    def error_estimate(self) -> float:
+        """The model's expected RMS error at the movements, in the solve's metric: the fit's
+        residual times ``sqrt(P / (M - P))``, the standard error of a least-squares fit of
+        ``P`` functions to ``M`` samples (``M - P`` taken as 1 for an interpolating fit, whose
+        residual is rounding)."""
+        P = self.chosen.functions
+        return self.residual_rms * math.sqrt(P / max(self.movements - P, 1.0))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain numbers and strings, for saved models."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FitReport:
+        """The report of :meth:`to_dict`."""
+        candidates = [Candidate(**c) for c in data["candidates"]]
+        return cls(
+            data["label"], data["movements"], data["ridge"], data["residual_rms"], candidates
+        )
+
+
+@dataclass
+class Fitted:
+    """A fitted PSOM, its report and its factor.
+
+    Attributes:
+        psom: the PSOM.
+        report: :class:`FitReport`.
+        factor: ``(P + d, P + d)`` the triangular factor of ``[Phi Y]``, or ``(0, 0)`` when
+            ``P > MAX_FACTOR`` (no online updates).
+    """
+
+    psom: PSOM
+    report: FitReport
+    factor: Tensor
+
+
+def fit_psom(
+    s: Tensor,
+    y: Tensor,
+    axes: Sequence[Axis],
+    *,
+    what: str,
+    metric: Tensor,
+    basis: str | None = None,
+    degree: int | Sequence[int] | None = None,
+    nodes_: int | Sequence[int] | Sequence[Tensor] | None = None,
+    local: int | None = None,
+    ridge: float = 0.0,
+    tolerance: float = 1e-6,
+) -> Fitted:
+    """Fit a PSOM ``s -> y`` to samples by least squares, choosing the basis if not given.
+
+    Args:
+        s: ``(M, m)`` the measured inputs (joint values, then context values).
+        y: ``(M, d)`` the measured outputs (pose vectors).
+        axes: ``m`` :class:`Axis` descriptions of the inputs.
+        what: the PSOM's name for messages (``"robot A"``).
+        metric: ``(d,)`` weights of the output components in the leave-one-out error.
+        basis: ``"fourier"`` (trigonometric on revolute joints, polynomial on prismatic joints
+            and context), ``"lagrange"``, or ``None`` to choose by leave-one-out error among
+            Fourier degrees 1-3 and, on a grid, the Lagrange basis of its nodes.
+        degree: the Fourier/polynomial degree, an int or one per axis (``basis="fourier"``).
+        nodes_: Lagrange nodes: ``None`` for the grid's own, an int or one per axis for that
+            many Chebyshev nodes over each range, or ``m`` node tensors.
+        local: the LPSOM subgrid size for the Lagrange basis (``local`` or ``nodes_`` without
+            ``basis`` mean ``basis="lagrange"``).
+        ridge: ``lambda = ridge * mean(diag(Phi^T Phi))``; 0 for plain least squares.
+        tolerance: values closer than this are one grid node (finding the grid).
+
+    Raises:
+        ValueError: too few or badly placed movements for the basis asked (naming the joints
+            or regions that lack data and how many movements the basis needs), or a Lagrange
+            basis without nodes on movements that do not form a grid (naming why).
+    """
+    M = s.shape[0]
+    if basis is None and (local is not None or nodes_ is not None):
+        basis = "lagrange"  # nodes and subgrids are the Lagrange basis's
+    names = [a.name for a in axes]
+    grid, reason = find_grid(s, tolerance, _numbers(names), f"{what}'s grid")
+    options: list[tuple[str, object, object]]  # (family, degree, nodes) per candidate
+    if basis is None:
+        options = [("fourier", d, None) for d in DEGREES]
+        if grid is not None:
+            options.append(("lagrange", None, None))
+    elif basis == "fourier":
+        if nodes_ is not None or local is not None:
+            raise ValueError("nodes, local: only for basis='lagrange'")
+        options = [("fourier", degree if degree is not None else 1, None)]
+    elif basis == "lagrange":
+        if degree is not None:
+            raise ValueError("degree: only for basis='fourier'; the Lagrange basis has nodes")
+        options = [("lagrange", None, nodes_)]
+    else:
+        raise ValueError(f"basis: expected 'fourier', 'lagrange' or None, got {basis!r}")
+
+    tried: list[tuple[Candidate, tuple[PSOM, Tensor, float] | None]] = []
+    for family, deg, given in options:
+        if family == "fourier":
+            bases = _fourier_bases(axes, deg, s)
+            label = "fourier degree " + _degree_label(deg)
+        else:
+            if given is None and grid is None:
+                raise ValueError(
+                    f"joints: {what}'s movements do not form a grid ({reason}); pass nodes=q "
+                    "(Chebyshev nodes per joint) for a Lagrange basis, or basis='fourier'"
+                )
+            bases = _lagrange_bases(axes, given, grid, local, s)
+            sizes = "x".join(str(b.size) for b in bases)
+            label = f"lagrange {sizes}" + (" (the grid's nodes)" if given is None else "")
+            if local is not None:
+                label += f", local={local}"
+        candidate = Candidate(label, _prod([b.size for b in bases]))
+        closed_form = family == "lagrange" and given is None and grid is not None and grid.exact
+        try:
+            _check_feasible(s, bases, axes, what, label, closed_form)
+            weights, factor, loo = _fit(
+                s, y, bases, grid if closed_form else None, ridge, what, label, axes
+            )
+        except ValueError as error:
+            if basis is not None:  # the basis asked for: say why it cannot be had
+                raise
+            candidate.note = str(error)
+            tried.append((candidate, None))
+            continue
+        _score(candidate, loo, metric)
+        psom = PSOM(bases, weights.reshape(*[b.size for b in bases], -1))
+        left = (y - psom(s)).square().mul(metric).sum(-1).mean().sqrt()
+        tried.append((candidate, (psom, factor, float(left))))
+
+    usable = [(c, fitted) for c, fitted in tried if fitted is not None]
+    if not usable:
+        raise ValueError(tried[0][0].note)
+    best = min(c.loo_rms for c, _ in usable)
+    # The simplest basis whose error is within reach of the best (any, where none has one).
+    chosen, (psom, factor, residual_rms) = next(
+        (c, fitted) for c, fitted in usable
+        if best == math.inf or c.loo_rms <= PREFER * best + NANOMETRE
+    )  # fmt: skip
+    report = FitReport(chosen.label, float(M), ridge, residual_rms, [c for c, _ in tried])
+    return Fitted(psom, report, factor)
+
+
+def refit(factor: Tensor, functions: int, ridge: float) -> Tensor:
+    """The reference vectors ``(P, d)`` from a factor (after :func:`fold`)."""
+    R, z = _ridged(factor, functions, ridge)
+    return torch.linalg.solve_triangular(R, z, upper=True)
+
+
+def fold(factor: Tensor, design: Tensor, values: Tensor, forget: float) -> Tensor:
+    """The factor of ``[sqrt(forget) F; Phi Y]``: new samples folded into an old factor,
+    the old information scaled down by ``forget`` first (``0`` keeps only the new)."""
+    return _factor_of(design, values, forget**0.5 * factor)
+
+
+# ---------------------------------------------------------------------------- candidates
+
+
+def _fourier_bases(axes: Sequence[Axis], degree: object, s: Tensor) -> list[Basis]:
+    degrees = _per_axis("degree", degree, len(axes))
+    out: list[Basis] = []
+    for axis, d in zip(axes, degrees, strict=True):
+        family = FourierBasis if axis.kind == "revolute" else PolynomialBasis
+        out.append(family(axis.low, axis.high, d, dtype=s.dtype, device=s.device))
+    return out
+
+
+def _lagrange_bases(
+    axes: Sequence[Axis],
+    given: object,
+    grid: Grid | None,
+    local: int | None,
+    s: Tensor,
+) -> list[Basis]:
+    if given is None and grid is not None:
+        points = grid.nodes
+    elif (
+        isinstance(given, Sequence)
+        and not isinstance(given, int)
+        and all(isinstance(a, Tensor) for a in given)
+    ):
+        if len(given) != len(axes):
+            raise ValueError(f"nodes: expected {len(axes)} node tensors, got {len(given)}")
+        points = [a.to(s) for a in given]
+    else:
+        counts = _per_axis("nodes", given, len(axes), minimum=2)
+        points = [
+            nodes(a.low, a.high, q, dtype=s.dtype, device=s.device)
+            for a, q in zip(axes, counts, strict=True)
+        ]
+    return [LagrangeBasis(a, local) for a in points]
+
+
+def _per_axis(name: str, value: object, m: int, minimum: int = 1) -> list[int]:
+    """An int for every axis, or one int per axis."""
+    values = [value] * m if isinstance(value, int) else list(value)  # type: ignore[call-overload]
+    if len(values) != m or any(
+        isinstance(v, bool) or not isinstance(v, int) or v < minimum for v in values
+    ):
+        raise ValueError(f"{name}: expected an int >= {minimum} or {m} of them, got {value!r}")
+    return values
+
+
+def _degree_label(degree: object) -> str:
+    if isinstance(degree, int):
+        return str(degree)
+    return "(" + ", ".join(map(str, degree)) + ")"  # type: ignore[call-overload]
+
+
+def _check_feasible(
+    s: Tensor,
+    bases: Sequence[Basis],
+    axes: Sequence[Axis],
+    what: str,
+    label: str,
+    closed_form: bool,
+) -> None:
+    """Raise why the movements ``s`` cannot determine the basis: too few movements, too many
+    functions for least squares, too few distinct values of a joint, or a region of a joint's
+    range without data."""
+    M = s.shape[0]
+    P = _prod([b.size for b in bases])
+    head = f"{what}'s basis {label} ({P} functions)"
+    if P > M:
+        raise ValueError(f"joints: {head} needs at least {P} movements, got {M}")
+    if P > MAX_FUNCTIONS and not closed_form:
+        raise ValueError(
+            f"joints: {head} has more functions than least squares takes ({MAX_FUNCTIONS}); "
+            "use fewer nodes or a lower degree"
+        )
+    problems = []
+    for i, (b, axis) in enumerate(zip(bases, axes, strict=True)):
+        values = s[:, i]
+        if isinstance(b, FourierBasis):  # the pose repeats every turn
+            values = torch.remainder(values - axis.low, 2 * math.pi)
+        distinct = int((values.sort().values.diff() > 1e-9 * (1 + values.abs().max())).sum()) + 1
+        needed = b.size if not isinstance(b, LagrangeBasis) or b.local is None else 2
+        if distinct < needed:
+            turn = " modulo one turn" if isinstance(b, FourierBasis) else ""
+            problems.append(f"{axis.name} takes {distinct} distinct value(s){turn}, its basis "
+                            f"needs {needed}")  # fmt: skip
+            continue
+        # Bases finer than degree 1 must see every part of the range they model.
+        resolution = b.size - 1 if not isinstance(b, LagrangeBasis) else b.window - 1
+        if resolution >= 2 or isinstance(b, LagrangeBasis):
+            span = axis.high - axis.low
+            ends = torch.tensor([axis.low, axis.high], dtype=s.dtype, device=s.device)
+            edges = torch.cat([ends[:1], s[:, i].sort().values, ends[1:]])
+            gaps = edges.diff()
+            widest = int(gaps.argmax())
+            allowed = 1.5 * span / max(resolution, 1) if not isinstance(b, LagrangeBasis) else None
+            if isinstance(b, LagrangeBasis):
+                # Its nodes must each have data within half a cell.
+                cell = torch.cat([b.nodes.diff(), b.nodes.diff()[-1:]])
+                near = (s[:, i, None] - b.nodes).abs().amin(0) <= cell  # (q,)
+                if not bool(near.all()):
+                    bare = b.nodes[~near][:3].tolist()
+                    problems.append(f"{axis.name} has no movement near its node(s) "
+                                    f"{', '.join(f'{v:.4g}' for v in bare)}")  # fmt: skip
+            elif float(gaps[widest]) > allowed:  # type: ignore[operator]
+                problems.append(
+                    f"{axis.name} has no movement in [{float(edges[widest]):.4g}, "
+                    f"{float(edges[widest + 1]):.4g}] of its range [{axis.low:.4g}, "
+                    f"{axis.high:.4g}]"
+                )
+    if problems:
+        raise ValueError(f"joints: {head}: " + "; ".join(problems))
+
+
+def _numbers(names: Sequence[str]) -> list[int]:
+    """The numbers in names like ``"joint 3"`` (for the grid's messages)."""
+    return [int(n.split()[-1]) for n in names]
+
+
+# ---------------------------------------------------------------------------- solving
+
+
+def _fit(
+    s: Tensor,
+    y: Tensor,
+    bases: list[Basis],
+    grid: Grid | None,
+    ridge: float,
+    what: str,
+    label: str,
+    axes: Sequence[Axis],
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Weights ``(P, d)``, the factor (or ``(0, 0)``) and the leave-one-out residuals
+    ``(M, d)`` (``inf`` rows where a sample's leverage is 1)."""
+    P, d = _prod([b.size for b in bases]), y.shape[1]
+    if grid is not None and ridge == 0.0:  # the grid's means: exact interpolation of an exact grid
+        counts = grid.counts()
+        flat = grid.flat_index()
+        means = grid_mean(grid, y).reshape(P, d)
+        within = y - means[flat]
+        leverage = 1.0 / counts[flat].to(y.dtype)
+        factor = y.new_zeros(0, 0)
+        if P <= MAX_FACTOR:
+            root = counts.to(y.dtype).sqrt()
+            factor = y.new_zeros(P + d, P + d)
+            factor[:P, :P] = torch.diag(root)
+            factor[:P, P:] = root[:, None] * means
+            factor[P:, P:] = _upper(within)
+        return means, factor, _loo(within, leverage)
+    template = PSOM(bases, y.new_zeros(*[b.size for b in bases], 1))
+    design = template.design(s)  # (M, P)
+    factor = _factor_of(design, y)
+    R, z = _ridged(factor, P, ridge)
+    pivots = R.diagonal().abs()
+    if float(pivots.min()) <= RANK_TOLERANCE * float(pivots.max()):
+        raise ValueError(
+            f"joints: the movements do not determine {what}'s basis {label} ({P} functions): "
+            f"rank deficient (pivot ratio {float(pivots.min() / pivots.max()):.2g}); some joint "
+            f"or region lacks movements: {_coverage(s, axes)}"
+        )
+    weights = torch.linalg.solve_triangular(R, z, upper=True)
+    # Leverages h_i = ||R^-T phi_i||^2 of every sample.
+    leverage = torch.linalg.solve_triangular(R.mT, design.mT, upper=False).square().sum(0)
+    within = y - design @ weights
+    return weights, factor if P <= MAX_FACTOR else y.new_zeros(0, 0), _loo(within, leverage)
+
+
+def _loo(residual: Tensor, leverage: Tensor) -> Tensor:
+    """Leave-one-out residuals ``(M, d)``: ``e_i / (1 - h_i)``, ``inf`` where ``h_i`` is 1."""
+    out = residual / (1 - leverage)[:, None]
+    return torch.where((leverage >= 1 - 1e-8)[:, None], torch.full_like(out, math.inf), out)
+
+
+def _score(candidate: Candidate, loo: Tensor, metric: Tensor) -> None:
+    if not bool(torch.isfinite(loo).all()):
+        return
+    candidate.loo_rms = float((loo.square() * metric).sum(-1).mean().sqrt())
+    candidate.loo_position_mm = float(loo[:, :3].norm(dim=-1).mean() * 1000)
+    candidate.loo_rotation = float(loo[:, 3:9].norm(dim=-1).mean())
+
+
+def _coverage(s: Tensor, axes: Sequence[Axis]) -> str:
+    """Per axis its number of distinct values and its widest gap, for messages."""
+    parts = []
+    for i, axis in enumerate(axes):
+        values = s[:, i].unique()
+        edges = torch.cat([values.new_tensor([axis.low]), values, values.new_tensor([axis.high])])
+        gaps = edges.diff()
+        w = int(gaps.argmax())
+        parts.append(
+            f"{axis.name}: {values.numel()} distinct values, widest gap "
+            f"[{float(edges[w]):.4g}, {float(edges[w + 1]):.4g}]"
+        )
+    return "; ".join(parts)
+
+
+def _factor_of(design: Tensor, values: Tensor, previous: Tensor | None = None) -> Tensor:
+    """The triangular factor ``(P + d, P + d)`` of ``[previous; [design values]]``, row blocks
+    at a time."""
+    columns = design.shape[1] + values.shape[1]
+    rows = max(1, _QR_ELEMENTS // columns - columns)
+    factor = design.new_zeros(0, columns) if previous is None else previous
+    for start in range(0, design.shape[0], rows):
+        block = torch.cat([design[start : start + rows], values[start : start + rows]], 1)
+        factor = _upper(torch.cat([factor, block]))
+    return factor
+
+
+def _upper(A: Tensor) -> Tensor:
+    """The ``R`` of ``A = Q R``, padded with zero rows to ``(n, n)`` for ``A: (M, n)``."""
+    R = torch.linalg.qr(A, mode="r").R
+    n = A.shape[1]
+    if R.shape[0] < n:
+        R = torch.cat([R, R.new_zeros(n - R.shape[0], n)])
+    return R
+
+
+def _ridged(factor: Tensor, P: int, ridge: float) -> tuple[Tensor, Tensor]:
+    """``(R (P, P), z (P, d))`` of the (ridge-regularised) least-squares problem."""
+    if ridge > 0.0:
+        lam = ridge * factor[:, :P].square().sum(0).mean()
+        penalty = torch.cat(
+            [lam.sqrt() * torch.eye(P, dtype=factor.dtype, device=factor.device),
+             factor.new_zeros(P, factor.shape[1] - P)], 1,
+        )  # fmt: skip
+        factor = _upper(torch.cat([factor[:P], penalty]))
+    return factor[:P, :P], factor[:P, P:]
+
+
+def _prod(values: Sequence[int]) -> int:
+    out = 1
+    for v in values:
+        out *= v
+    return out
