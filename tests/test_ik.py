@@ -134,11 +134,11 @@ def test_unreachable_targets_are_flagged_cheaply_with_their_closest_solution(pum
     assert bool(((result.joints >= lower) & (result.joints <= upper)).all())
 
 
-def test_a_target_that_needs_joints_outside_the_ranges_is_unreachable(puma, puma_27) -> None:
+def test_a_target_that_needs_joints_outside_the_ranges_is_out_of_range(puma, puma_27) -> None:
     joints = puma.joint_ranges[:, 1].clone()
     joints[1] += 0.3  # joint 2 past its upper limit by 17 degrees
     result = puma_27.solve(puma.fk(joints))
-    assert not bool(result.converged) and result.status == IKStatus.UNREACHABLE
+    assert not bool(result.converged) and result.status == IKStatus.OUT_OF_RANGE
     assert result.position_mm > 1.0
 
 

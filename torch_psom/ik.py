@@ -70,6 +70,19 @@ _UNREACHABLE_ITERATIONS = 10
 # A target is out of reach when its closest pair of stored poses is farther apart than this
 # many times the distance within which the stored poses cover the model's reach.
 _COVER_SAFETY = 2.0
+# A further start stops once a step lowers its cost by less than this fraction: converging to
+# a solution gains far more per step, while near a minimum of nonzero cost (a false minimum, a
+# target out of reach) the progress is that slow; reached() then judges where it stopped.
+_SLOW = 1e-2
+# ... when its residual is this many times above what the model's non-rigidity explains.
+_FAR = 100.0
+# The solver stops within a few times the residual of its rounding floor: so many of those
+# count as reached.
+_ROUNDING = 32.0
+# Any residual this small is close enough (see reached()).
+_CLOSE_ENOUGH = 1e-6
+# Further starts are picked among this many times as many closest pairs (see _diverse).
+_SPREAD = 4
 # Joint values this far outside the learned ranges (relative to the span) are refused.
 _RANGE_SLACK = 1e-9
 
@@ -80,7 +93,9 @@ class IKStatus(IntEnum):
     CONVERGED = 0  # the model reaches the target (residual within IKResult.tolerance)
     STALLED = 1  # a stationary point above the tolerance that no further start escaped
     ITERATION_LIMIT = 2  # the best start ran out of iterations above the tolerance
-    UNREACHABLE = 3  # out of the model's reach, or it needs joints outside the learned ranges
+    UNREACHABLE = 3  # out of the model's reach: proven by the start search's bound
+    OUT_OF_RANGE = 4  # the closest solution found presses on the learned ranges: the target
+    # needs joints outside them, or (rarely) lies in a basin no start reached
 
 
 @dataclass
@@ -346,7 +361,13 @@ class _LearnedIK(nn.Module):
         )
 
     def reached(
-        self, left: Tensor, right: Tensor, residual: Tensor, defect: float, slack: float = 4.0
+        self,
+        left: Tensor,
+        right: Tensor,
+        residual: Tensor,
+        defect: float,
+        rounding: Tensor,
+        slack: float = 4.0,
     ) -> tuple[Tensor, Tensor]:
         """Whether residuals ``(r,)`` between pose vectors ``left, right: (r, 9)`` mean the
         target is reached, and the tolerance they were judged with: ``(r,)`` bool, ``(r,)``.
@@ -357,9 +378,15 @@ class _LearnedIK(nn.Module):
         solutions the residual is that value, except near singularities of the arm, where the
         model's reach folds a little differently from the arm's and a target can lie just
         outside it, by about the model's error (``defect``, :meth:`reach_defect`). False minima
-        and unreachable targets leave many times more. A target is reached when
+        and unreachable targets leave many times more. The solver cannot resolve a residual
+        below a few times its rounding (``rounding (r,)``, the residual of the cost floor
+        :func:`~torch_psom.solve.rounding_floor`: ``32 eps`` times the size of the values
+        compared). And a residual of ``1e-6`` (0.5 micrometre in position at the default
+        weight, 6e-5 degrees) is reached whatever the model: a target on the edge of the reach,
+        where the arm is singular (stretched out), is only approached slowly. A target is
+        reached when
 
-            residual <= slack / 2 * (||G_l - G_r||_F + defect) + 100 eps,
+            residual <= max(slack / 2 * (||G_l - G_r||_F + defect) + 32 rounding, 1e-6),
 
         or below ``residual_tolerance``, if that is set. Solves restart targets above
         ``slack=2`` and report those above ``slack=4`` unconverged.
@@ -370,8 +397,8 @@ class _LearnedIK(nn.Module):
             cols_l = left[:, 3:9].unflatten(-1, (2, 3))
             cols_r = right[:, 3:9].unflatten(-1, (2, 3))
             mismatch = (cols_l @ cols_l.mT - cols_r @ cols_r.mT).flatten(1).norm(dim=-1)
-            eps = torch.finfo(residual.dtype).eps
-            tolerance = slack / 2 * (mismatch + defect) + 100 * eps
+            model = slack / 2 * (mismatch + defect) + _ROUNDING * rounding
+            tolerance = model.clamp_min(_CLOSE_ENOUGH)
         return residual <= tolerance, tolerance
 
     def _cover(self) -> float:
@@ -475,11 +502,17 @@ class _LearnedIK(nn.Module):
 
         def judge(x: Tensor, cost: Tensor, rows: Tensor, slack: float) -> tuple[Tensor, Tensor]:
             left, right, _, _ = problem.evaluate(x, rows, False)
-            return self.reached(left, right, (2 * cost).sqrt(), defect, slack)
+            return self.reached(left, right, (2 * cost).sqrt(), defect, rounding[rows], slack)
 
         scale = (root_p.square() * (1 + frame_to_vector(targets).square())).sum(-1)
         floor = rounding_floor(scale)
+        rounding = (2 * floor).sqrt()  # the residual of the cost floor
         tolerances = default_tolerances(targets.dtype)
+        # Slow progress gives up a further start, far above what interpolation explains.
+        explore = {
+            "reduction_tolerance": _SLOW,
+            "reduction_floor": 0.5 * (_FAR * (defect + _ROUNDING * float(rounding.max()))) ** 2,
+        }
 
         # Out of reach: the closest pair of stored poses is farther apart than the stored poses
         # cover the reach of the model. Those get a short solve to their closest solution.
@@ -520,7 +553,7 @@ class _LearnedIK(nn.Module):
         if hopeful.numel() > 0:
             result, again = multistart(
                 on_hopeful, starts, self.starts, solved, lower, upper,
-                cost_tolerance=floor[hopeful], callback=callback,
+                cost_tolerance=floor[hopeful], callback=callback, explore=explore,
                 max_iterations=self.max_iterations, **tolerances,
             )  # fmt: skip
             x[hopeful], cost[hopeful], status[hopeful] = result.x, result.cost, result.status
@@ -540,19 +573,15 @@ class _LearnedIK(nn.Module):
 
         left, right, J, end = problem.evaluate(x, everyone, True)
         residual_norm = (2 * cost).sqrt()
-        converged, tolerance = self.reached(left, right, residual_norm, defect)
+        converged, tolerance = self.reached(left, right, residual_norm, defect, rounding)
         # Pressing on the learned ranges: a joint on a bound that the gradient pushes outward.
         g = (J.mT @ (root_p * (left - right))[..., None])[..., 0]  # type: ignore[union-attr]
         pressing = (((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))).any(-1)
         why = torch.where(
-            unreachable | pressing,
-            int(IKStatus.UNREACHABLE),
-            torch.where(
-                status == Status.MAX_ITERATIONS,
-                int(IKStatus.ITERATION_LIMIT),
-                int(IKStatus.STALLED),
-            ),
+            status == Status.MAX_ITERATIONS, int(IKStatus.ITERATION_LIMIT), int(IKStatus.STALLED)
         )
+        why = torch.where(pressing, int(IKStatus.OUT_OF_RANGE), why)
+        why = torch.where(unreachable, int(IKStatus.UNREACHABLE), why)
         why = torch.where(converged, int(IKStatus.CONVERGED), why)
         model = vector_to_frame(left)
         if end is not None:  # composite: F = F_Ic (F^-1 F_Ic)^-1
@@ -604,21 +633,33 @@ class _LearnedIK(nn.Module):
         points = [self._cached("left_points", lambda: _product_points(psoms[:left_parts]))]
         if self._right:
             points.append(psoms[-1].anchor_points())
-        best: list[tuple[Tensor, Tensor, Tensor]] = []  # every target's closest pair, once
+        # Every target's closest pairs, searched once: the best for all at first, then all the
+        # starts a target may use the first time it needs more than one.
+        b, most = targets.shape[0], max(self.starts, 1)
+        found = torch.zeros(b, dtype=torch.long, device=targets.device)
+        pairs_a = torch.zeros(b, most, dtype=torch.long, device=targets.device)
+        pairs_b, distance = torch.zeros_like(pairs_a), targets.new_full((b, most), math.inf)
 
         def search(rows: Tensor, count: int) -> tuple[Tensor, Tensor, Tensor]:
-            if count > 1:
-                return index.search(scaled[rows], count)
-            if not best:
-                best.append(index.search(scaled, 1))
-            return best[0][0][rows], best[0][1][rows], best[0][2][rows]
+            lacking = rows[found[rows] < count]
+            if lacking.numel() > 0:
+                want = 1 if count == 1 else most
+                if want == 1:
+                    ia, ib, d2 = index.search(scaled[lacking], 1)
+                else:  # further starts: spread over distinct stored poses of each side
+                    ia, ib, d2 = _diverse(*index.search(scaled[lacking], _SPREAD * want), want)
+                pairs_a[lacking, : ia.shape[1]], pairs_b[lacking, : ia.shape[1]] = ia, ib
+                distance[lacking, : ia.shape[1]] = d2.to(distance.dtype)
+                found[lacking] = want  # all the pairs there are, if fewer
+            take = min(count, most)
+            return pairs_a[rows, :take], pairs_b[rows, :take], distance[rows, :take]
 
         def starts(rows: Tensor, count: int) -> Tensor:
             pairs = search(rows, count)[: len(points)]  # (r, count') per side
             return torch.cat([p[i] for p, i in zip(points, pairs, strict=True)], -1)
 
         def closest(rows: Tensor) -> Tensor:
-            return search(rows, 1)[2][:, 0].to(targets.dtype)
+            return search(rows, 1)[2][:, 0]
 
         return _Problem(evaluate, starts, closest)
 
@@ -879,6 +920,17 @@ class _LearnedIK(nn.Module):
         except (KeyError, TypeError, ValueError, AttributeError) as error:
             raise ValueError(f"path: {str(path)!r} holds an inconsistent model: {error}") from None
         return model.to(map_location)
+
+
+def _diverse(ia: Tensor, ib: Tensor, d2: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Of each target's closest pairs ``(n, K)``, best first, the ``k`` best that repeat no
+    stored pose of a better one on either side (then the others, in order): the next best
+    pairs are mostly neighbours of the best and lead to the same minimum."""
+    K = ia.shape[1]
+    earlier = torch.ones(K, K, dtype=torch.bool, device=ia.device).tril(-1)
+    repeats = ((ia[:, :, None] == ia[:, None, :]) | (ib[:, :, None] == ib[:, None, :])) & earlier
+    order = repeats.any(-1).to(torch.int8).argsort(dim=1, stable=True)[:, :k]
+    return ia.gather(1, order), ib.gather(1, order), d2.gather(1, order)
 
 
 def _end_frame(frames: list[Tensor], right: bool) -> Tensor:

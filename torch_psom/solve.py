@@ -165,6 +165,7 @@ def levenberg_marquardt(
     gradient_tolerance: float = 1e-12,
     step_tolerance: float = 1e-12,
     reduction_tolerance: float = 0.0,
+    reduction_floor: float | Tensor = 0.0,
     initial_damping: float = 1e-3,
     damping_range: tuple[float, float] = (1e-15, 1e15),
     compact_every: int = 4,
@@ -197,7 +198,10 @@ def levenberg_marquardt(
         step_tolerance: ``STEP`` once an accepted step is
             ``<= step_tolerance * (||x|| + step_tolerance)``. Rejected steps never count.
         reduction_tolerance: ``COST`` once an accepted step lowers the cost by at most this
-            fraction of it: the cost is as low as this precision asks (0: never).
+            fraction of it, where the cost is above ``reduction_floor``: progress too slow to be
+            worth more iterations (0: never).
+        reduction_floor: a float or ``(B,)``: below this cost the reduction test is off, so
+            problems that near an exact fit converge to ``cost_tolerance`` however slowly.
         initial_damping: ``lambda_0 = initial_damping * max(diag(J^T J))`` per problem.
         damping_range: the damping's floor and ceiling, relative to ``max(diag(J^T J))`` at
             ``x0``. A rejected step at the ceiling is ``STALLED``: no step lowers the cost.
@@ -220,6 +224,7 @@ def levenberg_marquardt(
     cost = 0.5 * r.square().sum(-1)
     g, blocked = _projected_gradient(J, r, x, lo, hi)
     tolerance = torch.as_tensor(cost_tolerance, dtype=dtype, device=device).expand(B)
+    slow = torch.as_tensor(reduction_floor, dtype=dtype, device=device).expand(B)
     rounding = (2 * tolerance).sqrt()  # the residual norm of rounding noise
     unit = J.square().sum(-2).amax(-1).clamp_min(torch.finfo(dtype).tiny)  # max diag(J^T J)
     floor, ceiling = damping_range[0] * unit, damping_range[1] * unit
@@ -243,7 +248,7 @@ def levenberg_marquardt(
                 index = index[keep]
                 x, r, J, cost, g = x[keep], r[keep], J[keep], cost[keep], g[keep]
                 blocked, lo, hi = blocked[keep], lo[keep], hi[keep]
-                tolerance, rounding = tolerance[keep], rounding[keep]
+                tolerance, rounding, slow = tolerance[keep], rounding[keep], slow[keep]
                 damping, nu, floor, ceiling = damping[keep], nu[keep], floor[keep], ceiling[keep]
                 iterations, status = iterations[keep], status[keep]
         running = status == Status.RUNNING
@@ -286,7 +291,7 @@ def levenberg_marquardt(
         # Why a running problem stops, in order of precedence; rejected steps never converge.
         stopped = _stopped(cost, tolerance, g, gradient_tolerance)
         undecided = stopped == Status.RUNNING
-        flat = accept & (decrease <= reduction_tolerance * (cost + decrease))
+        flat = accept & (decrease <= reduction_tolerance * (cost + decrease)) & (cost > slow)
         stopped = torch.where(undecided & accept & step_small, int(Status.STEP), stopped)
         stopped = torch.where(undecided & ~step_small & flat, int(Status.COST), stopped)
         stopped = torch.where(undecided & ~flat & exhausted, int(Status.COST), stopped)
@@ -347,6 +352,7 @@ def multistart(
     *,
     cost_tolerance: Tensor,
     callback: Callback | None = None,
+    explore: dict[str, Any] | None = None,
     **options: Any,
 ) -> tuple[LMResult, Tensor]:
     """:func:`levenberg_marquardt` from the best start of every problem, then from its next
@@ -366,6 +372,8 @@ def multistart(
         lower, upper: ``(m,)`` or ``(B, m)`` bounds, as for :func:`levenberg_marquardt`.
         cost_tolerance: ``(B,)`` per-problem cost floor.
         callback: called on the first round's iterations.
+        explore: keyword arguments of :func:`levenberg_marquardt` for the further starts only
+            (e.g. a ``reduction_tolerance`` that gives up a start making slow progress).
         options: further keyword arguments of :func:`levenberg_marquardt`.
 
     Returns:
@@ -408,7 +416,7 @@ def multistart(
             _rows(lower, problem),
             _rows(upper, problem),
             cost_tolerance=cost_tolerance[problem],
-            **options,
+            **{**options, **(explore or {})},
         )
         costs = torch.cat([result.cost[retry, None], more.cost.reshape(r, c)], 1)
         best = costs.argmin(1)
