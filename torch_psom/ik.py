@@ -647,7 +647,7 @@ class _LearnedIK(nn.Module):
                 if want == 1:
                     ia, ib, d2 = index.search(scaled[lacking], 1)
                 else:  # further starts: spread over distinct stored poses of each side
-                    ia, ib, d2 = _diverse(*index.search(scaled[lacking], _SPREAD * want), want)
+                    ia, ib, d2 = _diverse(index.search(scaled[lacking], _SPREAD * want), want)
                 pairs_a[lacking, : ia.shape[1]], pairs_b[lacking, : ia.shape[1]] = ia, ib
                 distance[lacking, : ia.shape[1]] = d2.to(distance.dtype)
                 found[lacking] = want  # all the pairs there are, if fewer
@@ -922,10 +922,12 @@ class _LearnedIK(nn.Module):
         return model.to(map_location)
 
 
-def _diverse(ia: Tensor, ib: Tensor, d2: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Of each target's closest pairs ``(n, K)``, best first, the ``k`` best that repeat no
-    stored pose of a better one on either side (then the others, in order): the next best
-    pairs are mostly neighbours of the best and lead to the same minimum."""
+def _diverse(pairs: tuple[Tensor, Tensor, Tensor], k: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Of each target's closest pairs ``(index_a, index_b, d2)``, ``(n, K)`` each, best first,
+    the ``k`` best that repeat no stored pose of a better one on either side (then the others,
+    in order): the next best pairs are mostly neighbours of the best and lead to the same
+    minimum."""
+    ia, ib, d2 = pairs
     K = ia.shape[1]
     earlier = torch.ones(K, K, dtype=torch.bool, device=ia.device).tril(-1)
     repeats = ((ia[:, :, None] == ia[:, None, :]) | (ib[:, :, None] == ib[:, None, :])) & earlier
