@@ -106,3 +106,81 @@ def test_partition_of_unity(q: int, seed: int, s: float) -> None:
     scale = values.abs().sum().item()  # the Lebesgue function bounds the rounding
     assert abs(values.sum().item() - 1.0) <= 1e-12 * max(1.0, scale) * q
     assert abs(d.sum().item()) <= 1e-10 * max(1.0, d.abs().sum().item()) * q
+
+
+def _basis(kind: str):
+    from torch_psom.basis import FourierBasis, LagrangeBasis, PolynomialBasis
+
+    if kind == "fourier":
+        return FourierBasis(-0.4, 2.1, 3)
+    if kind == "polynomial":
+        return PolynomialBasis(0.2, 0.9, 4)
+    return LagrangeBasis(nodes(-0.4, 2.1, 6), local=4 if kind == "lpsom" else None)
+
+
+@pytest.mark.parametrize("kind", ["fourier", "polynomial", "lagrange", "lpsom"])
+def test_every_basis_derivative_matches_autograd(kind: str, generator) -> None:
+    basis = _basis(kind)
+    s = float(basis.low) + float(basis.high - basis.low) * torch.rand(
+        40, generator=generator, dtype=torch.float64
+    )
+    values, slopes = basis.values_and_derivatives(s)
+    assert values.shape == slopes.shape == (40, basis.size)
+    torch.testing.assert_close(basis(s), values, rtol=0, atol=0)
+    for i in range(basis.size):
+        auto = torch.autograd.functional.jacobian(lambda z, i=i: basis(z)[:, i], s).diagonal()
+        torch.testing.assert_close(slopes[:, i], auto, atol=1e-10, rtol=1e-10)
+
+
+def test_fourier_basis_spans_trigonometric_polynomials(generator) -> None:
+    from torch_psom.basis import FourierBasis
+
+    basis = FourierBasis(-1.0, 2.5, 2)
+    s = torch.linspace(-3.0, 6.0, 50, dtype=torch.float64)  # also outside the domain: periodic
+    target = 0.3 + 1.2 * torch.cos(s) - 0.7 * torch.sin(s) + 0.25 * torch.cos(2 * s + 0.4)
+    coeffs = torch.linalg.lstsq(basis(s), target[:, None]).solution
+    torch.testing.assert_close((basis(s) @ coeffs)[:, 0], target, atol=1e-12, rtol=0)
+    torch.testing.assert_close(basis(s + 2 * math.pi), basis(s), atol=1e-12, rtol=0)
+
+
+def test_polynomial_basis_is_chebyshev_on_its_domain() -> None:
+    from torch_psom.basis import PolynomialBasis
+
+    basis = PolynomialBasis(1.0, 3.0, 3)
+    s = torch.tensor([1.0, 1.5, 2.0, 3.0], dtype=torch.float64)
+    x = s - 2.0  # the domain mapped onto [-1, 1]
+    expected = torch.stack([torch.ones_like(x), x, 2 * x**2 - 1, 4 * x**3 - 3 * x], -1)
+    torch.testing.assert_close(basis(s), expected, atol=1e-15, rtol=0)
+
+
+def test_local_lagrange_basis_is_the_subgrid_of_its_window() -> None:
+    # An LPSOM axis of 7 nodes, window 4: inside the cell [a_3, a_4] the basis is the Lagrange
+    # basis of nodes a_2..a_5, placed at their indices, zero elsewhere.
+    from torch_psom.basis import LagrangeBasis
+
+    a = nodes(0.0, 6.0, 7, "uniform")
+    basis = LagrangeBasis(a, local=4)
+    s = torch.tensor([3.2, 3.9], dtype=torch.float64)
+    values, slopes = basis.values_and_derivatives(s)
+    window, window_slopes = lagrange(s, a[2:6], derivative=True)
+    torch.testing.assert_close(values[:, 2:6], window, rtol=0, atol=1e-15)
+    torch.testing.assert_close(slopes[:, 2:6], window_slopes, rtol=0, atol=1e-14)
+    assert bool((values[:, [0, 1, 6]] == 0).all()) and bool((slopes[:, [0, 1, 6]] == 0).all())
+    # At the borders the window shifts inward.
+    edge, _ = basis.values_and_derivatives(torch.tensor([0.3, 5.8], dtype=torch.float64))
+    assert bool((edge[0, 4:] == 0).all()) and bool((edge[1, :3] == 0).all())
+
+
+def test_caches_follow_dtype_and_are_rebuilt_on_load() -> None:
+    from torch_psom.basis import LagrangeBasis
+
+    basis = LagrangeBasis(nodes(0.0, 1.0, 5))
+    assert set(basis.state_dict()) == {"nodes", "_extra_state"}  # caches are not saved
+    moved = LagrangeBasis(nodes(0.0, 1.0, 5)).float()
+    assert moved._differentiation.dtype == torch.float32
+    other = LagrangeBasis(nodes(-2.0, 3.0, 5, "uniform"))
+    other.load_state_dict(basis.state_dict())
+    s = torch.tensor([0.37], dtype=torch.float64)
+    torch.testing.assert_close(
+        other.values_and_derivatives(s)[1], basis.values_and_derivatives(s)[1], rtol=0, atol=0
+    )

@@ -91,8 +91,7 @@ def measured(puma):
     return (joints, *VirtualSplit(puma, 3).measure(joints))
 
 
-@settings(max_examples=27, deadline=None)
-@given(st.integers(0, 26))
+@pytest.mark.parametrize("row", range(27))  # every row, not a sample of them
 def test_fit_refuses_a_plan_with_any_one_movement_missing(puma, measured, row: int) -> None:
     joints, end, mid = measured
     keep = torch.arange(27) != row

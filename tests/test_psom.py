@@ -347,3 +347,21 @@ def test_every_grid_axis_order_is_consistent(generator: torch.Generator) -> None
     for perm in itertools.permutations(range(3)):
         moved = PSOM([axes[i] for i in perm], W.permute(*perm, 3))
         torch.testing.assert_close(moved(s[:, list(perm)]), reference, atol=1e-12, rtol=0)
+
+
+def test_lpsom_evaluates_the_explicit_psom_of_each_querys_4x4x4_block(generator) -> None:
+    # For a query in cell (i, j, k) of a 7^3 grid the LPSOM is the whole-grid PSOM of the
+    # block of nodes i-1..i+2 (shifted inward at the borders) per axis.
+    psom = arm_psom(q=7, layout="chebyshev", local=4)
+    for s in random_joints(25, generator):
+        blocks = []
+        for a, v in zip(psom.nodes, s, strict=True):
+            cell = int(torch.searchsorted(a, v[None], right=True)[0]) - 1
+            start = min(max(cell - 1, 0), a.shape[0] - 4)
+            blocks.append(slice(start, start + 4))
+        explicit = PSOM([a[b] for a, b in zip(psom.nodes, blocks, strict=True)],
+                        psom.weights[blocks[0], blocks[1], blocks[2]])  # fmt: skip
+        w, J = psom.value_and_jacobian(s[None])
+        w_block, J_block = explicit.value_and_jacobian(s[None])
+        torch.testing.assert_close(w, w_block, rtol=0, atol=1e-14)
+        torch.testing.assert_close(J, J_block, rtol=0, atol=1e-12)
