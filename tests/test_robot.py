@@ -233,7 +233,7 @@ def test_every_shipped_robot_loads_with_finite_orthonormal_fk(name: str, generat
 
 
 def test_load_lists_the_names_for_an_unknown_robot() -> None:
-    with pytest.raises(ValueError, match=r"unknown robot 'kuka'; available: \['panda', 'puma560'"):
+    with pytest.raises(ValueError, match=r"unknown robot 'kuka'; available: \['iiwa14', 'panda'"):
         robots.load("kuka")
     with pytest.raises(ValueError, match="joint_ranges: expected one of"):
         robots.load("puma560", "huge")

@@ -3,6 +3,7 @@ and what arrived. Internals trust their inputs."""
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import torch
@@ -123,3 +124,23 @@ def check_frames(name: str, T: object, count: int | None = None) -> Tensor:
             f"in frame {i}"
         )
     return T
+
+
+def check_cuts(k: int | None, cuts: Sequence[int] | None, n: int) -> tuple[int, ...]:
+    """The links cut: ``k`` (one cut) or ``cuts`` (strictly increasing, in ``1..n-1``)."""
+    if (k is None) == (cuts is None):
+        raise ValueError("k, cuts: expected one of them (k for one cut, cuts for several)")
+    if k is not None:
+        check_positive_int("k", k)
+        if not 1 <= k <= n - 1:
+            raise ValueError(f"k: expected 1 <= k <= {n - 1} for {n} joints, got {k}")
+        return (k,)
+    chosen = tuple(cuts)  # type: ignore[arg-type]
+    for value in chosen:
+        check_positive_int("cuts", value)
+    increasing = all(a < b for a, b in itertools.pairwise(chosen))
+    if not chosen or not increasing or chosen[0] < 1 or chosen[-1] > n - 1:
+        raise ValueError(
+            f"cuts: expected strictly increasing links in 1..{n - 1} for {n} joints, got {chosen}"
+        )
+    return chosen

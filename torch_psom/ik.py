@@ -36,7 +36,13 @@ from typing_extensions import Self, Unpack
 
 from torch_psom import io
 from torch_psom._batch import flatten_batch, unflatten_batch
-from torch_psom._checks import check_frames, check_like, check_positive_int, check_tensor
+from torch_psom._checks import (
+    check_cuts,
+    check_frames,
+    check_like,
+    check_positive_int,
+    check_tensor,
+)
 from torch_psom.basis import basis_from_config
 from torch_psom.fit import Axis, FitReport, fit_psom, fold, refit
 from torch_psom.grid import grid_points
@@ -426,6 +432,8 @@ class _LearnedIK(nn.Module):
         writer: Any = None,
         *,
         initial: Tensor | None = None,
+        posture: Tensor | None = None,
+        posture_weight: float = 1e-3,
         fk: Callable[[Tensor], Tensor] | None = None,
         tag: str = "solve",
         global_step: int = 0,
@@ -442,6 +450,17 @@ class _LearnedIK(nn.Module):
                 against the model (and of the errors against the arm, with ``fk``).
             initial: ``(..., n)`` joints to start from (a controller's previous solution):
                 no start search; further starts only where the target is not reached from it.
+                Unless ``posture`` is given, the solution nearest ``initial`` is sought.
+            posture: ``(..., n)`` preferred joints: of the solutions (a redundant arm has a
+                family of them), the one nearest this posture. A weighted regulariser: the
+                solve first minimises ``||r||^2 + posture_weight ||theta - posture||^2``, then
+                takes the regulariser away and converges from there, so the target is reached
+                exactly and the posture is the regularised optimum's. A larger weight pulls
+                harder toward the posture (and leaves more for the second solve, when the
+                posture is far from every solution); a small one lets the solver's own path
+                decide more.
+            posture_weight: the regulariser's weight, per squared radian (metre for prismatic
+                joints) against the squared pose residual.
             fk: ``joints (B, n) -> frames (B, 4, 4)``, the true forward kinematics, to log the
                 position (mm) and orientation (deg) errors of the solutions.
             tag: prefix of the logged series.
@@ -460,20 +479,27 @@ class _LearnedIK(nn.Module):
         flat, batch = flatten_batch(targets, 2)
         flat = check_frames("targets", flat)
         check_like("targets", flat, ref, "the model's buffers")
-        start = None
-        if initial is not None:
-            check_tensor("initial", initial, (*batch, self.dof))
-            check_like("initial", initial, ref, "the model's buffers")
-            start = initial.reshape(-1, self.dof)
+        joints = {}
+        for name, value in (("initial", initial), ("posture", posture)):
+            if value is not None:
+                check_tensor(name, value, (*batch, self.dof))
+                check_like(name, value, ref, "the model's buffers")
+                joints[name] = value.reshape(-1, self.dof)
+        if not (isinstance(posture_weight, (int, float)) and posture_weight > 0):
+            raise ValueError(f"posture_weight: expected a positive number, got {posture_weight!r}")
+        prefer = joints.get("posture", joints.get("initial"))
         log = SolveLog() if writer is not None and trace else None
         defect = self.reach_defect()
+        rows = torch.arange(flat.shape[0], device=flat.device).split(_SOLVE_CHUNK)
         parts = [
-            self._solve_chunk(chunk, defect, log, None if start is None else start[rows])
-            for chunk, rows in zip(
-                flat.split(_SOLVE_CHUNK),
-                torch.arange(flat.shape[0], device=flat.device).split(_SOLVE_CHUNK),
-                strict=True,
+            self._solve_chunk(
+                flat[r],
+                defect,
+                log,
+                None if initial is None else joints["initial"][r],
+                None if prefer is None else (prefer[r], float(posture_weight)),
             )
+            for r in rows
         ]
         out = IKResult(*(torch.cat(p) for p in zip(*parts, strict=True)))
         if writer is not None:
@@ -487,27 +513,37 @@ class _LearnedIK(nn.Module):
         )
 
     def _solve_chunk(
-        self, targets: Tensor, defect: float, log: SolveLog | None, initial: Tensor | None
+        self,
+        targets: Tensor,
+        defect: float,
+        log: SolveLog | None,
+        initial: Tensor | None,
+        posture: tuple[Tensor, float] | None,
     ) -> tuple[Tensor, ...]:
-        """Solve ``targets: (b, 4, 4)``; the fields of :class:`IKResult` in order."""
+        """Solve ``targets: (b, 4, 4)`` from ``initial (b, n)`` or the closest pairs, toward
+        ``posture = (joints (b, n), weight)`` if given; the fields of :class:`IKResult`."""
         problem = self._problem(targets)
-        b = targets.shape[0]
+        b, n = targets.shape[0], self.dof
         everyone = torch.arange(b, device=targets.device)
         lower, upper = self._bounds()
         root_p = self._root_p()
 
-        def residual(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
+        def pose(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
             left, right, J, _ = problem.evaluate(x, rows, True)
             return root_p * (left - right), J  # type: ignore[return-value]
 
-        def judge(x: Tensor, cost: Tensor, rows: Tensor, slack: float) -> tuple[Tensor, Tensor]:
+        def judge(x: Tensor, rows: Tensor, slack: float) -> tuple[Tensor, Tensor]:
             left, right, _, _ = problem.evaluate(x, rows, False)
-            return self.reached(left, right, (2 * cost).sqrt(), defect, rounding[rows], slack)
+            left_over = (root_p * (left - right)).norm(dim=-1)
+            return self.reached(left, right, left_over, defect, rounding[rows], slack)
 
         scale = (root_p.square() * (1 + frame_to_vector(targets).square())).sum(-1)
         floor = rounding_floor(scale)
         rounding = (2 * floor).sqrt()  # the residual of the cost floor
-        tolerances = default_tolerances(targets.dtype)
+        options: dict[str, Any] = {
+            "max_iterations": self.max_iterations,
+            **default_tolerances(targets.dtype),
+        }
         # Slow progress gives up a further start, far above what interpolation explains.
         explore = {
             "reduction_tolerance": _SLOW,
@@ -523,6 +559,10 @@ class _LearnedIK(nn.Module):
         hopeless = torch.nonzero(unreachable).squeeze(1)
         hopeful = torch.nonzero(~unreachable).squeeze(1)
 
+        def on(rows: Tensor) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]:
+            """The pose residual of the targets ``rows`` of the chunk, batch-indexed."""
+            return lambda x, index: pose(x, rows[index])
+
         def starts(rows: Tensor, count: int) -> Tensor:
             if initial is None:
                 return problem.starts(hopeful[rows], count)
@@ -530,7 +570,7 @@ class _LearnedIK(nn.Module):
             return first if count == 1 else torch.cat([first, problem.starts(rows, count - 1)], 1)
 
         def solved(result: LMResult) -> Tensor:
-            done = judge(result.x, result.cost, hopeful, 2.0)[0]
+            done = judge(result.x, hopeful, 2.0)[0]
             if initial is not None:  # no search was needed so far: prove the hopeless now
                 lost = torch.nonzero(~done).squeeze(1)
                 if lost.numel() > 0:
@@ -539,43 +579,66 @@ class _LearnedIK(nn.Module):
                     done[lost[far]] = True
             return done
 
-        def on_hopeful(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
-            return residual(x, hopeful[rows])
+        choose = None
+        if posture is not None:
+            preferred = posture[0]
+
+            def nearest(rows: Tensor, points: Tensor, costs: Tensor) -> Tensor:
+                """Of the starts that reach the target, the one nearest the posture; else the
+                lowest cost."""
+                r, c, m = points.shape
+                reached = judge(points.reshape(r * c, m), hopeful[rows].repeat_interleave(c), 2.0)[
+                    0
+                ].reshape(r, c)
+                distance = (points - preferred[hopeful[rows], None]).square().sum(-1)
+                score = torch.where(reached, distance, math.inf)
+                return torch.where(reached.any(1), score.argmin(1), costs.argmin(1))
+
+            choose = nearest
 
         callback = None
         if log is not None:
-            callback = log.new_chunk(lambda x, cost: judge(x, cost, hopeful, 4.0)[0])
-        x = torch.empty(b, self.dof, dtype=targets.dtype, device=targets.device)
-        cost = torch.empty(b, dtype=targets.dtype, device=targets.device)
+            callback = log.new_chunk(lambda x, cost: judge(x, hopeful, 4.0)[0])
+        x = torch.empty(b, n, dtype=targets.dtype, device=targets.device)
         status = torch.empty(b, dtype=torch.long, device=targets.device)
         iterations = torch.zeros(b, dtype=torch.long, device=targets.device)
         restarted = torch.zeros(b, dtype=torch.bool, device=targets.device)
         if hopeful.numel() > 0:
+            first = None
+            if posture is not None:  # the first start toward the posture, then without it
+                toward = self._toward(pose, hopeful, *posture)
+                x0 = starts(torch.arange(hopeful.numel(), device=targets.device), 1)[:, 0]
+                leaning = levenberg_marquardt(
+                    toward, x0, lower, upper, cost_tolerance=floor[hopeful], callback=callback,
+                    **options,
+                )  # fmt: skip
+                first = levenberg_marquardt(
+                    on(hopeful), leaning.x, lower, upper, cost_tolerance=floor[hopeful],
+                    **options,
+                )  # fmt: skip
+                first.iterations += leaning.iterations
             result, again = multistart(
-                on_hopeful, starts, self.starts, solved, lower, upper,
-                cost_tolerance=floor[hopeful], callback=callback, explore=explore,
-                max_iterations=self.max_iterations, **tolerances,
+                on(hopeful), starts, self.starts, solved, lower, upper,
+                cost_tolerance=floor[hopeful], callback=callback, explore=explore, first=first,
+                choose=choose, **options,
             )  # fmt: skip
-            x[hopeful], cost[hopeful], status[hopeful] = result.x, result.cost, result.status
+            x[hopeful], status[hopeful] = result.x, result.status
             iterations[hopeful], restarted[hopeful] = result.iterations, again
         if hopeless.numel() > 0:
-
-            def on_hopeless(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
-                return residual(x, hopeless[rows])
-
             short = levenberg_marquardt(
-                on_hopeless, problem.starts(hopeless, 1)[:, 0], lower, upper,
-                cost_tolerance=floor[hopeless], max_iterations=_UNREACHABLE_ITERATIONS,
-                **tolerances,
+                on(hopeless), problem.starts(hopeless, 1)[:, 0], lower, upper,
+                cost_tolerance=floor[hopeless],
+                **{**options, "max_iterations": _UNREACHABLE_ITERATIONS},
             )  # fmt: skip
-            x[hopeless], cost[hopeless], status[hopeless] = short.x, short.cost, short.status
+            x[hopeless], status[hopeless] = short.x, short.status
             iterations[hopeless] = short.iterations
 
         left, right, J, end = problem.evaluate(x, everyone, True)
-        residual_norm = (2 * cost).sqrt()
+        r = root_p * (left - right)
+        residual_norm = r.norm(dim=-1)
         converged, tolerance = self.reached(left, right, residual_norm, defect, rounding)
         # Pressing on the learned ranges: a joint on a bound that the gradient pushes outward.
-        g = (J.mT @ (root_p * (left - right))[..., None])[..., 0]  # type: ignore[union-attr]
+        g = (J.mT @ r[..., None])[..., 0]  # type: ignore[union-attr]
         pressing = (((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))).any(-1)
         why = torch.where(
             status == Status.MAX_ITERATIONS, int(IKStatus.ITERATION_LIMIT), int(IKStatus.STALLED)
@@ -591,6 +654,26 @@ class _LearnedIK(nn.Module):
             x, converged, why, position_mm, orientation_deg, residual_norm, tolerance,
             iterations, restarted,
         )  # fmt: skip
+
+    @staticmethod
+    def _toward(
+        pose: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]],
+        rows: Tensor,
+        preferred: Tensor,
+        weight: float,
+    ) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]:
+        """The pose residual of the targets ``rows`` with the regulariser
+        ``sqrt(weight) (x - preferred[rows])`` appended, and its Jacobian."""
+        root_w = weight**0.5
+
+        def residual(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
+            r, J = pose(x, rows[index])
+            n = x.shape[1]
+            eye = root_w * torch.eye(n, dtype=x.dtype, device=x.device).expand(x.shape[0], n, n)
+            toward = root_w * (x - preferred[rows[index]])
+            return torch.cat([r, toward], -1), torch.cat([J, eye], 1)
+
+        return residual
 
     def _problem(self, targets: Tensor) -> _Problem:
         """Residuals, starts and the closest pairs' distances for ``targets: (b, 4, 4)``."""
@@ -1312,7 +1395,7 @@ class CompositeIK(_LearnedIK):
             joints, {"end_poses": end_poses, "mid_poses": mid_poses}
         )
         n = joints.shape[1]
-        chosen = _cuts(k, cuts, n)
+        chosen = check_cuts(k, cuts, n)
         F, F_I = frames["end_poses"], frames["mid_poses"]
         if F_I.ndim == 3:
             F_I = F_I[:, None]
@@ -1346,26 +1429,6 @@ def _split_options(options: Mapping[str, Any]) -> tuple[_Fit, Settings]:
     fit = _Fit(**{k: v for k, v in options.items() if k in fit_keys})  # type: ignore[typeddict-item]
     settings = Settings(**{k: v for k, v in options.items() if k not in fit_keys})  # type: ignore[typeddict-item]
     return fit, settings
-
-
-def _cuts(k: int | None, cuts: Sequence[int] | None, n: int) -> tuple[int, ...]:
-    """The links cut, checked: ``k`` (one cut) or ``cuts`` (strictly increasing, in 1..n-1)."""
-    if (k is None) == (cuts is None):
-        raise ValueError("k, cuts: expected one of them (k for one cut, cuts for several)")
-    if k is not None:
-        check_positive_int("k", k)
-        if not 1 <= k <= n - 1:
-            raise ValueError(f"k: expected 1 <= k <= {n - 1} for {n} joints, got {k}")
-        return (k,)
-    chosen = tuple(cuts)  # type: ignore[arg-type]
-    for value in chosen:
-        check_positive_int("cuts", value)
-    steps_ok = all(a < b for a, b in itertools.pairwise(chosen))
-    if not chosen or not steps_ok or chosen[0] < 1 or chosen[-1] > n - 1:
-        raise ValueError(
-            f"cuts: expected strictly increasing links in 1..{n - 1} for {n} joints, got {chosen}"
-        )
-    return chosen
 
 
 def _part_names(count: int) -> list[str]:

@@ -2,11 +2,13 @@
 
 A classic PSOM of the whole arm needs the full grid, ``q^n`` movements. The decomposition needs
 robot A's ``q^k`` grid and robot B's ``q^(n-k)`` grid; one movement samples both, so a paired grid
-of ``max(q^k, q^(n-k))`` movements covers them, every node of each grid at least once.
+of ``max(q^k, q^(n-k))`` movements covers them, every node of each grid at least once. With more
+cuts, the largest virtual robot's grid sets the count: ``q^2`` for a 6-joint arm cut at 2 and 4.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import torch
@@ -53,18 +55,36 @@ def full_grid(joint_ranges: Tensor, q: int | Sequence[int], layout: Layout = "ch
 
 
 def paired_grid(
-    joint_ranges: Tensor, q: int | Sequence[int], k: int, layout: Layout = "chebyshev"
+    joint_ranges: Tensor,
+    q: int | Sequence[int],
+    k: int | None = None,
+    layout: Layout = "chebyshev",
+    *,
+    cuts: Sequence[int] | None = None,
 ) -> Tensor:
-    """Movements that visit robot A's grid (joints 1..k) and robot B's (joints k+1..n).
+    """Movements that visit every virtual robot's grid: robot A's (joints 1..k) and robot B's
+    (joints k+1..n), or, with ``cuts=(k_1, ..., k_c)``, the grid of each of the ``c + 1``.
 
-    Row ``i`` pairs node ``i mod q^k`` of A's grid with node ``i mod q^(n-k)`` of B's, so the
-    smaller grid's nodes repeat and every node of both appears: ``(max(q^k, q^(n-k)), n)``.
-    ``layout`` as for :func:`full_grid` (Chebyshev by default).
+    Row ``i`` pairs node ``i mod |G_j|`` of each robot's grid ``G_j``, so the smaller grids'
+    nodes repeat and every node of every grid appears: ``(max_j |G_j|, n)``, e.g.
+    ``max(q^k, q^(n-k))`` for one cut. ``layout`` as for :func:`full_grid` (Chebyshev by
+    default).
     """
     axes = _axes(joint_ranges, q, layout)
-    check_positive_int("k", k)
-    if not 1 <= k <= len(axes) - 1:
-        raise ValueError(f"k: expected 1 <= k <= {len(axes) - 1}, got {k}")
-    grid_a, grid_b = _grid(axes[:k]), _grid(axes[k:])
-    rows = torch.arange(max(grid_a.shape[0], grid_b.shape[0]), device=grid_a.device)
-    return torch.cat([grid_a[rows % grid_a.shape[0]], grid_b[rows % grid_b.shape[0]]], -1)
+    n = len(axes)
+    if (k is None) == (cuts is None):
+        raise ValueError("k, cuts: expected one of them (k for one cut, cuts for several)")
+    chosen = (check_positive_int("k", k),) if k is not None else tuple(cuts)  # type: ignore[arg-type]
+    for cut in chosen:
+        check_positive_int("cuts", cut)
+    if not all(a < b for a, b in itertools.pairwise((0, *chosen, n))):
+        what = (
+            f"k: expected 1 <= k <= {n - 1}, got {k}"
+            if k is not None
+            else (f"cuts: expected strictly increasing links in 1..{n - 1}, got {chosen}")
+        )
+        raise ValueError(what)
+    bounds = (0, *chosen, n)
+    grids = [_grid(axes[a:b]) for a, b in itertools.pairwise(bounds)]
+    rows = torch.arange(max(g.shape[0] for g in grids), device=grids[0].device)
+    return torch.cat([g[rows % g.shape[0]] for g in grids], -1)

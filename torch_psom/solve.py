@@ -340,6 +340,8 @@ def _write(
 
 # (problems (r,) long, count) -> starting points (r, count', m), best first, count' <= count
 StartsFn = Callable[[Tensor, int], Tensor]
+# (problems (r,), points (r, c, m), costs (r, c)) -> the column each problem keeps (r,)
+Chooser = Callable[[Tensor, Tensor, Tensor], Tensor]
 
 
 def multistart(
@@ -353,6 +355,8 @@ def multistart(
     cost_tolerance: Tensor,
     callback: Callback | None = None,
     explore: dict[str, Any] | None = None,
+    first: LMResult | None = None,
+    choose: Chooser | None = None,
     **options: Any,
 ) -> tuple[LMResult, Tensor]:
     """:func:`levenberg_marquardt` from the best start of every problem, then from its next
@@ -374,6 +378,11 @@ def multistart(
         callback: called on the first round's iterations.
         explore: keyword arguments of :func:`levenberg_marquardt` for the further starts only
             (e.g. a ``reduction_tolerance`` that gives up a start making slow progress).
+        first: the result of the first start, if it was solved already (its start is then
+            the first of ``starts_fn``'s, which is not asked for).
+        choose: ``(problems (r,), x (r, c, m), cost (r, c)) -> (r,)`` which of the result so
+            far (column 0) and a round's ``c - 1`` new results each problem keeps; the lowest
+            cost if None.
         options: further keyword arguments of :func:`levenberg_marquardt`.
 
     Returns:
@@ -382,7 +391,7 @@ def multistart(
     """
     B = cost_tolerance.shape[0]
     everyone = torch.arange(B, device=cost_tolerance.device)
-    result = levenberg_marquardt(
+    result = first or levenberg_marquardt(
         residual_fn,
         starts_fn(everyone, 1)[:, 0],
         lower,
@@ -419,7 +428,11 @@ def multistart(
             **{**options, **(explore or {})},
         )
         costs = torch.cat([result.cost[retry, None], more.cost.reshape(r, c)], 1)
-        best = costs.argmin(1)
+        if choose is None:
+            best = costs.argmin(1)
+        else:
+            points = torch.cat([result.x[retry, None], more.x.reshape(r, c, m)], 1)
+            best = choose(retry, points, costs)
         better = best > 0
         rows = retry[better]
         pick = (torch.arange(r, device=retry.device) * c + best - 1)[better]
