@@ -104,3 +104,24 @@ def test_bad_shapes() -> None:
         frame_to_vector(torch.eye(3, dtype=torch.float64))
     with pytest.raises(ValueError, match=r"v: expected shape \(\.\.\., 9\)"):
         vector_to_frame(torch.zeros(2, 6, dtype=torch.float64))
+
+
+def test_composing_pose_vectors_is_the_frame_product_and_its_jacobian_is_exact(
+    generator: torch.Generator,
+) -> None:
+    from torch_psom.pose import compose_vectors
+
+    A, B = random_frames(6, generator), random_frames(6, generator)
+    w, _, _ = compose_vectors(frame_to_vector(A), frame_to_vector(B))
+    torch.testing.assert_close(w, frame_to_vector(A @ B), atol=1e-12, rtol=0)
+    # Interpolated vectors are not rotations; the derivatives hold for any vectors.
+    u = torch.randn(6, 9, generator=generator, dtype=torch.float64)
+    v = torch.randn(6, 9, generator=generator, dtype=torch.float64)
+    du = torch.randn(6, 2, 9, generator=generator, dtype=torch.float64)  # two directions of u
+    dv = torch.randn(6, 3, 9, generator=generator, dtype=torch.float64)
+    _, dw_u, dw_v = compose_vectors(u, v, du, dv)
+    for i in range(6):
+        J_u = torch.autograd.functional.jacobian(lambda a, b=v[i]: compose_vectors(a, b)[0], u[i])
+        J_v = torch.autograd.functional.jacobian(lambda b, a=u[i]: compose_vectors(a, b)[0], v[i])
+        torch.testing.assert_close(dw_u[i], du[i] @ J_u.T, atol=1e-12, rtol=0)
+        torch.testing.assert_close(dw_v[i], dv[i] @ J_v.T, atol=1e-12, rtol=0)

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
@@ -221,7 +222,21 @@ def test_a_range_wider_than_one_turn_is_warned_about_naming_the_joint() -> None:
         robots.load("ur5", "limits")
 
 
-@pytest.mark.parametrize("name", ["puma560", "ur5", "panda", "stanford"])
+def test_iiwa_urdf_equals_its_standard_dh_table(generator) -> None:
+    # KUKA's DH table of the LBR iiwa 14 R820: d = 360, 0, 420, 0, 400, 0, 126 mm (the flange),
+    # a = 0, alpha = -90, 90, 90, -90, -90, 90, 0 deg; the flange frame turned by a constant.
+    iiwa = robots.load("iiwa14")
+    assert iiwa.dof == 7 and iiwa.end_link == "iiwa_link_ee_kuka"
+    table = [(0, -90 * DEG, 0.36), (0, 90 * DEG, 0), (0, 90 * DEG, 0.42), (0, -90 * DEG, 0),
+             (0, -90 * DEG, 0.4), (0, 90 * DEG, 0), (0, 0, 0.126)]  # fmt: skip
+    theta = iiwa.random_joints(20, generator)
+    frames = iiwa.fk(theta).numpy()
+    tool = np.linalg.inv(numpy_dh(table, np.zeros(7))) @ iiwa.fk(torch.zeros(7).double()).numpy()
+    for row, t in zip(frames, theta, strict=True):
+        np.testing.assert_allclose(row, numpy_dh(table, t.numpy()) @ tool, atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("name", ["puma560", "ur5", "panda", "stanford", "iiwa14"])
 def test_every_shipped_robot_loads_with_finite_orthonormal_fk(name: str, generator) -> None:
     robot = robots.load(name)
     T = robot.fk(robot.random_joints(64, generator))
@@ -302,7 +317,7 @@ def test_perturbed_robot_is_off_by_about_the_asked_amount(puma: Robot, generator
     assert torch.equal(puma.fk(theta), robots.load("puma560").fk(theta))  # original untouched
 
 
-@pytest.mark.parametrize("name", ["puma560", "ur5", "panda", "stanford"])
+@pytest.mark.parametrize("name", ["puma560", "ur5", "panda", "stanford", "iiwa14"])
 def test_split_identity(name: str, generator) -> None:
     robot = robots.load(name)
     k = robot.dof // 2
@@ -322,6 +337,41 @@ def test_split_identity(name: str, generator) -> None:
     torch.testing.assert_close(
         torch.linalg.inv(F2) @ F_I2, split.fk_b(theta[:, k:]), atol=1e-12, rtol=0
     )
+
+
+@pytest.mark.parametrize(("name", "cuts"), [("puma560", (2, 4)), ("iiwa14", (2, 4)),
+                                           ("puma560", (1, 3, 5))])  # fmt: skip
+def test_a_split_at_several_cuts_composes_to_the_arm(name: str, cuts, generator) -> None:
+    robot = robots.load(name)
+    offsets = torch.eye(4, dtype=torch.float64).repeat(len(cuts), 1, 1)
+    offsets[:, :3, 3] = torch.randn(len(cuts), 3, generator=generator, dtype=torch.float64) / 10
+    split = VirtualSplit(robot, cuts=cuts, offset=offsets)
+    theta = robot.random_joints(30, generator)
+    F, F_I = split.measure(theta)
+    assert F_I.shape == (30, len(cuts), 4, 4)
+    for j, (link, offset) in enumerate(zip(split.cut_links, offsets, strict=True)):
+        torch.testing.assert_close(F_I[:, j], robot.fk(theta, link) @ offset)
+    # The virtual robots' outputs, each from its own joints, compose to F.
+    parts = [split.fk(j, theta[:, c]) for j, c in enumerate(split.columns())]
+    composed = parts[0]
+    for middle in parts[1:-1]:
+        composed = composed @ middle
+    torch.testing.assert_close(composed, F_I[:, -1], atol=1e-12, rtol=0)
+    torch.testing.assert_close(composed @ torch.linalg.inv(parts[-1]), F, atol=1e-12, rtol=0)
+    # One cut given as k keeps the (M, 4, 4) layout.
+    assert VirtualSplit(robot, cuts[0]).measure(theta)[1].shape == (30, 4, 4)
+
+
+@pytest.mark.parametrize(("q", "cuts"), [(3, (2, 4)), (4, (1, 3, 5)), ([2, 3, 4, 2, 3, 2], (2, 4))])
+def test_paired_grid_with_cuts_visits_every_node_of_every_part(puma: Robot, q, cuts) -> None:
+    moves = plan.paired_grid(puma.joint_ranges, q, cuts=cuts)
+    bounds = [0, *cuts, 6]
+    sizes = []
+    for a, b in itertools.pairwise(bounds):
+        part = plan.full_grid(puma.joint_ranges[a:b], q if isinstance(q, int) else q[a:b])
+        assert torch.equal(moves[:, a:b].unique(dim=0), part.unique(dim=0))
+        sizes.append(part.shape[0])
+    assert moves.shape == (max(sizes), 6)
 
 
 def test_sensor_noise_statistics(puma: Robot) -> None:

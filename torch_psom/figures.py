@@ -6,6 +6,7 @@ matplotlib is imported only when a figure is drawn (``pip install torch-psom[plo
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -47,8 +48,9 @@ def _draw_axes(ax: Any, T: Tensor, length: float) -> None:
 
 
 def draw_arm(robot: Robot, joints: Tensor, split: VirtualSplit | None = None) -> Figure:
-    """A 3-D drawing of ``robot`` at ``joints: (n,)``; with ``split``, the cut point I and the
-    virtual robots A (base -> I) and B (end effector -> I) side by side, as in the paper.
+    """A 3-D drawing of ``robot`` at ``joints: (n,)``; with ``split``, every cut point I_j and
+    the virtual robots it makes, in their own colours, and beside it the virtual robots apart,
+    each in the frame it is learned in (the paper's Figs. 1 and 3, for any number of cuts).
 
     Returns the matplotlib ``Figure``; see :func:`save_figure` and :func:`log_figure`.
     """
@@ -66,31 +68,51 @@ def draw_arm(robot: Robot, joints: Tensor, split: VirtualSplit | None = None) ->
     if split is None:
         ax.plot(*_xyz(points), "-o", color="0.3", lw=3, ms=4)
     else:
-        cut = names.index(split.cut_link) + 1
-        ax.plot(*_xyz(points[:cut]), "-o", color="tab:blue", lw=3, ms=4, label="robot A")
-        ax.plot(*_xyz(points[cut - 1 :]), "-o", color="tab:orange", lw=3, ms=4, label="robot B")
-        T_I = (T[cut - 1] @ split.offset.cpu()).double()
-        ax.scatter(*_xyz(T_I[None, :3, 3]), s=80, color="black", marker="*", label="I")
-        _draw_axes(ax, T_I, 0.15 * reach)
-        ax.legend(loc="upper left")
+        cuts = [names.index(link) + 1 for link in split.cut_links]
+        bounds = [0, *cuts, len(names)]
+        for j, (a, b) in enumerate(itertools.pairwise(bounds)):
+            ax.plot(*_xyz(points[max(a - 1, 0) : b]), "-o", color=_COLOURS[j % len(_COLOURS)],
+                    lw=3, ms=4, label=_part_label(j, len(cuts)))  # fmt: skip
+        for j, (cut, offset) in enumerate(zip(cuts, split.offsets, strict=True)):
+            T_I = (T[cut - 1] @ offset.cpu()).double()
+            ax.scatter(*_xyz(T_I[None, :3, 3]), s=80, color="black", marker="*",
+                       label="cut points I" if j == 0 else None)  # fmt: skip
+            _draw_axes(ax, T_I, 0.12 * reach)
+        ax.legend(loc="upper left", fontsize=8)
     _draw_axes(ax, T[-1], 0.15 * reach)
     _equal_box(ax, points)
 
     if split is not None:
-        ax_b = fig.add_subplot(1, 2, 2, projection="3d")
-        ax_b.set_title("virtual robots: A (base -> I), B (end -> I)")
-        T_ee = T[-1]
-        # B drawn in its own base, the end effector's frame: points F^-1 p.
-        inv = torch.linalg.inv(T_ee)
-        b_points = (inv[:3, :3] @ points[cut - 1 :].T).T + inv[:3, 3]
-        a_points = points[:cut]
-        ax_b.plot(*_xyz(a_points), "-o", color="tab:blue", lw=3, ms=4, label="A")
-        offset = torch.tensor([reach, 0.0, 0.0], dtype=b_points.dtype)
-        ax_b.plot(*_xyz(b_points.flip(0) + offset), "-o", color="tab:orange", lw=3, ms=4, label="B")
-        ax_b.legend(loc="upper left")
-        _equal_box(ax_b, torch.cat([a_points, b_points + offset]))
+        ax_v = fig.add_subplot(1, 2, 2, projection="3d")
+        ax_v.set_title("the virtual robots, each in its own frame")
+        shown = []
+        for j, (a, b) in enumerate(itertools.pairwise(bounds)):
+            # Each robot from its base: the base or the previous cut point I, or, for the last,
+            # the end effector (the paper's robot B, drawn from the tool inward).
+            last = j == len(cuts)
+            base = T[-1] if last else (T[0] if j == 0 else T[bounds[j] - 1] @ split.offsets[j - 1])
+            inv = torch.linalg.inv(base.double())
+            part = points[max(a - 1, 0) : b].double()
+            local = (inv[:3, :3] @ part.T).T + inv[:3, 3]
+            local = local.flip(0) if last else local
+            local = local + torch.tensor([j * reach, 0.0, 0.0], dtype=local.dtype)
+            ax_v.plot(*_xyz(local), "-o", color=_COLOURS[j % len(_COLOURS)], lw=3, ms=4,
+                      label=_part_label(j, len(cuts)))  # fmt: skip
+            shown.append(local)
+        ax_v.legend(loc="upper left", fontsize=8)
+        _equal_box(ax_v, torch.cat(shown))
     fig.tight_layout()
     return fig
+
+
+_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:red")
+
+
+def _part_label(j: int, cuts: int) -> str:
+    """``robot A``/``robot B`` for one cut, ``virtual robot j`` for more."""
+    if cuts == 1:
+        return "robot A" if j == 0 else "robot B"
+    return f"virtual robot {j + 1}"
 
 
 def _equal_box(ax: Any, points: Tensor) -> None:

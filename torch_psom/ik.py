@@ -450,7 +450,8 @@ class _LearnedIK(nn.Module):
                 against the model (and of the errors against the arm, with ``fk``).
             initial: ``(..., n)`` joints to start from (a controller's previous solution):
                 no start search; further starts only where the target is not reached from it.
-                Unless ``posture`` is given, the solution nearest ``initial`` is sought.
+                Unless ``posture`` is given, the solution nearest ``initial`` is sought; without
+                ``initial``, a ``posture`` is where the solve starts.
             posture: ``(..., n)`` preferred joints: of the solutions (a redundant arm has a
                 family of them), the one nearest this posture. A weighted regulariser: the
                 solve first minimises ``||r||^2 + posture_weight ||theta - posture||^2``, then
@@ -488,6 +489,7 @@ class _LearnedIK(nn.Module):
         if not (isinstance(posture_weight, (int, float)) and posture_weight > 0):
             raise ValueError(f"posture_weight: expected a positive number, got {posture_weight!r}")
         prefer = joints.get("posture", joints.get("initial"))
+        begin = joints.get("initial", joints.get("posture"))  # a posture is a start too
         log = SolveLog() if writer is not None and trace else None
         defect = self.reach_defect()
         rows = torch.arange(flat.shape[0], device=flat.device).split(_SOLVE_CHUNK)
@@ -496,7 +498,7 @@ class _LearnedIK(nn.Module):
                 flat[r],
                 defect,
                 log,
-                None if initial is None else joints["initial"][r],
+                None if begin is None else begin[r],
                 None if prefer is None else (prefer[r], float(posture_weight)),
             )
             for r in rows
