@@ -122,9 +122,9 @@ def test_multistart_with_bounds_per_problem(generator) -> None:
     def residual(x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return torch.cos(x) - a[index, None], -torch.sin(x)[..., None]
 
-    def starts(rows: torch.Tensor, count: int) -> torch.Tensor:
+    def starts(rows: torch.Tensor, count: int) -> tuple[torch.Tensor, None]:
         offsets = torch.tensor([0.0, 1.5, 2.2, -0.3], dtype=torch.float64)[:count]
-        return centre[rows, None, None] + offsets[None, :, None]
+        return centre[rows, None, None] + offsets[None, :, None], None
 
     solved = lambda result: result.cost <= 1e-20  # noqa: E731
     floor = torch.full((B,), 1e-24, dtype=torch.float64)
@@ -163,3 +163,25 @@ def test_bounds_of_the_wrong_shape_are_refused() -> None:
             torch.zeros(3, 2, dtype=torch.float64),
             lower=torch.zeros(3, dtype=torch.float64),
         )
+
+
+def test_multistart_skips_the_starts_not_worth_a_solve() -> None:
+    # r = x - 2 from x = 0 converges at once; the test asks for a second start anyway (it never
+    # calls a problem solved) and marks every further start not worth a solve.
+    calls: list[int] = []
+
+    def residual(x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        calls.append(x.shape[0])
+        return x - 2.0, torch.ones(x.shape[0], 1, 1, dtype=x.dtype)
+
+    def starts(rows: torch.Tensor, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+        points = torch.zeros(rows.shape[0], count, 1, dtype=torch.float64)
+        worth = torch.zeros(rows.shape[0], count, dtype=torch.bool)
+        worth[:, 0] = True
+        return points, worth
+
+    never = lambda result: torch.zeros_like(result.cost, dtype=torch.bool)  # noqa: E731
+    result, restarted = multistart(residual, starts, 8, never,
+                                   cost_tolerance=torch.zeros(3, dtype=torch.float64))  # fmt: skip
+    assert max(calls) == 3 and not bool(restarted.any())  # only the first round ran
+    torch.testing.assert_close(result.x, torch.full((3, 1), 2.0, dtype=torch.float64))

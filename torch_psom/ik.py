@@ -75,7 +75,7 @@ _SOLVE_CHUNK = 2**14
 _UNREACHABLE_ITERATIONS = 10
 # A target is out of reach when its closest pair of stored poses is farther apart than this
 # many times the distance within which the stored poses cover the model's reach.
-_COVER_SAFETY = 2.0
+_COVER_SAFETY = 1.25
 # A further start stops once a step lowers its cost by less than this fraction: converging to
 # a solution gains far more per step, while near a minimum of nonzero cost (a false minimum, a
 # target out of reach) the progress is that slow; reached() then judges where it stopped.
@@ -237,13 +237,13 @@ class _Problem:
             | None, end (r, 9) | None)``: the two pose vectors whose weighted difference is the
             residual, ``d(left - right)/dx``, and the last PSOM's vector (composite) before it
             is moved by the target.
-        starts: ``(rows, count) -> (r, count', n)`` starting joints from the closest pairs,
-            best first.
+        starts: ``(rows, count) -> (joints (r, count', n), distance (r, count'))``: starting
+            joints from the closest pairs, best first, and each pair's distance.
         closest: ``(rows) -> (r,)`` squared distance of each target's closest pair.
     """
 
     evaluate: Callable[[Tensor, Tensor, bool], tuple[Tensor, Tensor, Tensor | None, Tensor | None]]
-    starts: Callable[[Tensor, int], Tensor]
+    starts: Callable[[Tensor, int], tuple[Tensor, Tensor]]
     closest: Callable[[Tensor], Tensor]
 
 
@@ -565,11 +565,20 @@ class _LearnedIK(nn.Module):
             """The pose residual of the targets ``rows`` of the chunk, batch-indexed."""
             return lambda x, index: pose(x, rows[index])
 
-        def starts(rows: Tensor, count: int) -> Tensor:
+        def starts(rows: Tensor, count: int) -> tuple[Tensor, Tensor]:
+            """The starting joints of the targets ``hopeful[rows]`` and which are worth a solve:
+            a start farther from the target than the stored poses cover the model's reach
+            cannot be the start nearest a solution."""
             if initial is None:
-                return problem.starts(hopeful[rows], count)
+                points, distance = problem.starts(hopeful[rows], count)
+                return points, distance <= cover**2
             first = initial[rows, None]
-            return first if count == 1 else torch.cat([first, problem.starts(rows, count - 1)], 1)
+            if count == 1:
+                return first, torch.ones_like(first[..., 0], dtype=torch.bool)
+            points, distance = problem.starts(rows, count - 1)
+            worth = torch.cat([torch.ones_like(distance[:, :1], dtype=torch.bool),
+                               distance <= cover**2], 1)  # fmt: skip
+            return torch.cat([first, points], 1), worth
 
         def solved(result: LMResult) -> Tensor:
             done = judge(result.x, hopeful, 2.0)[0]
@@ -609,7 +618,7 @@ class _LearnedIK(nn.Module):
             first = None
             if posture is not None:  # the first start toward the posture, then without it
                 toward = self._toward(pose, hopeful, *posture)
-                x0 = starts(torch.arange(hopeful.numel(), device=targets.device), 1)[:, 0]
+                x0 = starts(torch.arange(hopeful.numel(), device=targets.device), 1)[0][:, 0]
                 leaning = levenberg_marquardt(
                     toward, x0, lower, upper, cost_tolerance=floor[hopeful], callback=callback,
                     **options,
@@ -628,7 +637,7 @@ class _LearnedIK(nn.Module):
             iterations[hopeful], restarted[hopeful] = result.iterations, again
         if hopeless.numel() > 0:
             short = levenberg_marquardt(
-                on(hopeless), problem.starts(hopeless, 1)[:, 0], lower, upper,
+                on(hopeless), problem.starts(hopeless, 1)[0][:, 0], lower, upper,
                 cost_tolerance=floor[hopeless],
                 **{**options, "max_iterations": _UNREACHABLE_ITERATIONS},
             )  # fmt: skip
@@ -739,9 +748,11 @@ class _LearnedIK(nn.Module):
             take = min(count, most)
             return pairs_a[rows, :take], pairs_b[rows, :take], distance[rows, :take]
 
-        def starts(rows: Tensor, count: int) -> Tensor:
-            pairs = search(rows, count)[: len(points)]  # (r, count') per side
-            return torch.cat([p[i] for p, i in zip(points, pairs, strict=True)], -1)
+        def starts(rows: Tensor, count: int) -> tuple[Tensor, Tensor]:
+            ia, ib, d2 = search(rows, count)  # (r, count') each
+            pairs = (ia, ib)[: len(points)]
+            joints = torch.cat([p[i] for p, i in zip(points, pairs, strict=True)], -1)
+            return joints, d2.sqrt()
 
         def closest(rows: Tensor) -> Tensor:
             return search(rows, 1)[2][:, 0]

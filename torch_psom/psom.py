@@ -352,8 +352,8 @@ class PSOM(nn.Module):
             T = self._evaluate(s, jacobian=True)  # (b, 1 + m, d)
             return root_p * (T[:, 0] - x_flat[rows]), root_p[:, None] * T[:, 1:].mT
 
-        def start_points(rows: Tensor, count: int) -> Tensor:
-            return self.anchor_coordinates(self._nearest_anchors(x_flat[rows], p, count)[0])
+        def start_points(rows: Tensor, count: int) -> tuple[Tensor, None]:
+            return self.anchor_coordinates(self._nearest_anchors(x_flat[rows], p, count)[0]), None
 
         floor = rounding_floor((p * (1 + x_flat.square())).sum(-1))
         lower, upper = self.bounds(margin)

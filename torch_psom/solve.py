@@ -338,8 +338,9 @@ def _write(
     out.status[index] = status
 
 
-# (problems (r,) long, count) -> starting points (r, count', m), best first, count' <= count
-StartsFn = Callable[[Tensor, int], Tensor]
+# (problems (r,) long, count) -> (starting points (r, count', m), best first, count' <= count;
+# which of them are worth a solve (r, count') bool, or None for all)
+StartsFn = Callable[[Tensor, int], tuple[Tensor, Tensor | None]]
 # (problems (r,), points (r, c, m), costs (r, c)) -> the column each problem keeps (r,)
 Chooser = Callable[[Tensor, Tensor, Tensor], Tensor]
 
@@ -368,8 +369,9 @@ def multistart(
 
     Args:
         residual_fn: as for :func:`levenberg_marquardt`, over the ``B`` problems.
-        starts_fn: ``(problems (r,), count) -> (r, count', m)`` starting points, best first
-            (``count' <= count`` where fewer exist).
+        starts_fn: ``(problems (r,), count) -> (points (r, count', m), worth (r, count') |
+            None)``: starting points, best first (``count' <= count`` where fewer exist), and
+            which of them are worth a solve (the others are skipped; None: all).
         starts: how many starts a problem may use in all.
         solved: ``LMResult -> (B,)`` bool, the problems that need no further start (called on
             the full-batch result so far).
@@ -393,7 +395,7 @@ def multistart(
     everyone = torch.arange(B, device=cost_tolerance.device)
     result = first or levenberg_marquardt(
         residual_fn,
-        starts_fn(everyone, 1)[:, 0],
+        starts_fn(everyone, 1)[0][:, 0],
         lower,
         upper,
         cost_tolerance=cost_tolerance,
@@ -407,12 +409,17 @@ def multistart(
         if retry.numel() == 0:
             break
         upto = min(4 * used, starts)
-        extra = starts_fn(retry, upto)[:, used:]  # (r, c, m): the starts not tried yet
+        points, worth = starts_fn(retry, upto)
+        extra = points[:, used:]  # (r, c, m): the starts not tried yet
         r, c, m = extra.shape
-        if c == 0:
+        tried = torch.ones(r, c, dtype=torch.bool, device=extra.device)
+        if worth is not None:
+            tried = worth[:, used:].clone()
+        flat = torch.nonzero(tried.flatten()).squeeze(1)  # the (problem, start) pairs to solve
+        if c == 0 or flat.numel() == 0:
             break
-        restarted[retry] = True
-        problem = retry.repeat_interleave(c)
+        restarted[retry[tried.any(1)]] = True
+        problem = retry.repeat_interleave(c)[flat]
 
         def restart_residual(
             x: Tensor, rows: Tensor, problem: Tensor = problem
@@ -421,26 +428,35 @@ def multistart(
 
         more = levenberg_marquardt(
             restart_residual,
-            extra.reshape(r * c, m),
+            extra.reshape(r * c, m)[flat],
             _rows(lower, problem),
             _rows(upper, problem),
             cost_tolerance=cost_tolerance[problem],
             **{**options, **(explore or {})},
         )
-        costs = torch.cat([result.cost[retry, None], more.cost.reshape(r, c)], 1)
+        # Back to (r, c): skipped starts cost infinity and stay where they are.
+        new_x = extra.reshape(r * c, m).clone()
+        new_x[flat] = more.x
+        new_cost = result.cost.new_full((r * c,), float("inf"))
+        new_cost[flat] = more.cost
+        costs = torch.cat([result.cost[retry, None], new_cost.reshape(r, c)], 1)
         if choose is None:
             best = costs.argmin(1)
         else:
-            points = torch.cat([result.x[retry, None], more.x.reshape(r, c, m)], 1)
-            best = choose(retry, points, costs)
+            candidates = torch.cat([result.x[retry, None], new_x.reshape(r, c, m)], 1)
+            best = choose(retry, candidates, costs)
         better = best > 0
         rows = retry[better]
-        pick = (torch.arange(r, device=retry.device) * c + best - 1)[better]
+        slot = torch.full((r * c,), -1, dtype=torch.long, device=extra.device)
+        slot[flat] = torch.arange(flat.numel(), device=extra.device)
+        pick = slot[(torch.arange(r, device=retry.device) * c + best - 1)[better]]
         result.x[rows] = more.x[pick]
         result.cost[rows] = more.cost[pick]
         result.grad_norm[rows] = more.grad_norm[pick]
         result.status[rows] = more.status[pick]
-        result.iterations[retry] += more.iterations.reshape(r, c).sum(1)
+        spent = torch.zeros(r * c, dtype=torch.long, device=extra.device)
+        spent[flat] = more.iterations
+        result.iterations[retry] += spent.reshape(r, c).sum(1)
         used = upto
     return result, restarted
 
