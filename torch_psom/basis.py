@@ -19,6 +19,8 @@ axis, a domain ``[low, high]``, and the points a search starts from along the ax
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
@@ -367,6 +369,53 @@ class PolynomialBasis(_DomainBasis):
         if not derivative:
             return values, None
         return values, torch.stack(dT[: self.size], 1) * scale
+
+
+@dataclass
+class Stacked:
+    """The constants of ``m`` bases of one family and size, stacked to evaluate a PSOM's axes
+    at once (:func:`stack` builds it, :meth:`values` evaluates it)."""
+
+    kind: str
+    constants: tuple[Tensor, ...]
+
+    def values(self, s: Tensor, derivative: bool) -> tuple[Tensor, Tensor | None]:
+        """Values ``(N, m, P)`` (and derivatives) at ``s: (N, m)``, axis ``i`` by basis ``i``."""
+        if self.kind == "fourier":
+            centre, k = self.constants  # (m,), (d,)
+            angle = (s - centre)[..., None] * k  # (N, m, d)
+            cos, sin = torch.cos(angle), torch.sin(angle)
+            one = torch.ones_like(angle[..., :1])
+            values = torch.cat([one, torch.stack([cos, sin], -1).flatten(-2)], -1)
+            if not derivative:
+                return values, None
+            slopes = torch.stack([-k * sin, k * cos], -1).flatten(-2)
+            return values, torch.cat([torch.zeros_like(one), slopes], -1)
+        nodes, denominators, D = self.constants  # (m, q), (m, q), (m, q, q)
+        return _lagrange_values(s, nodes, denominators, D if derivative else None)
+
+
+def stack(bases: Sequence[Basis]) -> Stacked | None:
+    """The stacked constants of ``bases`` if they are all trigonometric of one degree or all
+    whole-grid Lagrange bases of one size; ``None`` otherwise (each is evaluated on its own)."""
+    first = bases[0]
+    if any(type(b) is not type(first) or b.size != first.size for b in bases):
+        return None
+    if isinstance(first, FourierBasis):
+        centre = torch.stack([0.5 * (b.low + b.high) for b in bases])
+        k = torch.arange(1, first.degree + 1, dtype=centre.dtype, device=centre.device)
+        return Stacked("fourier", (centre, k))
+    if isinstance(first, LagrangeBasis) and all(b.window == b.size for b in bases):
+        lagrange_bases = [b for b in bases if isinstance(b, LagrangeBasis)]
+        return Stacked(
+            "lagrange",
+            (
+                torch.stack([b.nodes for b in lagrange_bases]),
+                torch.stack([b._denominators[0] for b in lagrange_bases]),
+                torch.stack([b._differentiation[0] for b in lagrange_bases]),
+            ),
+        )
+    return None
 
 
 BASES: dict[str, type[Basis]] = {

@@ -54,7 +54,7 @@ from torch_psom.pose import (
     frame_errors,
     frame_to_vector,
     invert_frames,
-    transform_vectors,
+    rotate_vectors,
     vector_to_frame,
 )
 from torch_psom.psom import PSOM
@@ -85,6 +85,10 @@ _FAR = 100.0
 # The solver stops within a few times the residual of its rounding floor: so many of those
 # count as reached.
 _ROUNDING = 32.0
+# The solver's first damping (relative to diag(J^T J)) from the closest pairs, and from a
+# warm start, which is near its solution.
+_COLD_DAMPING = 1e-3
+_WARM_DAMPING = 1e-8
 # Any residual this small is close enough (see reached()).
 _CLOSE_ENOUGH = 1e-6
 # Further starts are picked among this many times as many closest pairs (see _diverse).
@@ -450,7 +454,8 @@ class _LearnedIK(nn.Module):
                 against the model (and of the errors against the arm, with ``fk``).
             initial: ``(..., n)`` joints to start from (a controller's previous solution):
                 no start search; further starts only where the target is not reached from it.
-                Unless ``posture`` is given, the solution nearest ``initial`` is sought; without
+                Unless ``posture`` is given, the solution nearest ``initial`` is sought (for an
+                arm of more than 6 joints, with ``initial`` as the posture); without
                 ``initial``, a ``posture`` is where the solve starts.
             posture: ``(..., n)`` preferred joints: of the solutions (a redundant arm has a
                 family of them), the one nearest this posture. A weighted regulariser: the
@@ -488,7 +493,10 @@ class _LearnedIK(nn.Module):
                 joints[name] = value.reshape(-1, self.dof)
         if not (isinstance(posture_weight, (int, float)) and posture_weight > 0):
             raise ValueError(f"posture_weight: expected a positive number, got {posture_weight!r}")
-        prefer = joints.get("posture", joints.get("initial"))
+        # A redundant arm's solutions come in families: from initial, seek its nearest. A
+        # 6-joint arm's are isolated: the solver's steps (damped least squares) keep to the one
+        # whose basin holds the start, so no regulariser is needed.
+        prefer = joints.get("posture", joints.get("initial") if self.dof > 6 else None)
         begin = joints.get("initial", joints.get("posture"))  # a posture is a start too
         log = SolveLog() if writer is not None and trace else None
         defect = self.reach_defect()
@@ -544,12 +552,15 @@ class _LearnedIK(nn.Module):
         rounding = (2 * floor).sqrt()  # the residual of the cost floor
         options: dict[str, Any] = {
             "max_iterations": self.max_iterations,
+            # A warm start is near its solution: Gauss-Newton steps from the first.
+            "initial_damping": _COLD_DAMPING if initial is None else _WARM_DAMPING,
             **default_tolerances(targets.dtype),
         }
         # Slow progress gives up a further start, far above what interpolation explains.
         explore = {
             "reduction_tolerance": _SLOW,
             "reduction_floor": 0.5 * (_FAR * (defect + _ROUNDING * float(rounding.max()))) ** 2,
+            "initial_damping": _COLD_DAMPING,
         }
 
         # Out of reach: the closest pair of stored poses is farther apart than the stored poses
@@ -689,18 +700,16 @@ class _LearnedIK(nn.Module):
     def _problem(self, targets: Tensor) -> _Problem:
         """Residuals, starts and the closest pairs' distances for ``targets: (b, 4, 4)``."""
         psoms = self.psoms
-        columns = self._columns()
-        weights = [p.weights[..., :POSE_DIM].contiguous() for p in psoms]
+        parts = self._cached("parts", self._parts)  # (psom, columns, pose weights) each
         left_parts = len(psoms) - 1 if self._right else len(psoms)
         goal = frame_to_vector(targets)  # (b, 9)
+        root_p = self._root_p()[:, None]  # (9, 1): scales the Jacobian's rows
+        rotation, translation = targets[:, :3, :3], targets[:, :3, 3]
 
         def evaluate(
             x: Tensor, rows: Tensor, jacobian: bool
         ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
-            outs = [
-                p._evaluate(x[:, c], jacobian=jacobian, weights=w)  # (r, 1 + m_j, 9)
-                for p, c, w in zip(psoms, columns, weights, strict=True)
-            ]
+            outs = [p._evaluate(x[:, c], jacobian, w) for p, c, w in parts]  # (r, 1 + m_j, 9)
             left = outs[0][:, 0]
             slopes = [outs[0][:, 1:]] if jacobian else []
             for out in outs[1:left_parts]:  # N_1 ... N_c, composed left to right
@@ -708,33 +717,37 @@ class _LearnedIK(nn.Module):
                 left, d_before, d_part = compose_vectors(
                     left, out[:, 0], before, out[:, 1:] if jacobian else None
                 )
-                slopes = [d_before, d_part] if jacobian else []  # type: ignore[list-item]
+                slopes = [d_before, d_part] if jacobian else []
             if not self._right:
-                J = torch.cat(slopes, 1).mT * self._root_p()[:, None] if jacobian else None
+                J = torch.cat(slopes, 1).mT * root_p if jacobian else None
                 return left, goal[rows], J, None
-            T = targets[rows]
+            # The last PSOM moved by the target, value and derivative channels at once: the
+            # rotation turns every 3-vector of a pose vector, the translation only the value's.
             end = outs[-1]
-            right = transform_vectors(T, end[:, 0])  # the last PSOM moved by the target
-            J = None
-            if jacobian:
-                moved = transform_vectors(T[:, None], end[:, 1:], translate=False)
-                J = torch.cat([*slopes, -moved], 1).mT * self._root_p()[:, None]  # (r, 9, n)
+            moved = rotate_vectors(rotation[rows, None], end)  # (r, 1 + m, 9)
+            right = moved[:, 0] + torch.nn.functional.pad(translation[rows], (0, 6))
+            J = torch.cat([*slopes, -moved[:, 1:]], 1).mT * root_p if jacobian else None
             return left, right, J, end[:, 0]
 
-        index = self._cached("search", self._search_index)
-        scaled = targets.to(dtype=index.a.dtype, copy=True)
-        scaled[:, :3, 3] *= self._root_p()[:3].to(index.a.dtype)
-        points = [self._cached("left_points", lambda: _product_points(psoms[:left_parts]))]
-        if self._right:
-            points.append(psoms[-1].anchor_points())
-        # Every target's closest pairs, searched once: the best for all at first, then all the
-        # starts a target may use the first time it needs more than one.
+        # Every target's closest pairs, searched once, when first asked for (a warm start that
+        # reaches its target needs none): the best for all at first, then all the starts a
+        # target may use the first time it needs more than one.
         b, most = targets.shape[0], max(self.starts, 1)
-        found = torch.zeros(b, dtype=torch.long, device=targets.device)
-        pairs_a = torch.zeros(b, most, dtype=torch.long, device=targets.device)
-        pairs_b, distance = torch.zeros_like(pairs_a), targets.new_full((b, most), math.inf)
+        search_state: list[Any] = []
+
+        def prepared() -> list[Any]:
+            if not search_state:
+                index = self._cached("search", self._search_index)
+                scaled = targets.to(dtype=index.a.dtype, copy=True)
+                scaled[:, :3, 3] *= self._root_p()[:3].to(index.a.dtype)
+                found = torch.zeros(b, dtype=torch.long, device=targets.device)
+                pairs_a = torch.zeros(b, most, dtype=torch.long, device=targets.device)
+                distance = targets.new_full((b, most), math.inf)
+                search_state.extend([index, scaled, found, pairs_a, pairs_a.clone(), distance])
+            return search_state
 
         def search(rows: Tensor, count: int) -> tuple[Tensor, Tensor, Tensor]:
+            index, scaled, found, pairs_a, pairs_b, distance = prepared()
             lacking = rows[found[rows] < count]
             if lacking.numel() > 0:
                 want = 1 if count == 1 else most
@@ -749,6 +762,7 @@ class _LearnedIK(nn.Module):
             return pairs_a[rows, :take], pairs_b[rows, :take], distance[rows, :take]
 
         def starts(rows: Tensor, count: int) -> tuple[Tensor, Tensor]:
+            points = self._cached("anchor_points", self._anchor_joints)
             ia, ib, d2 = search(rows, count)  # (r, count') each
             pairs = (ia, ib)[: len(points)]
             joints = torch.cat([p[i] for p, i in zip(points, pairs, strict=True)], -1)
@@ -758,6 +772,22 @@ class _LearnedIK(nn.Module):
             return search(rows, 1)[2][:, 0]
 
         return _Problem(evaluate, starts, closest)
+
+    def _anchor_joints(self) -> list[Tensor]:
+        """The joints of the search's stored poses: of every combination of the left side's
+        anchors, and of the right side's (composite)."""
+        left_parts = len(self.psoms) - 1 if self._right else len(self.psoms)
+        points = [_product_points(self.psoms[:left_parts])]
+        if self._right:
+            points.append(self.psoms[-1].anchor_points())
+        return points
+
+    def _parts(self) -> list[tuple[PSOM, slice, Tensor]]:
+        """Per PSOM: itself, its joints and a contiguous copy of its pose weights."""
+        return [
+            (p, c, p.weights[..., :POSE_DIM].contiguous())
+            for p, c in zip(self.psoms, self._columns(), strict=True)
+        ]
 
     def _search_index(self) -> PairIndex:
         """The start search over the stored poses (anchors), positions scaled as in the cost.

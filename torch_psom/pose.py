@@ -40,22 +40,25 @@ def vector_to_frame(v: Tensor) -> Tensor:
     return T
 
 
+def rotate_vectors(R: Tensor, v: Tensor) -> Tensor:
+    """Each 3-vector of pose vectors ``v (..., 9)`` (position, y and z columns) turned by the
+    rotations ``R (..., 3, 3)``: how a frame ``T`` acts on derivatives of pose vectors, and on
+    pose vectors but for the translation. Shapes broadcast."""
+    return (v.unflatten(-1, (3, 3)) @ R.mT).flatten(-2)
+
+
 def transform_vectors(T: Tensor, v: Tensor, translate: bool = True) -> Tensor:
     """Pose vectors of ``T @ F`` for frames ``F`` coded by ``v``: ``T (..., 4, 4)``, ``v (..., 9)``.
 
     This is the map ``TR(X, Omega)`` of Eq. (3) that turns NB into NB'. It is affine in ``v``,
-    so it commutes with Lagrange interpolation. With ``translate=False`` only the rotation acts,
-    which is how the same map acts on derivatives of pose vectors (columns of a Jacobian).
-    Shapes broadcast.
+    so it commutes with Lagrange interpolation. With ``translate=False`` only the rotation acts
+    (:func:`rotate_vectors`), which is how the same map acts on derivatives of pose vectors
+    (columns of a Jacobian). Shapes broadcast.
     """
-    R = T[..., None, :3, :3]  # (..., 1, 3, 3)
-    blocks = v.unflatten(-1, (3, 3))  # (..., 3, 3): position, y column, z column
-    out = (R @ blocks[..., None])[..., 0]  # (..., 3, 3)
-    if translate:
-        out = out + torch.stack(
-            [T[..., :3, 3], torch.zeros_like(T[..., :3, 3]), torch.zeros_like(T[..., :3, 3])], -2
-        )
-    return out.flatten(-2)
+    out = rotate_vectors(T[..., :3, :3], v)
+    if translate:  # the position moves by t; the columns only turn
+        out = out + torch.nn.functional.pad(T[..., :3, 3], (0, 6))
+    return out
 
 
 def invert_frames(T: Tensor) -> Tensor:

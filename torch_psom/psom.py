@@ -18,14 +18,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import cast
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
 
 from torch_psom._batch import flatten_batch, unflatten_batch
 from torch_psom._checks import check_like, check_positive_int, check_tensor
-from torch_psom.basis import Basis, LagrangeBasis
+from torch_psom.basis import Basis, LagrangeBasis, Stacked, stack
 from torch_psom.grid import grid_points
 from torch_psom.solve import default_tolerances, multistart, rounding_floor
 
@@ -77,6 +77,7 @@ class PSOM(nn.Module):
     """
 
     weights: Tensor
+    _opens: Tensor
 
     def __init__(
         self, bases: Sequence[Basis] | Sequence[Tensor], weights: Tensor, local: int | None = None
@@ -112,7 +113,21 @@ class PSOM(nn.Module):
             check_like("weights", weights, b.low, f"bases[{i}]")
         self.bases = nn.ModuleList(axes)
         self.register_buffer("weights", weights.detach().clone())
+        # (1 + m, m, 1): channel c differentiates axis i where c = 1 + i (see _channels).
+        opens = torch.eye(m + 1, dtype=torch.bool, device=weights.device)[:, 1:, None]
+        self.register_buffer("_opens", opens, persistent=False)
         self._anchor_cache: tuple[tuple[object, ...], Tensor] | None = None
+        # The bases' constants stacked (None: they do not stack); rebuilt after .to() or a load.
+        self._stacked: Stacked | None = None
+        self._stacked_known = False
+
+    def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> PSOM:
+        self._stacked_known = False
+        return super()._apply(fn, *args, **kwargs)
+
+    def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
+        self._stacked_known = False
+        super()._load_from_state_dict(*args, **kwargs)
 
     @property
     def axes(self) -> list[Basis]:
@@ -200,6 +215,18 @@ class PSOM(nn.Module):
         """``s: (n, m)`` -> ``(n, C, P)``: the design row (channel 0) and, with ``jacobian``,
         its derivative along each axis (channel ``1 + i``)."""
         axes = self.axes
+        if not self._stacked_known:
+            self._stacked, self._stacked_known = stack(axes), True
+        if self._stacked is not None:  # every axis at once: the tensor product in m - 1 products
+            values, slopes = self._stacked.values(s, jacobian)  # (n, m, P) each
+            if slopes is None:
+                factors = values[:, None]  # (n, 1, m, P)
+            else:  # channel c takes axis i's derivative where c = 1 + i, its values elsewhere
+                factors = torch.where(self._opens, slopes[:, None], values[:, None])
+            T = factors[:, :, 0]
+            for i in range(1, len(axes)):
+                T = (T[..., :, None] * factors[:, :, i, None, :]).flatten(-2)
+            return T
         values, slopes = axes[0].values_and_derivatives(s[:, 0], jacobian)
         T = values[:, None] if slopes is None else torch.stack([values, slopes], 1)  # (n, C, P_1)
         for i in range(1, len(axes)):
@@ -219,12 +246,10 @@ class PSOM(nn.Module):
         W = (self.weights if weights is None else weights).reshape(self.size, -1)  # (P, d')
         per_query = (1 + self.dim if jacobian else 1) * (self.size + W.shape[1])
         chunk = max(1, _CHUNK_ELEMENTS // per_query)
-        outs = [
-            # One product per query (not a folded matrix product): batch-independent results.
-            torch.bmm(channels, W.expand(channels.shape[0], -1, -1))
-            for channels in (self._channels(part, jacobian) for part in s.split(chunk))
-        ]
-        return torch.cat(outs) if len(outs) > 1 else outs[0]
+        if s.shape[0] <= chunk:  # one product per query (not a folded matrix product), so
+            channels = self._channels(s, jacobian)  # a query's result does not depend on
+            return torch.bmm(channels, W.expand(s.shape[0], -1, -1))  # the batch's others
+        return torch.cat([self._evaluate(part, jacobian, weights) for part in s.split(chunk)])
 
     # ------------------------------------------------------------------ anchors and search
     def anchor_axes(self) -> list[Tensor]:

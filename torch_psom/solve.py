@@ -28,6 +28,9 @@ from torch import Tensor
 
 from torch_psom._checks import check_tensor
 
+# A working set this small is compacted at every iteration.
+_SMALL = 64
+
 # (x: (b, m), index: (b,) long into the batch) -> (residuals (b, d), Jacobian dr/dx (b, d, m))
 ResidualFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
 
@@ -132,17 +135,22 @@ def _projected_gradient(
 
 
 def _free_step(JtJ: Tensor, g: Tensor, blocked: Tensor, damping: Tensor) -> tuple[Tensor, Tensor]:
-    """Solve ``(J^T J + damping I) h = -g`` over the free variables, ``h = 0`` on the blocked.
+    """Solve ``(J^T J + damping D) h = -g`` over the free variables, ``h = 0`` on the blocked,
+    with Marquardt's scaling ``D = diag(J^T J)`` (at least ``1e-9`` of its largest entry): each
+    variable is damped in its own units, so a joint that moves the pose little is not held
+    back by the damping of one that moves it much.
 
     Shapes: ``JtJ (b, m, m)``, ``g (b, m)``, ``blocked (b, m)`` bool, ``damping (b,)``.
     Returns ``h (b, m)`` and the Cholesky ``info (b,)`` (nonzero: not positive definite).
     """
-    free = (~blocked).to(JtJ.dtype)
-    A = JtJ * (free[:, :, None] * free[:, None, :])
-    A = A + torch.diag_embed(damping[:, None] * free + (1 - free))  # identity rows for blocked
+    free = ~blocked
+    diagonal = JtJ.diagonal(dim1=-2, dim2=-1)
+    scale = torch.maximum(diagonal, 1e-9 * diagonal.amax(-1, keepdim=True))
+    coupled = (free[:, :, None] & free[:, None, :]).to(JtJ.dtype)
+    # Blocked variables: an identity row; g is zero there (projected), so h is too.
+    A = JtJ * coupled + torch.diag_embed(torch.where(free, damping[:, None] * scale, 1.0))
     L, info = torch.linalg.cholesky_ex(A)
-    h = torch.cholesky_solve(-(g * free)[..., None], L)[..., 0]
-    return h, info
+    return torch.cholesky_solve(-g[..., None], L)[..., 0], info
 
 
 def _box(bound: Tensor | None, fill: float, B: int, m: int, like: Tensor, name: str) -> Tensor:
@@ -173,13 +181,13 @@ def levenberg_marquardt(
 ) -> LMResult:
     """Minimise ``0.5 * ||r_b(x_b)||^2`` for every problem ``b`` of a batch, inside a box.
 
-    Steps solve ``(J^T J + lambda_b I) h = -J^T r`` on the free variables (one Cholesky
-    factorisation per iteration) and are projected into the box: a variable on a bound whose
-    gradient pushes outward is held there (an active-set projected step), so minima on the
-    box's faces are found as precisely as interior ones. A step is accepted when the actual
-    decrease is a positive fraction of the one the linear model predicts; the damping then
-    shrinks (Nielsen's rule), otherwise it grows. The damping stays within ``damping_range``
-    times the largest diagonal entry of ``J^T J`` at ``x0``.
+    Steps solve ``(J^T J + lambda_b diag(J^T J)) h = -J^T r`` on the free variables (one
+    Cholesky factorisation per iteration, Marquardt's scaling) and are projected into the
+    box: a variable on a bound whose gradient pushes outward is held there (an active-set
+    projected step), so minima on the box's faces are found as precisely as interior ones. A
+    step is accepted when the actual decrease is a positive fraction of the one the linear
+    model predicts; the damping then shrinks (Nielsen's rule), otherwise it grows, within
+    ``damping_range``.
 
     Args:
         residual_fn: ``(x (b, m), index (b,)) -> (r (b, d), J (b, d, m))`` for the problems
@@ -202,11 +210,11 @@ def levenberg_marquardt(
             worth more iterations (0: never).
         reduction_floor: a float or ``(B,)``: below this cost the reduction test is off, so
             problems that near an exact fit converge to ``cost_tolerance`` however slowly.
-        initial_damping: ``lambda_0 = initial_damping * max(diag(J^T J))`` per problem.
-        damping_range: the damping's floor and ceiling, relative to ``max(diag(J^T J))`` at
-            ``x0``. A rejected step at the ceiling is ``STALLED``: no step lowers the cost.
+        initial_damping: ``lambda_0``, the damping relative to ``diag(J^T J)``.
+        damping_range: the damping's floor and ceiling. A rejected step at the ceiling is
+            ``STALLED``: no step lowers the cost.
         compact_every: shrink the working set to the running problems every this many
-            iterations (a host sync each time).
+            iterations (a host sync each time); every iteration while at most 64 remain.
         callback: ``callback(state, iteration)`` after every iteration (copies the working set
             into full-batch tensors each time).
 
@@ -223,61 +231,65 @@ def levenberg_marquardt(
     r, J = residual_fn(x, everyone)  # (B, d), (B, d, m): read only
     cost = 0.5 * r.square().sum(-1)
     g, blocked = _projected_gradient(J, r, x, lo, hi)
+    grad_norm = g.norm(dim=-1)
     tolerance = torch.as_tensor(cost_tolerance, dtype=dtype, device=device).expand(B)
     slow = torch.as_tensor(reduction_floor, dtype=dtype, device=device).expand(B)
     rounding = (2 * tolerance).sqrt()  # the residual norm of rounding noise
-    unit = J.square().sum(-2).amax(-1).clamp_min(torch.finfo(dtype).tiny)  # max diag(J^T J)
-    floor, ceiling = damping_range[0] * unit, damping_range[1] * unit
-    damping = (initial_damping * unit).clamp(floor, ceiling)
+    floor, ceiling = damping_range
+    damping = torch.full_like(cost, min(max(initial_damping, floor), ceiling))
     nu = torch.full_like(cost, 2.0)
     iterations = torch.zeros(B, dtype=torch.long, device=device)
-    status = _stopped(cost, tolerance, g, gradient_tolerance)
-    status = status.masked_fill(~torch.isfinite(cost), int(Status.STALLED))
-    out = LMResult(x.clone(), cost.clone(), g.norm(dim=-1), iterations.clone(), status.clone())
+    status = torch.where(cost <= tolerance, Status.COST, Status.RUNNING)
+    status = torch.where(grad_norm <= gradient_tolerance, Status.GRADIENT, status)
+    status = status.masked_fill(~torch.isfinite(cost), Status.STALLED)
+    out = LMResult(x.clone(), cost.clone(), grad_norm.clone(), iterations.clone(), status.clone())
 
     # The working set: rows `index` of the batch, with their own copies of the state.
     index = everyone
     tiny, eps = torch.finfo(dtype).tiny, torch.finfo(dtype).eps
     for iteration in range(max_iterations):
-        if iteration % compact_every == 0:
+        # A small working set is checked every iteration: there a sync costs less than an
+        # iteration of problems that have stopped.
+        if iteration % compact_every == 0 or index.numel() <= _SMALL:
             keep = torch.nonzero(status == Status.RUNNING).squeeze(1)  # the only host sync
             if keep.numel() == 0:
                 break
             if keep.numel() < index.numel():
-                _write(out, index, x, cost, g, iterations, status)
+                _write(out, index, x, cost, grad_norm, iterations, status)
                 index = index[keep]
                 x, r, J, cost, g = x[keep], r[keep], J[keep], cost[keep], g[keep]
-                blocked, lo, hi = blocked[keep], lo[keep], hi[keep]
+                grad_norm, blocked, lo, hi = grad_norm[keep], blocked[keep], lo[keep], hi[keep]
                 tolerance, rounding, slow = tolerance[keep], rounding[keep], slow[keep]
-                damping, nu, floor, ceiling = damping[keep], nu[keep], floor[keep], ceiling[keep]
+                damping, nu = damping[keep], nu[keep]
                 iterations, status = iterations[keep], status[keep]
         running = status == Status.RUNNING
         JtJ = torch.bmm(J.mT, J)  # (b, m, m)
         h, info = _free_step(JtJ, g, blocked, damping)
         x_free = x + h
         x_trial = torch.minimum(torch.maximum(x_free, lo), hi)
-        projected = (x_trial != x_free).any(
-            -1
-        )  # the box cut the step: its forecast is not the model's
+        # The box cut the step: its forecast is not the model's.
+        projected = (x_trial != x_free).any(-1)
         h = x_trial - x
         r_trial, J_trial = residual_fn(x_trial, index)
         cost_trial = 0.5 * r_trial.square().sum(-1)
         # The decrease the Gauss-Newton model predicts for the step taken (h is zero on the
         # blocked variables, so the full J^T J gives the free-variable model).
-        predicted = -(g * h).sum(-1) - 0.5 * (h * torch.bmm(JtJ, h[..., None])[..., 0]).sum(-1)
+        predicted = -(g * h).sum(-1) - 0.5 * torch.bmm(J, h[..., None]).square().sum((-2, -1))
         decrease = cost - cost_trial
         rho = decrease / predicted.clamp_min(tiny)
         # Below the cost's resolution, the model's own forecast for a step taken at a damping
         # that has not grown since the last accepted step (or the start) says no step can gain.
         resolution = 4 * eps * cost + rounding * r.norm(dim=-1)
         exhausted = (nu == 2.0) & ~projected & (predicted <= resolution)
-        accept = running & (info == 0) & torch.isfinite(cost_trial)
-        accept = accept & ((rho > 1e-4) | (cost_trial <= tolerance))
+        good = (rho > 1e-4) | (cost_trial <= tolerance)
+        accept = running & (info == 0) & torch.isfinite(cost_trial) & good
 
-        shrink = torch.clamp(1 - (2 * rho - 1) ** 3, min=1 / 3)
-        grown = torch.where(accept, damping * shrink, damping * nu)
-        damping = torch.where(running, grown.clamp(floor, ceiling), damping)
-        nu = torch.where(accept, torch.full_like(nu, 2.0), torch.where(running, 2 * nu, nu))
+        # Nielsen's rule, but a step the model predicts well (rho near 1) cuts the damping
+        # tenfold: near a solution the steps become Gauss-Newton's at once.
+        shrink = torch.where(rho > 0.9, 0.1, torch.clamp(1 - (2 * rho - 1) ** 3, min=1 / 3))
+        grown = torch.where(accept, damping * shrink, damping * nu).clamp(floor, ceiling)
+        damping = torch.where(running, grown, damping)
+        nu = torch.where(accept, 2.0, torch.where(running, 2 * nu, nu))
 
         step_small = h.norm(dim=-1) <= step_tolerance * (x.norm(dim=-1) + step_tolerance)
         a = accept[:, None]
@@ -286,39 +298,39 @@ def levenberg_marquardt(
         J = torch.where(a[..., None], J_trial, J)
         cost = torch.where(accept, cost_trial, cost)
         g, blocked = _projected_gradient(J, r, x, lo, hi)
-        iterations = iterations + running.long()
+        grad_norm = g.norm(dim=-1)
+        iterations = iterations + running
 
-        # Why a running problem stops, in order of precedence; rejected steps never converge.
-        stopped = _stopped(cost, tolerance, g, gradient_tolerance)
-        undecided = stopped == Status.RUNNING
+        # Why a running problem stops; rejected steps never converge.
         flat = accept & (decrease <= reduction_tolerance * (cost + decrease)) & (cost > slow)
-        stopped = torch.where(undecided & accept & step_small, int(Status.STEP), stopped)
-        stopped = torch.where(undecided & ~step_small & flat, int(Status.COST), stopped)
-        stopped = torch.where(undecided & ~flat & exhausted, int(Status.COST), stopped)
-        stalled = undecided & ~accept & ~exhausted & (damping >= ceiling)
-        stopped = torch.where(stalled, int(Status.STALLED), stopped)
+        at_cost = (cost <= tolerance) | flat | exhausted
+        stalled = ~accept & ~exhausted & (damping >= ceiling)
+        stopped = torch.where(
+            at_cost,
+            Status.COST,
+            torch.where(
+                grad_norm <= gradient_tolerance,
+                Status.GRADIENT,
+                torch.where(
+                    accept & step_small,
+                    Status.STEP,
+                    torch.where(stalled, Status.STALLED, Status.RUNNING),
+                ),
+            ),
+        )
         status = torch.where(running, stopped, status)
 
         if callback is not None:
-            _write(out, index, x, cost, g, iterations, status)
+            _write(out, index, x, cost, grad_norm, iterations, status)
             full_damping = torch.zeros_like(out.cost).index_put_((index,), damping)
             callback(
                 LMState(out.x, out.cost, out.grad_norm, full_damping,
                         out.status == Status.RUNNING, out.iterations),
                 iteration,
             )  # fmt: skip
-    status = status.masked_fill(status == Status.RUNNING, int(Status.MAX_ITERATIONS))
-    _write(out, index, x, cost, g, iterations, status)
+    status = status.masked_fill(status == Status.RUNNING, Status.MAX_ITERATIONS)
+    _write(out, index, x, cost, grad_norm, iterations, status)
     return out
-
-
-def _stopped(cost: Tensor, tolerance: Tensor, g: Tensor, gradient_tolerance: float) -> Tensor:
-    """``(b,)`` long: ``COST`` where the cost is at its tolerance, ``GRADIENT`` where the
-    projected gradient is below its tolerance, ``RUNNING`` elsewhere."""
-    at_floor = cost <= tolerance
-    flat = g.norm(dim=-1) <= gradient_tolerance
-    running = torch.zeros_like(cost, dtype=torch.long)
-    return torch.where(at_floor, int(Status.COST), torch.where(flat, int(Status.GRADIENT), running))
 
 
 def _write(
@@ -326,14 +338,14 @@ def _write(
     index: Tensor,
     x: Tensor,
     cost: Tensor,
-    g: Tensor,
+    grad_norm: Tensor,
     iterations: Tensor,
     status: Tensor,
 ) -> None:
     """Copy the working set's state into rows ``index`` of the full-batch result."""
     out.x[index] = x
     out.cost[index] = cost
-    out.grad_norm[index] = g.norm(dim=-1)
+    out.grad_norm[index] = grad_norm
     out.iterations[index] = iterations
     out.status[index] = status
 
