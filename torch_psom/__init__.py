@@ -1,7 +1,8 @@
 """torch-psom: learn a robot arm's inverse kinematics from a few measured movements.
 
 The learner (PSOM, solver, pose vectors, ``ClassicIK``, ``CompositeIK``) imports only torch. The
-robot side (``Robot``, ``VirtualSplit``, ``plan``, ``robots``, ``figures``, ``experiments``)
+robot side (``Robot``, ``FlexibleRobot``, ``VirtualSplit``, ``plan``, ``robots``, ``figures``,
+``experiments``)
 builds on pytorch-kinematics and is imported on first use, so a user with a real arm and no
 model never loads it.
 """
@@ -29,6 +30,7 @@ except PackageNotFoundError:  # running from a source tree that was never instal
 
 _LAZY = {
     "Robot": ("torch_psom.robot", "Robot"),
+    "FlexibleRobot": ("torch_psom.flexible", "FlexibleRobot"),
     "VirtualSplit": ("torch_psom.virtual", "VirtualSplit"),
     "plan": ("torch_psom.plan", None),
     "robots": ("torch_psom.robots", None),
@@ -50,6 +52,7 @@ __all__ = [
     "ClassicIK",
     "Completion",
     "CompositeIK",
+    "FlexibleRobot",
     "IKResult",
     "LMResult",
     "LMState",

@@ -383,17 +383,20 @@ class Robot:
                 )
                 part.offset = _transform(part.offset.get_matrix()[0].cpu() @ delta)
         chain = pk.SerialChain(pk.Chain(root, dtype=self.dtype), self.end_link, dtype=self.dtype)
-        return Robot(
+        return self._like(
             chain.to(device=self.device),
             self.joint_ranges,
-            self.link_names,
             name or f"{self.name} (perturbed, seed {seed})",
         )
 
     def with_joint_ranges(self, joint_ranges: Sequence[Sequence[float]] | Tensor) -> Robot:
-        """The same chain with other joint ranges ``(n, 2)`` radians."""
+        """The same arm with other joint ranges ``(n, 2)`` radians."""
         ranges = torch.as_tensor(joint_ranges, dtype=self.dtype, device=self.device)
-        return Robot(self.chain, ranges, self.link_names, self.name)
+        return self._like(self.chain, ranges, self.name)
+
+    def _like(self, chain: pk.SerialChain, joint_ranges: Tensor, name: str) -> Robot:
+        """An arm of this kind on another chain or ranges (a flexible arm stays flexible)."""
+        return Robot(chain, joint_ranges, self.link_names, name)
 
 
 def _rebuild_urdf_offsets(chain: pk.SerialChain, urdf: bytes, dtype: torch.dtype) -> None:

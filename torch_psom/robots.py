@@ -1,20 +1,25 @@
 """The robots shipped in ``robots/``, and ``load`` for them or any description file.
 
 A description is a TOML file: a DH table (``kind = "dh"``) or a URDF/MJCF file beside it
-(``kind = "urdf"`` / ``"mjcf"``), with named joint-range sets. The files travel as package data
-(``torch_psom._robot_files``), so ``load`` works from a wheel as from a source checkout.
+(``kind = "urdf"`` / ``"mjcf"``), with named joint-range sets, and optionally the arm's
+elastostatics (masses, centres of mass, joint stiffness) for :func:`load_flexible`. The files
+travel as package data (``torch_psom._robot_files``), so ``load`` works from a wheel as from a
+source checkout.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
+from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from torch_psom.flexible import STANDARD_GRAVITY, Body, FlexibleRobot
 from torch_psom.robot import Robot
 
 if sys.version_info >= (3, 11):
@@ -45,33 +50,86 @@ def load(
         joint_ranges: the name of a joint-range set of the file (e.g. ``"enlarged"`` for the
             PUMA's Fig. 4 workspace); ``None`` for the file's default.
     """
+    with _description(name_or_path) as (spec, folder):
+        return _robot(spec, folder, joint_ranges, dtype, device)
+
+
+def load_flexible(
+    name_or_path: str | Path,
+    joint_ranges: str | None = None,
+    *,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str = "cpu",
+) -> FlexibleRobot:
+    """The robot of :func:`load` with its joints yielding under gravity and payload, from the
+    description's ``[elastostatics]`` table: ``stiffness`` (N m/rad, N/m for prismatic joints,
+    whatever the file's angle unit), ``gravity`` (m/s^2, base frame), ``payload_point`` (the
+    file's length unit, end frame) and the links' masses (kg) and centres of mass: ``bodies =
+    [[frame, mass, [x, y, z]], ...]`` (the file's length unit, in each frame) or ``inertials =
+    "urdf"`` (the URDF's ``<inertial>`` elements)."""
+    with _description(name_or_path) as (spec, folder):
+        robot = _robot(spec, folder, joint_ranges, dtype, device)
+        table: dict[str, Any] | None = spec.get("elastostatics")
+        if table is None:
+            raise ValueError(
+                f"name_or_path: the description of {spec['name']} has no [elastostatics] table; "
+                "flexible ones: " + ", ".join(n for n in available() if _is_flexible(n))
+            )
+        length = _length_unit(spec)
+        options: dict[str, Any] = {
+            "payload_point": [v * length for v in table.get("payload_point", [0.0, 0.0, 0.0])],
+            "gravity": table.get("gravity", [0.0, 0.0, -STANDARD_GRAVITY]),
+        }
+        if table.get("inertials") == "urdf":
+            return FlexibleRobot.from_urdf_inertials(
+                robot, folder / spec["file"], table["stiffness"], **options
+            )
+        bodies = [
+            Body(frame, float(mass), tuple(v * length for v in com))
+            for frame, mass, com in table["bodies"]
+        ]
+        return FlexibleRobot(robot, bodies, table["stiffness"], **options)
+
+
+def _is_flexible(name: str) -> bool:
+    with _description(name) as (spec, _):
+        return "elastostatics" in spec
+
+
+@contextlib.contextmanager
+def _description(name_or_path: str | Path) -> Iterator[tuple[dict[str, Any], Path]]:
+    """The parsed TOML of a shipped robot or description file, and the folder beside it (valid
+    within the block)."""
     path = Path(name_or_path)
     if path.suffix == ".toml":
         if not path.is_file():
             raise ValueError(f"name_or_path: no such description file: {path}")
-        return _from_description(path.read_text(), path.parent, joint_ranges, dtype, device)
+        yield tomllib.loads(path.read_text()), path.parent
+        return
     name = str(name_or_path)
     if name not in available():
         raise ValueError(f"name_or_path: unknown robot {name!r}; available: {available()}")
     with resources.as_file(resources.files(_PACKAGE)) as folder:
-        text = (folder / f"{name}.toml").read_text()
-        return _from_description(text, folder, joint_ranges, dtype, device)
+        yield tomllib.loads((folder / f"{name}.toml").read_text()), folder
 
 
-def _from_description(
-    text: str,
+def _length_unit(spec: dict[str, Any]) -> float:
+    return 1e-3 if spec.get("length_unit", "m") == "mm" else 1.0
+
+
+def _robot(
+    spec: dict[str, Any],
     folder: Path,
     ranges_name: str | None,
     dtype: torch.dtype,
     device: torch.device | str,
 ) -> Robot:
-    spec: dict[str, Any] = tomllib.loads(text)
     sets: dict[str, list[list[float]]] = spec.get("joint_ranges", {})
     chosen = ranges_name or spec.get("default_ranges")
     if chosen not in sets:
         raise ValueError(f"joint_ranges: expected one of {sorted(sets)}, got {chosen!r}")
     angle = math.pi / 180 if spec.get("angle_unit", "deg") == "deg" else 1.0
-    length = 1e-3 if spec.get("length_unit", "m") == "mm" else 1.0
+    length = _length_unit(spec)
     table = sets[chosen]
     types = spec.get("joint_types", ["revolute"] * len(table))
     if len(types) != len(table):

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from torch_psom._checks import check_cuts, check_tensor
+from torch_psom.flexible import FlexibleRobot
 from torch_psom.pose import invert_frames
 from torch_psom.robot import Robot, rotation_matrix
 
@@ -93,7 +94,8 @@ class VirtualSplit:
     def fk(self, part: int, joints: Tensor) -> Tensor:
         """Virtual robot ``part``'s output at its joints ``(..., m)`` (in the robot's order):
         ``(..., 4, 4)``: ``F_I1`` for the first, ``F_Ij^-1 F_I(j+1)`` for a middle one,
-        ``F^-1 F_Ic`` for the last."""
+        ``F^-1 F_Ic`` for the last. The rigid chain's: on a flexible arm each virtual robot's
+        output depends on every joint and the payload (see :meth:`measure`)."""
         columns = self.columns()[part]
         m = columns.stop - columns.start
         joints = check_tensor("joints", joints, ("...", m))
@@ -122,16 +124,28 @@ class VirtualSplit:
         position_sigma_mm: float = 0.0,
         rotation_sigma_deg: float = 0.0,
         generator: torch.Generator | None = None,
+        *,
+        payload: float | Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         """What a sensor system would report for movements ``joints: (M, n)``.
 
         Returns ``(end_poses, mid_poses)``: ``F (M, 4, 4)`` and ``F_I``, ``(M, 4, 4)`` for a
         split at ``k`` or ``(M, c, 4, 4)`` for ``cuts``, each with independent Gaussian sensor
         noise when asked: the position off by ``N(0, sigma)`` mm per axis, the rotation by
-        ``Exp(omega)`` with ``omega ~ N(0, sigma)`` degrees per axis.
+        ``Exp(omega)`` with ``omega ~ N(0, sigma)`` degrees per axis. On a
+        :class:`~torch_psom.flexible.FlexibleRobot` the frames are those of the arm settled
+        under gravity and ``payload`` (kg, a number or ``(M,)``; none if None).
         """
         joints = self.robot.check_joints(joints)
-        frames = self.robot.frames(joints)
+        if payload is None:
+            frames = self.robot.frames(joints)
+        elif isinstance(self.robot, FlexibleRobot):
+            frames = self.robot.frames(joints, payload=payload)
+        else:
+            raise TypeError(
+                f"payload: {self.robot.name} is a rigid Robot, on which a payload changes "
+                "nothing; use a FlexibleRobot (torch_psom.robots.load_flexible)"
+            )
         end = frames[self.robot.end_link]
         mid = torch.stack(
             [frames[link] @ offset for link, offset in zip(self.cut_links, self.offsets,
