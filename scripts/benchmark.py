@@ -31,12 +31,11 @@ import time
 from collections.abc import Callable
 from functools import partial
 
-import pytorch_kinematics as pk
 import torch
 from torch import nn
 
 from torch_psom import PSOM, ClassicIK, CompositeIK, frame_to_vector, nodes
-from torch_psom.experiments import Method, draw_targets, learn, peak_memory_mb
+from torch_psom.experiments import Method, draw_targets, learn, peak_memory_mb, pseudo_inverse_ik
 from torch_psom.grid import grid_points
 from torch_psom.plan import paired_grid
 from torch_psom.pose import orientation_error_deg, position_error_mm
@@ -172,24 +171,6 @@ def _errors(arm: Robot, targets: torch.Tensor, joints: torch.Tensor) -> tuple[fl
 
 def _solved_joints(model: ClassicIK | CompositeIK, targets: torch.Tensor) -> torch.Tensor:
     return model.solve(targets).joints
-
-
-def pseudo_inverse_ik(model: Robot, targets: torch.Tensor, seed: int = 0) -> torch.Tensor:
-    """pytorch-kinematics' PseudoInverseIK on ``model``: the best of 10 random restarts, inside
-    the joint ranges, tolerances 0.01 mm and 1e-4 rad. ``(N, 4, 4)`` -> ``(N, n)``."""
-    torch.manual_seed(seed)
-    solver = pk.PseudoInverseIK(
-        model.chain,
-        num_retries=10,
-        joint_limits=model.joint_ranges,
-        max_iterations=100,
-        pos_tolerance=1e-5,
-        rot_tolerance=1e-4,
-        early_stopping_any_converged=True,
-    )
-    solution = solver.solve(pk.Transform3d(matrix=targets))
-    best = (solution.err_pos + solution.err_rot).argmin(-1)  # (N,)
-    return solution.solutions[torch.arange(targets.shape[0]), best]
 
 
 def mlp_ik(arm: Robot, joints: torch.Tensor, steps: int = 4000) -> nn.Module:

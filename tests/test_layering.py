@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "torch_psom"
-ROBOT_SIDE = {"robot", "virtual", "flexible", "robots", "figures", "experiments"}
+ROBOT_SIDE = {"robot", "virtual", "flexible", "calibration", "robots", "figures", "experiments"}
 HEAVY = ("pytorch_kinematics", "matplotlib", "tensorboard", "torch.utils.tensorboard", "mujoco")
 # Every module that is not on the robot side (plan included) is the learner's, but __init__,
 # which re-exports the robot side lazily.

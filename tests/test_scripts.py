@@ -97,3 +97,23 @@ def test_big_batch_reports_identical_small_batch_answers(
     printed = capsys.readouterr().out
     assert "3000 targets in" in printed
     assert "bit-identical to a solve of those alone: True" in printed
+
+
+def test_flexible_quick_meets_issue_14_and_draws_the_figure(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    script("flexible").main(["--quick", "--out", str(out), "--logdir", str(tmp_path / "runs")])
+    text = (out / "flexible.md").read_text()
+    cells = {
+        name: [float(v) for v in re.findall(r"([\d.]+) \([\d.]+\) \[", row)]
+        for name, row in re.findall(r"^\| ([^|]+?) \|( .*)$", text, re.M)
+        if name not in ("method", ":---")
+    }
+    ours = cells["CompositeIK, payload as context"]
+    nominal = cells["nominal model + PseudoInverseIK"]
+    assert len(ours) == 5 and max(ours) <= 0.06
+    # The payload's sag grows with the payload; the context follows it, one payload cannot.
+    assert nominal == sorted(nominal) and nominal[-1] > 0.4
+    assert cells["CompositeIK learned at 0 kg (no context)"][-1] > 5 * ours[-1]
+    assert text.count(": met") == 3 and "NOT met" not in text
+    assert is_png(out / "flexible.png")
+    assert list((tmp_path / "runs").glob("events.out.tfevents.*"))

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
+import pytorch_kinematics as pk
 import torch
 from torch import Tensor
 
@@ -253,6 +254,33 @@ def markdown_table(rows: list[Row]) -> str:
             f"| {o.p95:.3g} | {o.max:.3g} | {100 * r.converged:.1f} % | {paper[0]} | {paper[1]} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def pseudo_inverse_ik(
+    model: Robot,
+    targets: Tensor,
+    *,
+    retries: int = 10,
+    position_tolerance: float = 1e-5,
+    rotation_tolerance: float = 1e-4,
+    seed: int = 0,
+) -> Tensor:
+    """pytorch-kinematics' numerical IK (``PseudoInverseIK``) on ``model``: the best of
+    ``retries`` random restarts inside the joint ranges, stopping once any has converged to the
+    tolerances (m, rad). ``targets: (N, 4, 4)`` -> joints ``(N, n)``."""
+    torch.manual_seed(seed)  # its restarts are drawn from the global generator
+    solver = pk.PseudoInverseIK(
+        model.chain,
+        num_retries=retries,
+        joint_limits=model.joint_ranges,
+        max_iterations=100,
+        pos_tolerance=position_tolerance,
+        rot_tolerance=rotation_tolerance,
+        early_stopping_any_converged=True,
+    )
+    solution = solver.solve(pk.Transform3d(matrix=targets))
+    best = (solution.err_pos + solution.err_rot).argmin(-1)  # (N,)
+    return solution.solutions[torch.arange(targets.shape[0]), best]
 
 
 def resident_mb() -> float:

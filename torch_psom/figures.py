@@ -7,6 +7,7 @@ matplotlib is imported only when a figure is drawn (``pip install torch-psom[plo
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -191,6 +192,33 @@ def error_curves(rows: list[Row]) -> Figure:
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0.2, 1, 1))
+    return fig
+
+
+def error_vs_context(
+    values: Sequence[float],
+    errors: dict[str, list[Tensor]],
+    learned: Sequence[float] = (),
+    xlabel: str = "payload (kg)",
+) -> Figure:
+    """Mean position error (a band to the 95th percentile) against a context value: per method
+    its errors ``(N,)`` (mm) at each of ``values``; ``learned`` marks the values measured."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    x = list(values)
+    for label, per_value in errors.items():
+        mean = [float(e.mean()) for e in per_value]
+        p95 = [float(e.double().quantile(0.95)) for e in per_value]
+        (line,) = ax.plot(x, mean, marker="o", label=label)
+        ax.fill_between(x, mean, p95, color=line.get_color(), alpha=0.15)
+    for v in learned:
+        ax.axvline(v, color="0.6", lw=0.8, linestyle=":")
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("position error (mm): mean, band to p95")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
     return fig
 
 

@@ -24,6 +24,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torch_psom._checks import check_positive_int
 from torch_psom.basis import Basis, FourierBasis, LagrangeBasis, PolynomialBasis, nodes
 from torch_psom.grid import Grid, find_grid, grid_mean
 from torch_psom.psom import PSOM
@@ -34,6 +35,8 @@ MAX_FUNCTIONS = 2048
 MAX_FACTOR = 1024
 # The degrees the default fit tries, simplest first.
 DEGREES = (1, 2, 3)
+# The most distinct values of a context axis that a Lagrange basis takes as its nodes.
+MAX_CONTEXT_NODES = 8
 # A simpler basis is kept unless a later one's leave-one-out error (RMS) is lower than this
 # fraction of it, less a nanometre: more functions must pay for themselves.
 PREFER = 1.1
@@ -157,6 +160,7 @@ def fit_psom(
     metric: Tensor,
     basis: str | None = None,
     degree: int | Sequence[int] | None = None,
+    context_degree: int | None = None,
     nodes_: int | Sequence[int] | Sequence[Tensor] | None = None,
     local: int | None = None,
     ridge: float = 0.0,
@@ -173,7 +177,11 @@ def fit_psom(
         basis: ``"fourier"`` (trigonometric on revolute joints, polynomial on prismatic joints
             and context), ``"lagrange"``, or ``None`` to choose by leave-one-out error among
             Fourier degrees 1-3 and, on a grid, the Lagrange basis of its nodes.
-        degree: the Fourier/polynomial degree, an int or one per axis (``basis="fourier"``).
+        degree: the Fourier/polynomial degree of the joint axes, an int or one per joint axis
+            (``basis="fourier"``).
+        context_degree: the polynomial degree of the context axes; None to choose it by
+            leave-one-out error, from 1 to one less than the fewest distinct values of a
+            context axis (at most 3).
         nodes_: Lagrange nodes: ``None`` for the grid's own, an int or one per axis for that
             many Chebyshev nodes over each range, or ``m`` node tensors.
         local: the LPSOM subgrid size for the Lagrange basis (``local`` or ``nodes_`` without
@@ -190,28 +198,40 @@ def fit_psom(
     if basis is None and (local is not None or nodes_ is not None):
         basis = "lagrange"  # nodes and subgrids are the Lagrange basis's
     names = [a.name for a in axes]
-    grid, reason = find_grid(s, tolerance, _numbers(names), f"{what}'s grid")
-    options: list[tuple[str, object, object]]  # (family, degree, nodes) per candidate
+    grid, reason = find_grid(s, tolerance, names, f"{what}'s grid")
+    # A context axis's degree is always chosen from the data, up to what its values determine.
+    contexts = [i for i, a in enumerate(axes) if a.kind == "context"]
+    context_degrees: list[int | None] = [None]
+    if contexts and context_degree is not None:
+        context_degrees = [check_positive_int("context_degree", context_degree)]
+    elif contexts:
+        distinct = min(int(s[:, i].unique().numel()) for i in contexts)
+        context_degrees = list(range(1, min(max(DEGREES), distinct - 1) + 1))
+    options: list[tuple[str, list[int], object]]  # (family, degrees, nodes) per candidate
     if basis is None:
-        options = [("fourier", d, None) for d in DEGREES]
+        options = [
+            ("fourier", _degrees(axes, d, c), None) for d in DEGREES for c in context_degrees
+        ]
+        options.sort(key=lambda option: _fourier_size(axes, option[1]))  # simplest first
         if grid is not None:
-            options.append(("lagrange", None, None))
+            options.append(("lagrange", [], None))
     elif basis == "fourier":
         if nodes_ is not None or local is not None:
             raise ValueError("nodes, local: only for basis='lagrange'")
-        options = [("fourier", degree if degree is not None else 1, None)]
+        joint = degree if degree is not None else 1
+        options = [("fourier", _degrees(axes, joint, c), None) for c in context_degrees]
     elif basis == "lagrange":
         if degree is not None:
             raise ValueError("degree: only for basis='fourier'; the Lagrange basis has nodes")
-        options = [("lagrange", None, nodes_)]
+        options = [("lagrange", [], nodes_)]
     else:
         raise ValueError(f"basis: expected 'fourier', 'lagrange' or None, got {basis!r}")
 
     tried: list[tuple[Candidate, tuple[PSOM, Tensor, float] | None]] = []
-    for family, deg, given in options:
+    for family, degrees, given in options:
         if family == "fourier":
-            bases = _fourier_bases(axes, deg, s)
-            label = "fourier degree " + _degree_label(deg)
+            bases = _fourier_bases(axes, degrees, s)
+            label = _fourier_label(axes, degrees)
         else:
             if given is None and grid is None:
                 raise ValueError(
@@ -231,7 +251,7 @@ def fit_psom(
                 s, y, bases, grid if closed_form else None, ridge, what, label, axes
             )
         except ValueError as error:
-            if basis is not None:  # the basis asked for: say why it cannot be had
+            if basis is not None and len(options) == 1:  # the basis asked: say why not
                 raise
             candidate.note = str(error)
             tried.append((candidate, None))
@@ -269,13 +289,38 @@ def fold(factor: Tensor, design: Tensor, values: Tensor, forget: float) -> Tenso
 # ---------------------------------------------------------------------------- candidates
 
 
-def _fourier_bases(axes: Sequence[Axis], degree: object, s: Tensor) -> list[Basis]:
-    degrees = _per_axis("degree", degree, len(axes))
+def _degrees(axes: Sequence[Axis], joint: object, context: int | None) -> list[int]:
+    """The degree of every axis: ``joint`` (an int, or one per joint axis) on the joints,
+    ``context`` on the context axes."""
+    joints = [a for a in axes if a.kind != "context"]
+    per_joint = iter(_per_axis("degree", joint, len(joints)))
+    return [int(context or 1) if a.kind == "context" else next(per_joint) for a in axes]
+
+
+def _fourier_size(axes: Sequence[Axis], degrees: Sequence[int]) -> int:
+    """The number of tensor-product functions of trigonometric and polynomial bases."""
+    pairs = zip(axes, degrees, strict=True)
+    return _prod([2 * d + 1 if a.kind == "revolute" else d + 1 for a, d in pairs])
+
+
+def _fourier_bases(axes: Sequence[Axis], degrees: Sequence[int], s: Tensor) -> list[Basis]:
     out: list[Basis] = []
     for axis, d in zip(axes, degrees, strict=True):
         family = FourierBasis if axis.kind == "revolute" else PolynomialBasis
         out.append(family(axis.low, axis.high, d, dtype=s.dtype, device=s.device))
     return out
+
+
+def _fourier_label(axes: Sequence[Axis], degrees: Sequence[int]) -> str:
+    """``"fourier degree 2"``, ``"fourier degree (1, 2)"``, with ``", context degree 1"``."""
+    joint = [d for a, d in zip(axes, degrees, strict=True) if a.kind != "context"]
+    context = [d for a, d in zip(axes, degrees, strict=True) if a.kind == "context"]
+    label = "fourier degree " + _degree_label(joint[0] if len(set(joint)) == 1 else joint)
+    if context:
+        label += ", context degree " + _degree_label(
+            context[0] if len(set(context)) == 1 else context
+        )
+    return label
 
 
 def _lagrange_bases(
@@ -295,12 +340,22 @@ def _lagrange_bases(
         if len(given) != len(axes):
             raise ValueError(f"nodes: expected {len(axes)} node tensors, got {len(given)}")
         points = [a.to(s) for a in given]
-    else:
-        counts = _per_axis("nodes", given, len(axes), minimum=2)
-        points = [
-            nodes(a.low, a.high, q, dtype=s.dtype, device=s.device)
-            for a, q in zip(axes, counts, strict=True)
-        ]
+    else:  # counts for the joints; a context axis interpolates between its measured values
+        joints = [a for a in axes if a.kind != "context"]
+        counts = iter(_per_axis("nodes", given, len(joints), minimum=2))
+        points = []
+        for i, a in enumerate(axes):
+            if a.kind != "context":
+                points.append(nodes(a.low, a.high, next(counts), dtype=s.dtype, device=s.device))
+                continue
+            values = s[:, i].unique()
+            if values.numel() > MAX_CONTEXT_NODES:
+                raise ValueError(
+                    f"nodes: {a.name} takes {values.numel()} distinct values; a Lagrange basis "
+                    f"along a context has its measured values as nodes, at most "
+                    f"{MAX_CONTEXT_NODES}: use basis='fourier' (polynomial along the context)"
+                )
+            points.append(values)
     return [LagrangeBasis(a, local) for a in points]
 
 
@@ -378,11 +433,6 @@ def _check_feasible(
                 )
     if problems:
         raise ValueError(f"joints: {head}: " + "; ".join(problems))
-
-
-def _numbers(names: Sequence[str]) -> list[int]:
-    """The numbers in names like ``"joint 3"`` (for the grid's messages)."""
-    return [int(n.split()[-1]) for n in names]
 
 
 # ---------------------------------------------------------------------------- solving

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from torch_psom._batch import flatten_batch, unflatten_batch
 from torch_psom._checks import check_like, check_tensor
-from torch_psom.robot import Robot
+from torch_psom.robot import DHTable, Robot
 
 # The fixed point is iterated until no joint moves by more than this (radians or metres, relative
 # to 1 + |theta|), or refused after _MAX_ITERATIONS.
@@ -81,8 +81,9 @@ class FlexibleRobot(Robot):
         name: str | None = None,
     ) -> None:
         super().__init__(
-            robot.chain, robot.joint_ranges, robot.link_names, name or f"{robot.name} (flexible)"
-        )
+            robot.chain, robot.joint_ranges, robot.link_names,
+            name or f"{robot.name} (flexible)", robot.dh,
+        )  # fmt: skip
         dtype, device = self.dtype, self.device
         k = torch.as_tensor(stiffness, dtype=dtype, device=device)
         k = check_tensor("stiffness", k, (self.dof,), finite=False)
@@ -152,8 +153,10 @@ class FlexibleRobot(Robot):
             raise ValueError(f"path: no <inertial> elements for the links of {robot.name}")
         return cls(robot, bodies, stiffness, **options)  # type: ignore[arg-type]
 
-    def _like(self, chain: pk.SerialChain, joint_ranges: Tensor, name: str) -> Robot:
-        rigid = Robot._like(self, chain, joint_ranges, name)
+    def _like(
+        self, chain: pk.SerialChain, joint_ranges: Tensor, name: str, dh: DHTable | None
+    ) -> Robot:
+        rigid = Robot._like(self, chain, joint_ranges, name, dh)
         return FlexibleRobot(
             rigid, self.bodies, self.stiffness, payload_point=self.payload_point,
             gravity=self.gravity, name=name,
@@ -168,7 +171,7 @@ class FlexibleRobot(Robot):
     @property
     def rigid(self) -> Robot:
         """The same chain without compliance (the nominal model of the arm)."""
-        return Robot(self.chain, self.joint_ranges, self.link_names, self.name)
+        return Robot(self.chain, self.joint_ranges, self.link_names, self.name, self.dh)
 
     # ------------------------------------------------------------------ statics
     def _payload(self, payload: float | Tensor, batch: tuple[int, ...]) -> Tensor:

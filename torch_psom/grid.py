@@ -56,14 +56,14 @@ class Grid:
 
 
 def find_grid(
-    joints: Tensor, tolerance: float, joint_numbers: Sequence[int], what: str
+    joints: Tensor, tolerance: float, names: Sequence[str], what: str
 ) -> tuple[Grid | None, str]:
     """The grid that the rows ``joints: (M, m)`` run through, or why they do not form one.
 
     Args:
         joints: ``(M, m)`` joint values of ``M`` movements.
         tolerance: values of one joint closer than this are the same node.
-        joint_numbers: the robot's (1-based) joint number of each column, for messages.
+        names: each column's name for messages (``"joint 3"``, ``"context 1"``).
         what: what the grid is, for messages (e.g. ``"robot A's grid"``).
 
     Returns:
@@ -77,7 +77,7 @@ def find_grid(
         starts[1:] = (values[1:] - values[:-1]) > tolerance
         group = starts.cumsum(0) - 1  # (M,) node of each sorted value
         q = int(group[-1]) + 1
-        name = f"joint {joint_numbers[j]}"
+        name = names[j]
         if q < 2:
             return None, f"{name} takes one value only, {float(values[0]):.9g}"
         counts = torch.bincount(group, minlength=q)
@@ -121,8 +121,8 @@ def find_grid(
             examples.append(
                 "("
                 + ", ".join(
-                    f"joint {j}={grid.nodes[i][c].item():.6g}"
-                    for i, (j, c) in enumerate(zip(joint_numbers, position, strict=True))
+                    f"{name}={grid.nodes[i][c].item():.6g}"
+                    for i, (name, c) in enumerate(zip(names, position, strict=True))
                 )
                 + ")"
             )

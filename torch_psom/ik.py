@@ -95,6 +95,8 @@ _CLOSE_ENOUGH = 1e-6
 _SPREAD = 4
 # Joint values this far outside the learned ranges (relative to the span) are refused.
 _RANGE_SLACK = 1e-9
+# How many context values a model keeps its fixed-context models for.
+_KEPT_CONTEXTS = 16
 
 
 class IKStatus(IntEnum):
@@ -261,6 +263,8 @@ class _LearnedIK(nn.Module):
         reports: the fit's :class:`~torch_psom.fit.FitReport` per PSOM, or None.
         factors: the fit's triangular factor per PSOM (for :meth:`update`), or None.
         joint_types: ``"revolute"`` or ``"prismatic"`` per joint (all revolute if None).
+        contexts: ``p``, how many of every PSOM's last axes are context inputs (payload,
+            temperature, ...) rather than joints; they share one domain across the PSOMs.
         settings: see :class:`Settings`.
     """
 
@@ -273,6 +277,7 @@ class _LearnedIK(nn.Module):
         reports: Sequence[FitReport] | None = None,
         factors: Sequence[Tensor] | None = None,
         joint_types: Sequence[str] | None = None,
+        contexts: int = 0,
         **settings: Unpack[Settings],
     ) -> None:
         super().__init__()
@@ -301,7 +306,23 @@ class _LearnedIK(nn.Module):
         for j, f in enumerate(factors or [ref.new_zeros(0, 0)] * len(psoms)):
             self.register_buffer(f"factor_{j}", f.detach().clone().to(ref))
         self.reports = list(reports) if reports is not None else []
-        n = sum(p.dim for p in psoms)
+        if isinstance(contexts, bool) or not isinstance(contexts, int) or contexts < 0:
+            raise ValueError(f"contexts: expected an int >= 0, got {contexts!r}")
+        if any(p.dim <= contexts for p in psoms):
+            raise ValueError(
+                f"contexts: every PSOM needs joint axes besides its {contexts} context axes, got "
+                f"PSOMs of {[p.dim for p in psoms]} axes"
+            )
+        self.contexts = contexts
+        if contexts:
+            domain = torch.stack(psoms[0].bounds(), -1)[-contexts:]
+            for j, p in enumerate(psoms[1:], start=1):
+                if not torch.equal(torch.stack(p.bounds(), -1)[-contexts:], domain):
+                    raise ValueError(
+                        f"psoms[{j}]: expected the context axes' domain {domain.tolist()} of "
+                        "psoms[0]"
+                    )
+        n = sum(p.dim - contexts for p in psoms)
         self.joint_types = list(joint_types) if joint_types is not None else ["revolute"] * n
         if len(self.joint_types) != n:
             raise ValueError(f"joint_types: expected {n}, got {len(self.joint_types)}")
@@ -315,7 +336,12 @@ class _LearnedIK(nn.Module):
     @property
     def dof(self) -> int:
         """``n``, the number of joints."""
-        return sum(p.dim for p in self.psoms)
+        return sum(p.dim - self.contexts for p in self.psoms)
+
+    @property
+    def context_ranges(self) -> Tensor:
+        """``(p, 2)`` the learned range of each context input (``(0, 2)`` without context)."""
+        return torch.stack(self.psoms[0].bounds(), -1)[self.psoms[0].dim - self.contexts :]
 
     @property
     def joint_ranges(self) -> Tensor:
@@ -327,12 +353,13 @@ class _LearnedIK(nn.Module):
         """The joints of each PSOM."""
         out, start = [], 0
         for p in self.psoms:
-            out.append(slice(start, start + p.dim))
-            start += p.dim
+            out.append(slice(start, start + p.dim - self.contexts))
+            start += p.dim - self.contexts
         return out
 
     def _bounds(self) -> tuple[Tensor, Tensor]:
-        bounds = [p.bounds() for p in self.psoms]
+        """The joints' learned ranges, ``(lower (n,), upper (n,))``."""
+        bounds = [[b[: p.dim - self.contexts] for b in p.bounds()] for p in self.psoms]
         return torch.cat([b[0] for b in bounds]), torch.cat([b[1] for b in bounds])
 
     def _cached(self, name: str, compute: Callable[[], Any]) -> Any:
@@ -438,6 +465,7 @@ class _LearnedIK(nn.Module):
         initial: Tensor | None = None,
         posture: Tensor | None = None,
         posture_weight: float = 1e-3,
+        context: float | Tensor | None = None,
         fk: Callable[[Tensor], Tensor] | None = None,
         tag: str = "solve",
         global_step: int = 0,
@@ -467,6 +495,11 @@ class _LearnedIK(nn.Module):
                 decide more.
             posture_weight: the regulariser's weight, per squared radian (metre for prismatic
                 joints) against the squared pose residual.
+            context: for a model learned with context inputs (``fit(..., context=)``): their
+                values at each target, a number or ``(p,)`` for all, ``(...)`` (one input) or
+                ``(..., p)``; inside the learned ranges (:attr:`context_ranges`), never
+                extrapolated. The solve runs over the joints with the context fixed; targets
+                that share a context value are solved in one batch.
             fk: ``joints (B, n) -> frames (B, 4, 4)``, the true forward kinematics, to log the
                 position (mm) and orientation (deg) errors of the solutions.
             tag: prefix of the logged series.
@@ -493,25 +526,35 @@ class _LearnedIK(nn.Module):
                 joints[name] = value.reshape(-1, self.dof)
         if not (isinstance(posture_weight, (int, float)) and posture_weight > 0):
             raise ValueError(f"posture_weight: expected a positive number, got {posture_weight!r}")
+        values = self._check_context(context, batch)  # (N, p) or None
         # A redundant arm's solutions come in families: from initial, seek its nearest. A
         # 6-joint arm's are isolated: the solver's steps (damped least squares) keep to the one
         # whose basin holds the start, so no regulariser is needed.
         prefer = joints.get("posture", joints.get("initial") if self.dof > 6 else None)
         begin = joints.get("initial", joints.get("posture"))  # a posture is a start too
         log = SolveLog() if writer is not None and trace else None
-        defect = self.reach_defect()
-        rows = torch.arange(flat.shape[0], device=flat.device).split(_SOLVE_CHUNK)
-        parts = [
-            self._solve_chunk(
-                flat[r],
-                defect,
-                log,
-                None if begin is None else begin[r],
-                None if prefer is None else (prefer[r], float(posture_weight)),
-            )
-            for r in rows
-        ]
-        out = IKResult(*(torch.cat(p) for p in zip(*parts, strict=True)))
+        everyone = torch.arange(flat.shape[0], device=flat.device)
+        groups: list[tuple[_LearnedIK, Tensor]] = [(self, everyone)]
+        if values is not None:  # one model per context value, the context fixed in its PSOMs
+            unique, which = torch.unique(values, dim=0, return_inverse=True)
+            groups = [(self._at(v), torch.nonzero(which == g).squeeze(1))
+                      for g, v in enumerate(unique)]  # fmt: skip
+        solved, order = [], []
+        for model, rows in groups:
+            defect = model.reach_defect()
+            for r in rows.split(_SOLVE_CHUNK):
+                solved.append(
+                    model._solve_chunk(
+                        flat[r],
+                        defect,
+                        log,
+                        None if begin is None else begin[r],
+                        None if prefer is None else (prefer[r], float(posture_weight)),
+                    )
+                )
+                order.append(r)
+        back = torch.cat(order).argsort()  # the targets' own order
+        out = IKResult(*(torch.cat(p)[back] for p in zip(*solved, strict=True)))
         if writer is not None:
             write_solve(
                 writer, tag, out, global_step, None if fk is None else (flat, fk(out.joints))
@@ -520,6 +563,74 @@ class _LearnedIK(nn.Module):
                 log.write_trace(writer, tag)
         return IKResult(
             *(unflatten_batch(getattr(out, f), batch) for f in IKResult.__dataclass_fields__)
+        )
+
+    def _check_context(
+        self, context: float | Tensor | None, batch: tuple[int, ...]
+    ) -> Tensor | None:
+        """Context values for the targets of batch dims ``batch``: ``(N, p)``, checked to lie
+        in the learned ranges; None for a model without context inputs."""
+        p = self.contexts
+        if p == 0:
+            if context is not None:
+                raise ValueError(
+                    "context: this model was learned without context inputs; fit it with "
+                    "context= to learn a dependence on payload, temperature, ..."
+                )
+            return None
+        ranges = self.context_ranges
+        if context is None:
+            raise ValueError(
+                f"context: this model was learned with {p} context input(s) over "
+                f"{ranges.tolist()}: give their values (a number, (p,) or one per target)"
+            )
+        ref = self.psoms[0].weights
+        if isinstance(context, Tensor):
+            check_like("context", context, ref, "the model's buffers")
+            values = check_tensor("context", context)
+        elif isinstance(context, (int, float)) and not isinstance(context, bool):
+            values = torch.tensor(float(context), dtype=ref.dtype, device=ref.device)
+            check_tensor("context", values)
+        else:
+            raise TypeError(f"context: expected a number or a tensor, got {type(context).__name__}")
+        count = math.prod(batch)
+        if values.shape in ((), (p,)):
+            values = values.reshape(1, p).expand(count, p)
+        elif p == 1 and tuple(values.shape) == batch:
+            values = values.reshape(count, 1)
+        elif tuple(values.shape) == (*batch, p):
+            values = values.reshape(count, p)
+        else:
+            raise ValueError(
+                f"context: expected a number, ({p},), the targets' batch {batch} or "
+                f"{(*batch, p)}, got {tuple(values.shape)}"
+            )
+        _check_in_ranges("context", values, ranges, "context input")
+        return values
+
+    def _at(self, values: Tensor) -> _LearnedIK:
+        """The model at context ``values: (p,)``: its PSOMs over the joints only, the context
+        axes fixed (:meth:`~torch_psom.psom.PSOM.at`). Kept for the last few values asked."""
+        table: dict[tuple[float, ...], _LearnedIK] = self._cached("at", dict)
+        key = tuple(values.tolist())
+        if key not in table:
+            if len(table) >= _KEPT_CONTEXTS:
+                table.pop(next(iter(table)))
+            table[key] = type(self)._build(
+                [p.at(values) for p in self.psoms],
+                reports=self.reports or None,
+                joint_types=self.joint_types,
+                **self._settings(),
+            )
+        return table[key]
+
+    def _settings(self) -> Settings:
+        """The solve settings, as the constructor takes them."""
+        return Settings(
+            position_weight=self.position_weight,
+            starts=self.starts,
+            max_iterations=self.max_iterations,
+            residual_tolerance=self._given_tolerance,
         )
 
     def _solve_chunk(
@@ -809,22 +920,35 @@ class _LearnedIK(nn.Module):
         return PairIndex.of_grids((left * scale).to(search), (right * scale).to(search))
 
     # ------------------------------------------------------------------ measuring
-    def forward_frames(self, joints: Tensor) -> Tensor:
-        """The learned forward kinematics: the model's end frame at ``joints: (..., n)``:
-        ``(..., 4, 4)`` (rotations orthonormalised from the pose vectors)."""
+    def forward_frames(self, joints: Tensor, context: float | Tensor | None = None) -> Tensor:
+        """The learned forward kinematics: the model's end frame at ``joints: (..., n)`` (and
+        ``context``, as :meth:`solve` takes it): ``(..., 4, 4)`` (rotations orthonormalised
+        from the pose vectors)."""
         flat, batch = flatten_batch(self._check_joints("joints", joints), 1)
-        frames = self._part_frames(flat)
+        frames = self._part_frames(flat, self._check_context(context, batch))
         return unflatten_batch(_end_frame(frames, self._right), batch)
 
-    def _part_frames(self, joints: Tensor) -> list[Tensor]:
-        """Each PSOM's output as orthonormal frames ``(M, 4, 4)`` at ``joints: (M, n)``."""
+    def _part_frames(self, joints: Tensor, context: Tensor | None) -> list[Tensor]:
+        """Each PSOM's output as orthonormal frames ``(M, 4, 4)`` at ``joints: (M, n)`` and
+        ``context: (M, p)``."""
         return [
-            vector_to_frame(p(joints[:, c])[:, :POSE_DIM])
+            vector_to_frame(p(self._inputs(joints, c, context))[:, :POSE_DIM])
             for p, c in zip(self.psoms, self._columns(), strict=True)
         ]
 
+    @staticmethod
+    def _inputs(joints: Tensor, columns: slice, context: Tensor | None) -> Tensor:
+        """A PSOM's inputs: its joints ``(M, m)``, then the context ``(M, p)`` if any."""
+        own = joints[:, columns]
+        return own if context is None else torch.cat([own, context], -1)
+
     def validate(
-        self, joints: Tensor, end_poses: Tensor, mid_poses: Tensor | None = None
+        self,
+        joints: Tensor,
+        end_poses: Tensor,
+        mid_poses: Tensor | None = None,
+        *,
+        context: float | Tensor | None = None,
     ) -> Validation:
         """How far the learned model is from the arm, on held-out movements.
 
@@ -839,6 +963,8 @@ class _LearnedIK(nn.Module):
             end_poses: ``(M, 4, 4)`` the measured end-effector frames ``F``.
             mid_poses: ``(M, 4, 4)`` (one cut) or ``(M, c, 4, 4)`` the measured ``F_I``: also
                 judge each virtual robot against its measured output.
+            context: the context inputs of each movement (as :meth:`solve` takes them), for a
+                model learned with them.
 
         Returns:
             :class:`Validation`: per movement ``position_mm (M,)`` and ``orientation_deg (M,)``
@@ -850,7 +976,7 @@ class _LearnedIK(nn.Module):
         M = joints.shape[0]
         F = check_frames("end_poses", end_poses, M)
         check_like("end_poses", F, joints, "joints")
-        frames = self._part_frames(joints)
+        frames = self._part_frames(joints, self._check_context(context, (M,)))
         position_mm, orientation_deg = frame_errors(_end_frame(frames, self._right), F)
         parts = []
         if mid_poses is not None:
@@ -864,17 +990,8 @@ class _LearnedIK(nn.Module):
         return joints
 
     def _check_inside(self, joints: Tensor) -> None:
-        """Refuse joint values outside the learned ranges, naming the first."""
-        lower, upper = self._bounds()
-        slack = _RANGE_SLACK * (upper - lower)
-        outside = (joints < lower - slack) | (joints > upper + slack)
-        if bool(outside.any()):
-            row, j = (int(v) for v in torch.nonzero(outside)[0])
-            raise ValueError(
-                f"joints: row {row} has joint {j + 1} = {float(joints[row, j]):.6g}, outside the "
-                f"learned range [{float(lower[j]):.6g}, {float(upper[j]):.6g}] "
-                f"({int(outside.any(-1).sum())} row(s) outside)"
-            )
+        """Refuse joint values ``(M, n)`` outside the learned ranges, naming the first."""
+        _check_in_ranges("joints", joints, self.joint_ranges, "joint")
 
     def _check_mid(self, mid_poses: Tensor, M: int, joints: Tensor) -> Tensor:
         """``F_I`` as ``(M, c, 4, 4)``, checked."""
@@ -905,6 +1022,7 @@ class _LearnedIK(nn.Module):
         end_poses: Tensor,
         mid_poses: Tensor | None = None,
         *,
+        context: float | Tensor | None = None,
         forget: float = 1.0,
     ) -> Self:
         """Fold new movements into the fitted model, in place (recursive least squares).
@@ -918,6 +1036,8 @@ class _LearnedIK(nn.Module):
             joints: ``(M, n)`` joint values, inside the learned ranges.
             end_poses: ``(M, 4, 4)`` measured ``F``.
             mid_poses: ``(M, 4, 4)`` or ``(M, c, 4, 4)`` measured ``F_I`` (CompositeIK).
+            context: the movements' context inputs (as :meth:`validate` takes them), inside
+                the learned ranges, for a model learned with them.
             forget: in ``[0, 1]``.
 
         Raises:
@@ -940,6 +1060,7 @@ class _LearnedIK(nn.Module):
         else:
             F_I = self._check_mid(mid_poses, M, joints)
         outputs = self._part_outputs(F, F_I)
+        values = self._check_context(context, (M,))
         for j, (psom, c, measured) in enumerate(
             zip(self.psoms, self._columns(), outputs, strict=True)
         ):
@@ -950,7 +1071,8 @@ class _LearnedIK(nn.Module):
                     "basis functions, or was not built by fit): refit on all movements instead"
                 )
             ridge = self.reports[j].ridge if self.reports else 0.0
-            folded = fold(factor, psom.design(joints[:, c]), frame_to_vector(measured), forget)
+            design = psom.design(self._inputs(joints, c, values))
+            folded = fold(factor, design, frame_to_vector(measured), forget)
             factor.copy_(folded)
             psom.weights.copy_(refit(factor, psom.size, ridge).reshape(psom.weights.shape))
             if self.reports:
@@ -961,11 +1083,9 @@ class _LearnedIK(nn.Module):
     def get_extra_state(self) -> dict[str, Any]:
         """The settings, joint types and fit reports, carried by ``state_dict()``."""
         return {
-            "position_weight": self.position_weight,
-            "starts": self.starts,
-            "max_iterations": self.max_iterations,
-            "residual_tolerance": self._given_tolerance,
+            **self._settings(),
             "joint_types": list(self.joint_types),
+            "contexts": self.contexts,
             "reports": [r.to_dict() for r in self.reports],
         }
 
@@ -976,6 +1096,11 @@ class _LearnedIK(nn.Module):
         self.max_iterations = int(state["max_iterations"])
         self._given_tolerance = state["residual_tolerance"]
         self.joint_types = list(state.get("joint_types", self.joint_types))
+        if int(state.get("contexts", 0)) != self.contexts:
+            raise ValueError(
+                f"state_dict: holds a model of {state.get('contexts', 0)} context input(s), this "
+                f"one has {self.contexts}"
+            )
         self.reports = [FitReport.from_dict(r) for r in state.get("reports", [])]
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
@@ -987,10 +1112,11 @@ class _LearnedIK(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args)
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the model to ``path`` (:mod:`torch_psom.io`, format version 2): per PSOM its
-        bases, reference vectors, fit report and factor, and the joint types and settings, as
-        plain tensors and numbers that ``torch.load(weights_only=True)`` reads. A crash
-        mid-save leaves any previous model there intact."""
+        """Write the model to ``path`` (:mod:`torch_psom.io`, format version 3): per PSOM its
+        bases, reference vectors, fit report and factor, and the joint types, the number of
+        context inputs and the settings, as plain tensors and numbers that
+        ``torch.load(weights_only=True)`` reads. A crash mid-save leaves any previous model
+        there intact."""
         body = {
             "psoms": [
                 {
@@ -1011,7 +1137,7 @@ class _LearnedIK(nn.Module):
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> Self:
-        """A model written by :meth:`save` (format version 1 or 2), onto ``map_location``;
+        """A model written by :meth:`save` (format version 1, 2 or 3), onto ``map_location``;
         its solutions are bit-identical to the saved model's.
 
         Raises:
@@ -1041,6 +1167,7 @@ class _LearnedIK(nn.Module):
                     reports=[FitReport.from_dict(r) for r in state["reports"]] or None,
                     factors=factors,
                     joint_types=state["joint_types"],
+                    contexts=int(state.get("contexts", 0)),
                     **settings,
                 )
         except (KeyError, TypeError, ValueError, AttributeError) as error:
@@ -1111,6 +1238,21 @@ def _orthonormality_defect(psom: PSOM) -> float:
     return float((columns @ columns.mT - eye).abs().amax())
 
 
+def _check_in_ranges(name: str, values: Tensor, ranges: Tensor, what: str) -> None:
+    """Refuse ``values: (M, k)`` outside ``ranges: (k, 2)`` (to a relative 1e-9), naming the
+    first row and column outside and how many rows are."""
+    lower, upper = ranges.unbind(-1)
+    slack = _RANGE_SLACK * (upper - lower)
+    outside = (values < lower - slack) | (values > upper + slack)
+    if bool(outside.any()):
+        row, j = (int(v) for v in torch.nonzero(outside)[0])
+        raise ValueError(
+            f"{name}: row {row} has {what} {j + 1} = {float(values[row, j]):.6g}, outside the "
+            f"learned range [{float(lower[j]):.6g}, {float(upper[j]):.6g}] "
+            f"({int(outside.any(-1).sum())} row(s) outside): refused, not extrapolated"
+        )
+
+
 def _check_psom(name: str, psom: object) -> PSOM:
     if not isinstance(psom, PSOM):
         raise TypeError(f"{name}: expected a PSOM, got {type(psom).__name__}")
@@ -1175,6 +1317,26 @@ def _learned_ranges(
     return table
 
 
+def _check_fit_context(context: object, joints: Tensor) -> Tensor | None:
+    """The movements' context inputs as ``(M, p)``, each taking at least two values."""
+    if context is None:
+        return None
+    M = joints.shape[0]
+    values = check_tensor("context", context)
+    if values.ndim == 1:
+        values = values[:, None]
+    check_tensor("context", values, (M, None))
+    check_like("context", values, joints, "joints")
+    flat = torch.nonzero(values.amax(0) <= values.amin(0))
+    if flat.numel():
+        i = int(flat[0, 0])
+        raise ValueError(
+            f"context: input {i + 1} takes one value only ({float(values[0, i]):.6g}): nothing "
+            "to learn along it; measure the movements at two or more values"
+        )
+    return values
+
+
 def _types(joint_types: Sequence[str] | None, n: int) -> list[str]:
     types = ["revolute"] * n if joint_types is None else list(joint_types)
     if len(types) != n or any(t not in ("revolute", "prismatic") for t in types):
@@ -1201,6 +1363,7 @@ class _Fit(TypedDict, total=False):
 
     basis: str | None
     degree: int | Sequence[int] | None
+    context_degree: int | None
     nodes: int | Sequence[int] | Sequence[Tensor] | None
     local: int | None
     ridge: float
@@ -1216,9 +1379,10 @@ def _fit_parts(
     types: list[str],
     position_weight: float,
     options: _Fit,
+    context: Tensor | None,
 ) -> tuple[list[PSOM], list[FitReport], list[Tensor]]:
-    """Fit one PSOM per virtual robot: joints ``columns[j]`` -> pose vectors of
-    ``outputs[j]``."""
+    """Fit one PSOM per virtual robot: joints ``columns[j]`` (and ``context (M, p)``) -> pose
+    vectors of ``outputs[j]``."""
     n = joints.shape[1]
     metric = joints.new_ones(POSE_DIM)
     metric[:3] = position_weight
@@ -1236,14 +1400,20 @@ def _fit_parts(
                     "more than one turn: a Lagrange basis over it would learn the same poses "
                     "again and again; learn at most one turn, or use basis='fourier' (periodic)"
                 )
+        if context is not None:
+            axes += [
+                Axis("context", float(v.min()), float(v.max()), f"context {i + 1}")
+                for i, v in enumerate(context.unbind(-1))
+            ]
         fitted = fit_psom(
-            joints[:, c],
+            _LearnedIK._inputs(joints, c, context),
             frame_to_vector(out),
             axes,
             what=name,
             metric=metric,
             basis=options.get("basis"),
             degree=_slice_option("degree", options.get("degree"), c, n),
+            context_degree=options.get("context_degree"),
             nodes_=_slice_option("nodes", options.get("nodes"), c, n),
             local=options.get("local"),
             ridge=float(options.get("ridge", 0.0)),
@@ -1261,7 +1431,7 @@ class ClassicIK(_LearnedIK):
     Args:
         psom: a PSOM over the ``n`` joints with pose-vector reference vectors
             ``(P_1, ..., P_n, 9)``.
-        reports, factors, joint_types: see :class:`_LearnedIK` (set by :meth:`fit`).
+        reports, factors, joint_types, contexts: see :class:`_LearnedIK` (set by :meth:`fit`).
         settings: see :class:`Settings`.
 
     Build from measurements with :meth:`fit`.
@@ -1274,11 +1444,12 @@ class ClassicIK(_LearnedIK):
         reports: Sequence[FitReport] | None = None,
         factors: Sequence[Tensor] | None = None,
         joint_types: Sequence[str] | None = None,
+        contexts: int = 0,
         **settings: Unpack[Settings],
     ) -> None:
         super().__init__(
             [_check_psom("psom", psom)], reports=reports, factors=factors,
-            joint_types=joint_types, **settings,
+            joint_types=joint_types, contexts=contexts, **settings,
         )  # fmt: skip
 
     @property
@@ -1304,6 +1475,7 @@ class ClassicIK(_LearnedIK):
         *,
         ranges: Tensor | Sequence[Sequence[float]] | None = None,
         joint_types: Sequence[str] | None = None,
+        context: Tensor | None = None,
         **options: Unpack[_FitAndSettings],
     ) -> ClassicIK:
         """Learn from movements of the arm: any set of them (a full grid, a grid with repeats
@@ -1314,6 +1486,8 @@ class ClassicIK(_LearnedIK):
             end_poses: ``(M, 4, 4)`` the measured end-effector frames ``F``.
             ranges: ``(n, 2)`` the learned ranges; the joints' spans if None.
             joint_types: ``"revolute"``/``"prismatic"`` per joint; all revolute if None.
+            context: ``(M,)`` or ``(M, p)`` context inputs of each movement (see
+                :meth:`CompositeIK.fit`).
             options: the basis (see :meth:`CompositeIK.fit`) and :class:`Settings`.
 
         Raises:
@@ -1325,11 +1499,15 @@ class ClassicIK(_LearnedIK):
         table = _learned_ranges(joints, ranges, types)
         fit_options, settings = _split_options(options)
         weight = float(settings.get("position_weight", 4.0))
+        values = _check_fit_context(context, joints)
         psoms, reports, factors = _fit_parts(
             joints, [frames["end_poses"]], [slice(0, n)], ["the arm"], table, types,
-            weight, fit_options,
+            weight, fit_options, values,
         )  # fmt: skip
-        return cls(psoms[0], reports=reports, factors=factors, joint_types=types, **settings)
+        return cls(
+            psoms[0], reports=reports, factors=factors, joint_types=types,
+            contexts=0 if values is None else values.shape[1], **settings,
+        )  # fmt: skip
 
 
 class CompositeIK(_LearnedIK):
@@ -1340,7 +1518,7 @@ class CompositeIK(_LearnedIK):
         psoms: the PSOMs in joint order, pose-vector reference vectors ``(..., 9)``: the first
             maps joints ``1..k_1`` to ``F_I1``, middle ones ``k_j+1..k_(j+1)`` to
             ``F_Ij^-1 F_I(j+1)``, the last ``k_c+1..n`` to ``F^-1 F_Ic``.
-        reports, factors, joint_types: see :class:`_LearnedIK` (set by :meth:`fit`).
+        reports, factors, joint_types, contexts: see :class:`_LearnedIK` (set by :meth:`fit`).
         settings: see :class:`Settings`.
 
     Build from measurements with :meth:`fit`.
@@ -1354,6 +1532,7 @@ class CompositeIK(_LearnedIK):
         reports: Sequence[FitReport] | None = None,
         factors: Sequence[Tensor] | None = None,
         joint_types: Sequence[str] | None = None,
+        contexts: int = 0,
         **settings: Unpack[Settings],
     ) -> None:
         if len(psoms) < 2:
@@ -1362,8 +1541,9 @@ class CompositeIK(_LearnedIK):
         for j, p in enumerate(checked[1:], start=1):
             check_like(f"psoms[{j}].weights", p.weights, checked[0].weights, "psoms[0].weights")
         super().__init__(
-            checked, reports=reports, factors=factors, joint_types=joint_types, **settings
-        )
+            checked, reports=reports, factors=factors, joint_types=joint_types,
+            contexts=contexts, **settings,
+        )  # fmt: skip
 
     @classmethod
     def _build(cls, psoms: list[PSOM], **options: Any) -> Self:
@@ -1405,6 +1585,7 @@ class CompositeIK(_LearnedIK):
         cuts: Sequence[int] | None = None,
         ranges: Tensor | Sequence[Sequence[float]] | None = None,
         joint_types: Sequence[str] | None = None,
+        context: Tensor | None = None,
         **options: Unpack[_FitAndSettings],
     ) -> CompositeIK:
         """Learn every virtual robot from movements of the real arm: any set of them (a paired
@@ -1419,6 +1600,13 @@ class CompositeIK(_LearnedIK):
             cuts: strictly increasing links to cut at.
             ranges: ``(n, 2)`` the learned ranges; the joints' spans if None.
             joint_types: ``"revolute"``/``"prismatic"`` per joint; all revolute if None.
+            context: ``(M,)`` or ``(M, p)`` inputs that are not joints but change the arm's
+                poses (payload in kg, temperature, ...), measured with each movement: every
+                virtual robot gets them as its last axes, with a polynomial basis whose degree
+                the leave-one-out error chooses (up to one less than the distinct values seen,
+                at most 3) unless ``context_degree=`` is given. Their learned ranges are the
+                values' spans (:attr:`context_ranges`); :meth:`solve`, :meth:`validate` and
+                :meth:`update` then take the values of each target or movement.
             options: the basis and the solve settings (:class:`Settings`). The basis:
                 ``basis=None`` (default) chooses per virtual robot by leave-one-out error among
                 ``"fourier"`` degrees 1-3 and, on a grid, the Lagrange basis of its nodes, and
@@ -1456,10 +1644,14 @@ class CompositeIK(_LearnedIK):
         outputs.append(invert_frames(F) @ F_I[:, -1])
         fit_options, settings = _split_options(options)
         weight = float(settings.get("position_weight", 4.0))
+        values = _check_fit_context(context, joints)
         psoms, reports, factors = _fit_parts(
-            joints, outputs, columns, names, table, types, weight, fit_options
+            joints, outputs, columns, names, table, types, weight, fit_options, values
         )
-        return cls(*psoms, reports=reports, factors=factors, joint_types=types, **settings)
+        return cls(
+            *psoms, reports=reports, factors=factors, joint_types=types,
+            contexts=0 if values is None else values.shape[1], **settings,
+        )  # fmt: skip
 
 
 class _FitAndSettings(_Fit, Settings, total=False):

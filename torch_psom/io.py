@@ -8,7 +8,9 @@ mid-save leaves any previous model intact.
 
 Versions: 1 held per PSOM its Lagrange nodes, reference vectors (pose and joints) and ``local``;
 2 holds per PSOM its bases' configurations, reference vectors (pose), fit report and factor,
-and the model's cuts, joint types and settings. This version reads both.
+and the model's cuts, joint types and settings; 3 adds the number of context inputs (the last
+axes of every PSOM), which a reader of version 2 would take for joints. This version reads all
+three.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import torch
 from torch import Tensor
 
 FORMAT = "torch-psom model"
-VERSION = 2
+VERSION = 3
 
 
 def write(path: str | os.PathLike[str], kind: str, body: dict[str, Any]) -> Path:

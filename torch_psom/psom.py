@@ -206,6 +206,20 @@ class PSOM(nn.Module):
         check_tensor("s", s, (None, self.dim))
         return self._channels(s, jacobian=False)[:, 0]
 
+    def at(self, values: Tensor) -> PSOM:
+        """The PSOM over the first ``m - p`` axes with the last ``p`` fixed at ``values: (p,)``:
+        its reference vectors are these contracted with the fixed axes' functions at
+        ``values``, so it equals this PSOM on that slice exactly. Its bases are this one's."""
+        p = check_tensor("values", values, (None,)).shape[0]
+        check_like("values", values, self.weights, "the PSOM's buffers")
+        if not 1 <= p < self.dim:
+            raise ValueError(f"values: expected 1 to {self.dim - 1} values, got {p}")
+        W = self.weights
+        for i in range(self.dim - 1, self.dim - p - 1, -1):  # the last axis first
+            phi = self.axes[i](values[i - (self.dim - p), None])[0]  # (P_i,)
+            W = torch.einsum("...pd,p->...d", W, phi)  # (P_1, ..., P_(i-1), d)
+        return PSOM(self.axes[: self.dim - p], W)
+
     def _check_points(self, name: str, s: Tensor) -> Tensor:
         check_tensor(name, s, ("...", self.dim))
         check_like(name, s, self.weights, "the PSOM's buffers")

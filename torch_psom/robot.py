@@ -14,6 +14,7 @@ import copy
 import math
 import warnings
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytorch_kinematics as pk
@@ -22,7 +23,7 @@ from pytorch_kinematics.frame import Frame, Joint, Link
 from torch import Tensor
 
 from torch_psom._batch import flatten_batch, unflatten_batch
-from torch_psom._checks import check_joint_ranges, check_like, check_tensor
+from torch_psom._checks import check_frames, check_joint_ranges, check_like, check_tensor
 
 Conventions = ("standard", "modified")
 JointTypes = ("revolute", "prismatic")
@@ -57,32 +58,69 @@ def _frames(root: Frame) -> Iterator[Frame]:
         yield from _frames(child)
 
 
-def dh_transform(
-    a: float, alpha: float, d: float, theta: float, convention: str, dtype: torch.dtype
-) -> Tensor:
-    """The fixed part of one DH link as a ``(4, 4)`` matrix (the joint rotation excluded).
+def dh_transform(a: Tensor, alpha: Tensor, d: Tensor, theta: Tensor, convention: str) -> Tensor:
+    """The fixed part of DH links as ``(..., 4, 4)`` matrices (the joint motion excluded), from
+    parameters of shapes that broadcast to ``(...)``; differentiable.
 
     ``standard``: ``T_i = Rz(theta_i) Tz(d) Tx(a) Rx(alpha)``; returned: ``Rz(theta) Tz(d) Tx(a)
     Rx(alpha)`` for the joint's constant offset ``theta``. ``modified`` (Craig):
     ``T_i = Rx(alpha_(i-1)) Tx(a_(i-1)) Rz(theta_i) Tz(d_i)``; returned: ``Rx(alpha) Tx(a)
-    Rz(theta)`` (``Tz(d)`` commutes with the joint rotation and is added by the caller).
+    Rz(theta)`` (``Tz(d)`` commutes with the joint's motion and is added by the caller).
     """
-    ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(theta), math.sin(theta)
+    a, alpha, d, theta = torch.broadcast_tensors(a, alpha, d, theta)
+    ca, sa, ct, st = torch.cos(alpha), torch.sin(alpha), torch.cos(theta), torch.sin(theta)
+    zero, one = torch.zeros_like(a), torch.ones_like(a)
     if convention == "standard":
         rows = [
             [ct, -st * ca, st * sa, a * ct],
             [st, ct * ca, -ct * sa, a * st],
-            [0.0, sa, ca, d],
-            [0.0, 0.0, 0.0, 1.0],
+            [zero, sa, ca, d],
         ]
     else:
         rows = [
-            [ct, -st, 0.0, a],
-            [st * ca, ct * ca, -sa, 0.0],
-            [st * sa, ct * sa, ca, 0.0],
-            [0.0, 0.0, 0.0, 1.0],
+            [ct, -st, zero, a],
+            [st * ca, ct * ca, -sa, zero],
+            [st * sa, ct * sa, ca, zero],
         ]
-    return torch.tensor(rows, dtype=dtype)
+    rows.append([zero, zero, zero, one])
+    return torch.stack([torch.stack(row, -1) for row in rows], -2)
+
+
+@dataclass(frozen=True)
+class DHTable:
+    """The Denavit–Hartenberg description an arm was built from (:meth:`Robot.from_dh`).
+
+    Attributes:
+        rows: ``(n, 4)`` per joint ``(a [m], alpha [rad], d [m], theta offset [rad])``.
+        convention: ``"standard"`` or ``"modified"``.
+        joint_types: ``"revolute"`` or ``"prismatic"`` per joint.
+        base: ``(4, 4)`` the frame before the first link.
+        tool: ``(4, 4)`` the frame after the last link.
+    """
+
+    rows: Tensor
+    convention: str
+    joint_types: tuple[str, ...]
+    base: Tensor
+    tool: Tensor
+
+    def fk(self, joints: Tensor) -> Tensor:
+        """The end frames ``(M, 4, 4)`` at ``joints: (M, n)`` as the product of the links' DH
+        matrices, differentiable in the table's entries (calibration identifies them)."""
+        a, alpha, d, offset = self.rows.unbind(-1)
+        prismatic = torch.tensor([t == "prismatic" for t in self.joint_types], device=joints.device)
+        theta = offset + torch.where(prismatic, torch.zeros_like(joints), joints)  # (M, n)
+        length = d + torch.where(prismatic, joints, torch.zeros_like(joints))
+        if self.convention == "standard":
+            links = dh_transform(a, alpha, length, theta, "standard")  # (M, n, 4, 4)
+        else:  # Rx(alpha) Tx(a) Rz(theta), then Tz(d): the last column gains d times z
+            fixed = dh_transform(a, alpha, torch.zeros_like(length), theta, "modified")
+            column = fixed[..., 2] * length[..., None]  # (M, n, 4)
+            links = fixed + torch.stack([torch.zeros_like(column)] * 3 + [column], -1)
+        T = self.base.expand(joints.shape[0], 4, 4)
+        for i in range(links.shape[1]):
+            T = T @ links[:, i]
+        return T @ self.tool
 
 
 class Robot:
@@ -96,6 +134,7 @@ class Robot:
         link_names: the ``n`` frame names attached to links 1..n (the frame each joint moves,
             after its fixed offset), where a virtual-robot split may cut.
         name: a label for printing and figures.
+        dh: the DH table the chain was built from (:meth:`from_dh` sets it), or None.
 
     A revolute range wider than one turn is warned about with the joint named: the pose repeats
     every turn, so such a range holds the same poses several times and a plan over it samples
@@ -105,10 +144,16 @@ class Robot:
     """
 
     def __init__(
-        self, chain: pk.SerialChain, joint_ranges: Tensor, link_names: Sequence[str], name: str
+        self,
+        chain: pk.SerialChain,
+        joint_ranges: Tensor,
+        link_names: Sequence[str],
+        name: str,
+        dh: DHTable | None = None,
     ) -> None:
         self.chain = chain
         self.name = name
+        self.dh = dh
         self.link_names = list(link_names)
         self.end_link = chain._serial_frames[-1].name
         dof = len(chain.get_joint_parameter_names())
@@ -148,6 +193,7 @@ class Robot:
         convention: str = "standard",
         joint_types: Sequence[str] | None = None,
         *,
+        base: Tensor | None = None,
         name: str = "dh_robot",
         dtype: torch.dtype = torch.float64,
         device: torch.device | str = "cpu",
@@ -160,6 +206,7 @@ class Robot:
             joint_ranges: ``(n, 2)``: radians for revolute joints, metres for prismatic ones.
             tool: optional ``(4, 4)`` constant frame after the last link.
             convention: ``"standard"`` or ``"modified"`` (Craig).
+            base: optional ``(4, 4)`` constant frame before the first link.
             joint_types: ``"revolute"`` or ``"prismatic"`` per joint; all revolute if None. A
                 revolute joint's value adds to the row's theta, a prismatic joint's (metres) to
                 its d; the other stays the row's constant.
@@ -176,18 +223,25 @@ class Robot:
             raise ValueError(
                 f"joint_types: expected {len(table)} of {JointTypes} (one per DH row), got {types}"
             )
+        eye = torch.eye(4, dtype=dtype)
+        frames = {}
+        for label, frame in (("base", base), ("tool", tool)):
+            if frame is not None:
+                check_tensor(label, frame, (4, 4))
+                frames[label] = check_frames(label, frame.to(dtype=dtype, device="cpu")[None])[0]
         root = Frame("base", link=Link("base"), joint=Joint(dtype=dtype))
         parent = root
-        eye = torch.eye(4, dtype=dtype)
-        for i, ((a, alpha, d, theta), kind) in enumerate(
-            zip(table.tolist(), types, strict=True), start=1
-        ):
+        table = table.to(dtype)
+        a, alpha, d, theta = table.unbind(-1)
+        fixed_parts = dh_transform(a, alpha, d, theta, convention)  # (n, 4, 4)
+        for i, (fixed, kind) in enumerate(zip(fixed_parts, types, strict=True), start=1):
             # Rz(q) and Tz(q) both commute with the row's Rz(theta) Tz(d): the joint's motion can
             # come first (standard) or after Rx(alpha) Tx(a) Rz(theta) (modified).
-            fixed = dh_transform(a, alpha, d, theta, convention, dtype)
             before, after = (eye, fixed) if convention == "standard" else (fixed, eye.clone())
             if convention == "modified":
-                after[2, 3] = d
+                after[2, 3] = table[i - 1, 2]
+            if i == 1 and "base" in frames:
+                before = frames["base"] @ before
             joint = Frame(
                 f"joint{i}",
                 link=Link(f"joint{i}"),
@@ -202,18 +256,22 @@ class Robot:
             joint.add_child(link)
             parent = link
         end = parent.name
-        if tool is not None:
-            check_tensor("tool", tool, (4, 4))
+        if "tool" in frames:
             tool_frame = Frame(
                 "tool",
-                link=Link("tool", offset=_transform(tool.to(dtype))),
+                link=Link("tool", offset=_transform(frames["tool"])),
                 joint=Joint("tool_fixed", dtype=dtype),
             )
             parent.add_child(tool_frame)
             end = "tool"
         chain = pk.SerialChain(pk.Chain(root, dtype=dtype), end, dtype=dtype).to(device=device)
         ranges = torch.as_tensor(joint_ranges, dtype=dtype)
-        return cls(chain, ranges, [f"link{i}" for i in range(1, len(table) + 1)], name)
+        description = DHTable(
+            table.to(device), convention, tuple(types), frames.get("base", eye).to(device),
+            frames.get("tool", eye).to(device),
+        )  # fmt: skip
+        names = [f"link{i}" for i in range(1, len(table) + 1)]
+        return cls(chain, ranges, names, name, description)
 
     @classmethod
     def from_urdf(
@@ -387,16 +445,19 @@ class Robot:
             chain.to(device=self.device),
             self.joint_ranges,
             name or f"{self.name} (perturbed, seed {seed})",
+            None,  # no DH table describes the perturbed offsets
         )
 
     def with_joint_ranges(self, joint_ranges: Sequence[Sequence[float]] | Tensor) -> Robot:
         """The same arm with other joint ranges ``(n, 2)`` radians."""
         ranges = torch.as_tensor(joint_ranges, dtype=self.dtype, device=self.device)
-        return self._like(self.chain, ranges, self.name)
+        return self._like(self.chain, ranges, self.name, self.dh)
 
-    def _like(self, chain: pk.SerialChain, joint_ranges: Tensor, name: str) -> Robot:
+    def _like(
+        self, chain: pk.SerialChain, joint_ranges: Tensor, name: str, dh: DHTable | None
+    ) -> Robot:
         """An arm of this kind on another chain or ranges (a flexible arm stays flexible)."""
-        return Robot(chain, joint_ranges, self.link_names, name)
+        return Robot(chain, joint_ranges, self.link_names, name, dh)
 
 
 def _rebuild_urdf_offsets(chain: pk.SerialChain, urdf: bytes, dtype: torch.dtype) -> None:
