@@ -365,3 +365,17 @@ def test_lpsom_evaluates_the_explicit_psom_of_each_querys_4x4x4_block(generator)
         w_block, J_block = explicit.value_and_jacobian(s[None])
         torch.testing.assert_close(w, w_block, rtol=0, atol=1e-14)
         torch.testing.assert_close(J, J_block, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("local", [None, 4])
+@pytest.mark.parametrize("fixed", [1, 2])
+def test_fixing_the_last_axes_is_the_psom_on_that_slice(local, fixed, generator) -> None:
+    psom = arm_psom(6, local=local)
+    values = random_joints(1, generator)[0, 3 - fixed :]
+    sliced = psom.at(values)
+    assert sliced.dim == 3 - fixed and sliced.grid_shape == psom.grid_shape[: 3 - fixed]
+    free = random_joints(50, generator)[:, : 3 - fixed]
+    full = psom(torch.cat([free, values.expand(50, fixed)], -1))
+    torch.testing.assert_close(sliced(free), full, atol=1e-13, rtol=0)
+    with pytest.raises(ValueError, match="values: expected 1 to 2 values, got 3"):
+        psom.at(random_joints(1, generator)[0])

@@ -1,0 +1,72 @@
+"""Geometric calibration: the DH chain it differentiates is the pytorch-kinematics chain, it
+recovers a rigid arm's parameters exactly, and what it cannot represent is left over."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torch_psom import plan, robots
+from torch_psom.calibration import calibrate
+from torch_psom.robot import Robot, rotation_matrix
+
+
+def frame(translation: tuple[float, float, float], rotvec: tuple[float, float, float]):
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = rotation_matrix(torch.tensor(rotvec, dtype=torch.float64))
+    T[:3, 3] = torch.tensor(translation, dtype=torch.float64)
+    return T
+
+
+@pytest.mark.parametrize("convention", ["standard", "modified"])
+@pytest.mark.parametrize("prismatic", [False, True])
+def test_the_dh_product_is_the_chain(convention: str, prismatic: bool) -> None:
+    g = torch.Generator().manual_seed(0)
+    dh = torch.rand(5, 4, generator=g, dtype=torch.float64) * torch.tensor([0.4, 3, 0.3, 3])
+    types = ["revolute", "prismatic" if prismatic else "revolute", *["revolute"] * 3]
+    ranges = torch.tensor([[-1.0, 1.0]] * 5, dtype=torch.float64)
+    robot = Robot.from_dh(dh, ranges, frame((0.1, 0, 0.2), (0, 0, 0.3)), convention, types,
+                          base=frame((0.3, -0.1, 0.0), (0.1, 0.2, 0.0)))  # fmt: skip
+    joints = robot.random_joints(40, g)
+    assert robot.dh is not None
+    torch.testing.assert_close(robot.dh.fk(joints), robot.fk(joints), atol=1e-14, rtol=0)
+
+
+def test_a_rigid_arm_is_recovered_exactly() -> None:
+    puma = robots.load("puma560")
+    assert puma.dh is not None
+    # The true arm: every length off by up to 2 mm, every angle by up to 0.3 deg, a base and a
+    # tool the nominal model does not know.
+    g = torch.Generator().manual_seed(1)
+    off = (torch.rand(6, 4, generator=g, dtype=torch.float64) - 0.5) * 2
+    rows = puma.dh.rows + off * torch.tensor([2e-3, math.radians(0.3), 2e-3, math.radians(0.3)])
+    truth = Robot.from_dh(rows, puma.joint_ranges, frame((0.001, -0.002, 0.003), (0.002, 0, 0.001)),
+                          base=frame((0.002, 0.001, 0.0), (0.001, -0.002, 0.0)))  # fmt: skip
+    joints = puma.random_joints(60, g)
+    result = calibrate(puma, joints, truth.fk(joints))
+    assert float(result.position_mm.max()) < 1e-8
+    check = puma.random_joints(200, g)
+    moved = (result.robot.fk(check) - truth.fk(check)).abs().max()
+    assert float(moved) < 1e-10
+    nominal = (puma.fk(check) - truth.fk(check))[:, :3, 3].norm(dim=-1).mean()
+    assert float(nominal) > 1e-3  # the nominal model was millimetres off
+
+
+def test_a_flexible_arm_leaves_what_a_rigid_model_cannot_hold() -> None:
+    arm = robots.load_flexible("puma560")
+    joints = plan.paired_grid(arm.joint_ranges, 5, 3)
+    unloaded = calibrate(arm.rigid, joints, arm.fk(joints))
+    loaded = calibrate(arm.rigid, joints, arm.fk(joints, payload=5.0))
+    sag = (arm.fk(joints, payload=5.0) - arm.rigid.fk(joints))[:, :3, 3].norm(dim=-1) * 1000
+    # Better than the nominal model, worse than exact, and worse under load.
+    assert 0.01 < float(unloaded.position_mm.mean()) < float(loaded.position_mm.mean())
+    assert float(loaded.position_mm.mean()) < 0.5 * float(sag.mean())
+
+
+def test_a_robot_without_a_dh_table_is_refused() -> None:
+    panda = robots.load("panda")
+    joints = panda.random_joints(5, torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="robot: panda was not built from a DH table"):
+        calibrate(panda, joints, panda.fk(joints))
