@@ -1,15 +1,18 @@
 """The main job: learn the PUMA 560's inverse kinematics from 512 measured movements.
 
 1. Move the arm through a paired grid of 8 nodes per joint (512 movements, Chebyshev nodes) and
-   measure, as its sensors would, the end-effector frame F and the frame F_I of a point I on
-   link 3.
-2. Learn the IK by decomposition into two virtual robots (CompositeIK, Algorithm 2), from the
-   measurements alone.
-3. Solve the 1000 random targets of the evaluation protocol in one batch and judge the answers
+   measure, as an optical tracker would (0.1 mm per axis of Gaussian noise and the matching
+   0.0115 deg), the end-effector frame F and the frame F_I of a point I on link 3.
+2. Learn the IK by decomposition into two virtual robots (CompositeIK, Algorithm 2) from the
+   measurements alone, with the default fit (least squares; basis and degree chosen by
+   leave-one-out error).
+3. Check the model on 200 held-out movements (``validate``), as a user with a real arm would.
+4. Solve the 1000 random targets of the evaluation protocol in one batch and judge the answers
    by the true forward kinematics; also with the paper's own plan and settings (uniform nodes,
-   LPSOM, one start).
-4. Print ours against the paper, write a TensorBoard run under ``runs/demo`` and PNGs of the
-   error distribution and of the arm with its two virtual robots under ``results/``.
+   LPSOM interpolation, one start) on the same noisy sensors, beside the paper's noise-free
+   numbers.
+5. Print the table, write a TensorBoard run under ``runs/demo`` and PNGs of the error
+   distribution and of the arm with its two virtual robots under ``results/``.
 
     python scripts/demo.py [--quick]
 """
@@ -17,6 +20,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
 
@@ -30,6 +34,9 @@ from torch_psom.figures import draw_arm, error_histogram, log_figure, save_figur
 from torch_psom.virtual import VirtualSplit
 
 K = 3  # the cut: robot A is joints 1-3 (to the wrist), robot B joints 4-6
+NOISE_MM = 0.1  # an optical tracker's noise per axis
+NOISE_DEG = math.degrees(NOISE_MM / 1000 / 0.5)  # the angle that moves a point 0.5 m as far
+HELD_OUT = 200
 
 
 def table(rows: list[tuple[str, Evaluation | None]], movements: int, targets: int) -> str:
@@ -48,7 +55,8 @@ def table(rows: list[tuple[str, Evaluation | None]], movements: int, targets: in
                 f"{e.orientation.mean:10.3g} {100 * e.converged:9.1f}% {e.solves_per_second:9.0f}"
             )
     if paper is not None:
-        lines.append(f"{'the paper (Table II)':48s} {paper[0]:10.3g} {'':>10s} {paper[2]:10.3g}")
+        label = "the paper (Table II, noise-free)"
+        lines.append(f"{label:48s} {paper[0]:10.3g} {'':>10s} {paper[2]:10.3g}")
     return "\n".join(lines)
 
 
@@ -60,15 +68,18 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     q, count = (5, 200) if args.quick else (8, 1000)
 
-    steps = tqdm(total=4, bar_format="{desc:40s} {n}/{total} |{bar:20}| {elapsed}")
+    steps = tqdm(total=5, bar_format="{desc:40s} {n}/{total} |{bar:20}| {elapsed}")
     steps.set_description_str("moving the arm through the plans")
     puma = robots.load("puma560")
     split = VirtualSplit(puma, K)
+    sensors = torch.Generator().manual_seed(0)
+
+    def measure(joints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return split.measure(joints, NOISE_MM, NOISE_DEG, sensors)
+
     movements = plan.paired_grid(puma.joint_ranges, q, K)  # Chebyshev nodes, the default
     the_papers = plan.paired_grid(puma.joint_ranges, q, K, layout="uniform")
-    measured = {
-        name: (m, *split.measure(m)) for name, m in (("ours", movements), ("paper", the_papers))
-    }
+    measured = {name: (m, *measure(m)) for name, m in (("ours", movements), ("paper", the_papers))}
     steps.update()
 
     steps.set_description_str(f"learning from {movements.shape[0]} movements")
@@ -76,6 +87,11 @@ def main(argv: list[str] | None = None) -> None:
     model = CompositeIK.fit(*measured["ours"], K)
     faithful = CompositeIK.fit(*measured["paper"], K, **SETTINGS["paper"])
     fit_seconds = time.perf_counter() - start
+    steps.update()
+
+    steps.set_description_str(f"validating on {HELD_OUT} held-out movements")
+    held_out = puma.random_joints(HELD_OUT, torch.Generator().manual_seed(1))
+    validation = model.validate(held_out, *measure(held_out))
     steps.update()
 
     steps.set_description_str(f"solving {count} targets")
@@ -113,7 +129,12 @@ def main(argv: list[str] | None = None) -> None:
     print()
     print(report)
     print()
-    print(f"fit: {1000 * fit_seconds / 2:.0f} ms per model; nodes per joint {q}, split at k={K}")
+    print(f"sensors: {NOISE_MM} mm and {NOISE_DEG:.4f} deg of Gaussian noise per axis")
+    print(f"fit: {1000 * fit_seconds / 2:.0f} ms per model; nodes per joint {q}, split at k={K}; "
+          f"bases chosen: {', '.join(r.label for r in model.fit_reports)}")  # fmt: skip
+    print(f"validate on held-out movements:\n{validation.summary()}")
+    print("  (against the noisy measurements: the sensors' own noise is about "
+          f"{NOISE_MM * 1.596:.2f} mm of it; the true error is the table's)")  # fmt: skip
     print("the paper's settings: uniform nodes, 4-node LPSOM, one start, position in metres")
     worst = int(ours.position_mm.argmax())
     print(f"worst target: {ours.position_mm[worst]:.3g} mm, joints (deg) "

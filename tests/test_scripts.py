@@ -63,9 +63,10 @@ def test_demo_quick_prints_the_table_and_writes_pngs_and_a_run(
     printed = capsys.readouterr().out
     line = next(row for row in printed.splitlines() if row.startswith("torch-psom, defaults"))
     mean, worst, degrees, converged = (float(v.rstrip("%")) for v in line.split()[-5:-1])
-    # 125 movements on Chebyshev nodes: 0.54 mm, 0.073 deg (uniform: 0.43 mm, see test_ik).
+    # 125 movements on Chebyshev nodes, 0.1 mm sensors: the default fit's error.
     assert mean < 1.0 and worst < 3.0 and degrees < 0.1 and converged == 100.0
-    assert "the paper (Table II)" in printed
+    assert "the paper (Table II, noise-free)" in printed
+    assert "validate on held-out movements:" in printed
     assert is_png(out / "demo_errors.png") and is_png(out / "demo_arm.png")
     assert list(runs.glob("demo/*/events.out.tfevents.*"))
 
