@@ -37,6 +37,7 @@ from torch import nn
 from torch_psom import PSOM, ClassicIK, CompositeIK, frame_to_vector, nodes
 from torch_psom.experiments import Method, draw_targets, learn, peak_memory_mb, pseudo_inverse_ik
 from torch_psom.grid import grid_points
+from torch_psom.ik import IKStatus
 from torch_psom.plan import paired_grid
 from torch_psom.pose import orientation_error_deg, position_error_mm
 from torch_psom.robot import Robot
@@ -155,6 +156,28 @@ def ik_table(device: torch.device, repeats: int) -> None:
             check=True,
         ).stdout.strip()
         print(f"{'':14s} peak memory of a 10^4 solve: {memory} MB")
+
+
+def unreachable_cost(repeats: int) -> None:
+    """Issue 10's check: a batch of 1000 targets of which 10 % are moved out of reach (radially
+    away from the base by 0.5, 1 or 2 m) against the 900 reachable ones alone: the time ratio
+    (at most 2x asked) and the fraction of the moved ones flagged unreachable."""
+    robot = load("puma560")
+    model = learn("composite", robot, 8)
+    _, targets = draw_targets(robot, 1000, seed=3)
+    reachable = targets[100:]
+    alone = median_seconds(partial(model.solve, reachable), torch.device("cpu"), repeats)
+    print(f"{'10 % out of reach by':22s} {'time / reachable alone':>23s} {'flagged':>8s} "
+          f"{'converged, reachable':>21s}")  # fmt: skip
+    for distance in (0.5, 1.0, 2.0):
+        far = targets.clone()
+        radial = far[:100, :3, 3] / far[:100, :3, 3].norm(dim=-1, keepdim=True)
+        far[:100, :3, 3] += distance * radial
+        seconds = median_seconds(partial(model.solve, far), torch.device("cpu"), repeats)
+        result = model.solve(far)
+        flagged = (result.status[:100] == IKStatus.UNREACHABLE).double().mean()
+        print(f"{distance:20.1f} m {seconds / alone:23.2f} {100 * flagged:7.1f}% "
+              f"{100 * result.converged[100:].double().mean():20.1f}%")  # fmt: skip
 
 
 def _errors(arm: Robot, targets: torch.Tensor, joints: torch.Tensor) -> tuple[float, float, float]:
@@ -289,6 +312,9 @@ def main() -> None:
         print()
         ik_table(device, args.repeats)
         print()
+        if device.type == "cpu":
+            unreachable_cost(args.repeats)
+            print()
         psom_table(device, args.repeats)
         print()
     if not args.skip_baselines:
