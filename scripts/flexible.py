@@ -17,9 +17,11 @@ kg, errors against the flexible arm (FK of the answer under the payload):
 
 Also the coupling of the virtual robots under load: how far F_I moves with the wrist joints alone.
 
-    python scripts/flexible.py [--quick] [--robot NAME_OR_TOML] [--logdir DIR]
+    python scripts/flexible.py [--quick] [--robot NAME_OR_TOML] [--joint-ranges SET] [--logdir DIR]
 
-Writes ``results/flexible.md`` and ``results/flexible.png`` (and the figure to TensorBoard).
+About 15 s on a quiet 2-core CPU (a busy machine's thread contention can make it ten times
+longer: ``OMP_NUM_THREADS=1`` helps there). Writes ``results/flexible.md`` and
+``results/flexible.png`` (and the figure to TensorBoard).
 """
 
 from __future__ import annotations
@@ -76,11 +78,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="200 targets")
     parser.add_argument("--robot", default="puma560", help="a flexible robot's name or TOML")
+    parser.add_argument("--joint-ranges", default=None, help="a joint-range set of the file")
     parser.add_argument("--logdir", default=None, help="also log the figure to TensorBoard")
     parser.add_argument("--out", default="results")
     args = parser.parse_args(argv)
     torch.manual_seed(0)
-    arm = robots.load_flexible(args.robot)
+    arm = robots.load_flexible(args.robot, args.joint_ranges)
     count = 200 if args.quick else TEST_COUNT
     joints, F, F_I, payload = measure(arm)
     print(f"{arm}: {joints.shape[0]} movements at {LEARNED} kg; {count} targets per payload")

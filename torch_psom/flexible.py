@@ -22,6 +22,7 @@ The learner never sees this model: it is the arm that a library user would measu
 from __future__ import annotations
 
 import math
+import warnings
 import xml.etree.ElementTree as ElementTree
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -80,15 +81,20 @@ class FlexibleRobot(Robot):
         gravity: Sequence[float] | Tensor = (0.0, 0.0, -STANDARD_GRAVITY),
         name: str | None = None,
     ) -> None:
-        super().__init__(
-            robot.chain, robot.joint_ranges, robot.link_names,
-            name or f"{robot.name} (flexible)", robot.dh,
-        )  # fmt: skip
+        with warnings.catch_warnings():  # the rigid arm has warned of its ranges already
+            warnings.simplefilter("ignore")
+            super().__init__(
+                robot.chain, robot.joint_ranges, robot.link_names,
+                name or f"{robot.name} (flexible)", robot.dh,
+            )  # fmt: skip
+        self.rigid_name = robot.name
         dtype, device = self.dtype, self.device
         k = torch.as_tensor(stiffness, dtype=dtype, device=device)
         k = check_tensor("stiffness", k, (self.dof,), finite=False)
         if bool(torch.isnan(k).any()) or not bool((k > 0).all()):
-            raise ValueError(f"stiffness: expected {self.dof} positive values (or inf), got {k}")
+            raise ValueError(
+                f"stiffness: expected {self.dof} positive values (or inf), got {k.tolist()}"
+            )
         self.stiffness = k
         self.compliance = torch.where(torch.isinf(k), torch.zeros_like(k), 1 / k)  # (n,)
         point = torch.as_tensor(payload_point, dtype=dtype, device=device)
@@ -105,6 +111,10 @@ class FlexibleRobot(Robot):
                 )
             if not (math.isfinite(b.mass) and b.mass >= 0):
                 raise ValueError(f"bodies: expected a mass >= 0 kg for {b.frame!r}, got {b.mass}")
+            if len(b.com) != 3 or not all(math.isfinite(float(v)) for v in b.com):
+                raise ValueError(
+                    f"bodies: expected a centre of mass (x, y, z) for {b.frame!r}, got {b.com}"
+                )
         moving = [f for f in self.chain._serial_frames if f.joint.joint_type != "fixed"]
         index = self.chain.frame_to_idx
         self._joint_frames = torch.tensor([int(index[f.name]) for f in moving])  # (n,)
@@ -157,10 +167,12 @@ class FlexibleRobot(Robot):
         self, chain: pk.SerialChain, joint_ranges: Tensor, name: str, dh: DHTable | None
     ) -> Robot:
         rigid = Robot._like(self, chain, joint_ranges, name, dh)
-        return FlexibleRobot(
+        flexible = FlexibleRobot(
             rigid, self.bodies, self.stiffness, payload_point=self.payload_point,
             gravity=self.gravity, name=name,
         )  # fmt: skip
+        flexible.rigid_name = self.rigid_name
+        return flexible
 
     def __repr__(self) -> str:
         return (
@@ -171,7 +183,7 @@ class FlexibleRobot(Robot):
     @property
     def rigid(self) -> Robot:
         """The same chain without compliance (the nominal model of the arm)."""
-        return Robot(self.chain, self.joint_ranges, self.link_names, self.name, self.dh)
+        return Robot(self.chain, self.joint_ranges, self.link_names, self.rigid_name, self.dh)
 
     # ------------------------------------------------------------------ statics
     def _payload(self, payload: float | Tensor, batch: tuple[int, ...]) -> Tensor:

@@ -498,8 +498,12 @@ class _LearnedIK(nn.Module):
             context: for a model learned with context inputs (``fit(..., context=)``): their
                 values at each target, a number or ``(p,)`` for all, ``(...)`` (one input) or
                 ``(..., p)``; inside the learned ranges (:attr:`context_ranges`), never
-                extrapolated. The solve runs over the joints with the context fixed; targets
-                that share a context value are solved in one batch.
+                extrapolated. The solve runs over the joints with the context fixed: targets
+                that share a context value are solved in one batch, and each distinct value
+                costs the set-up of its own start search (about 15 ms on a 2-core CPU), so a
+                batch of 1000 distinct payloads runs at about 70 solves/s against 5000/s for
+                one; round the values to the resolution that matters (0.1 kg: 51 values
+                from 0 to 5 kg, 1000 solves/s at the same accuracy).
             fk: ``joints (B, n) -> frames (B, 4, 4)``, the true forward kinematics, to log the
                 position (mm) and orientation (deg) errors of the solutions.
             tag: prefix of the logged series.
@@ -1247,8 +1251,8 @@ def _check_in_ranges(name: str, values: Tensor, ranges: Tensor, what: str) -> No
     if bool(outside.any()):
         row, j = (int(v) for v in torch.nonzero(outside)[0])
         raise ValueError(
-            f"{name}: row {row} has {what} {j + 1} = {float(values[row, j]):.6g}, outside the "
-            f"learned range [{float(lower[j]):.6g}, {float(upper[j]):.6g}] "
+            f"{name}: row {row} has {what} {j + 1} = {float(values[row, j]):.10g}, outside the "
+            f"learned range [{float(lower[j]):.10g}, {float(upper[j]):.10g}] "
             f"({int(outside.any(-1).sum())} row(s) outside): refused, not extrapolated"
         )
 

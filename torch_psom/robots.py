@@ -62,11 +62,22 @@ def load_flexible(
     device: torch.device | str = "cpu",
 ) -> FlexibleRobot:
     """The robot of :func:`load` with its joints yielding under gravity and payload, from the
-    description's ``[elastostatics]`` table: ``stiffness`` (N m/rad, N/m for prismatic joints,
-    whatever the file's angle unit), ``gravity`` (m/s^2, base frame), ``payload_point`` (the
-    file's length unit, end frame) and the links' masses (kg) and centres of mass: ``bodies =
-    [[frame, mass, [x, y, z]], ...]`` (the file's length unit, in each frame) or ``inertials =
-    "urdf"`` (the URDF's ``<inertial>`` elements)."""
+    description's ``[elastostatics]`` table:
+
+    - ``stiffness``: one per joint, N m/rad (N/m for prismatic joints) whatever the file's angle
+      unit;
+    - the links' masses (kg) and centres of mass: ``bodies = [[frame, mass, [x, y, z]], ...]``
+      in the file's length unit, each in the named frame of the chain
+      (``robot.chain.frame_to_idx``; for a DH table ``link{i}`` is DH frame ``i`` and
+      ``joint{i}`` the frame that joint ``i`` turns, at DH frame ``i - 1``), or ``inertials =
+      "urdf"`` for the URDF's ``<inertial>`` elements;
+    - ``payload_point`` (optional, the file's length unit, in the end frame) and ``gravity``
+      (optional, m/s^2 in the base frame; ``[0, 0, -9.80665]``).
+
+    Raises:
+        ValueError: a description without the table, or a table missing or malformed entries
+            (named).
+    """
     with _description(name_or_path) as (spec, folder):
         robot = _robot(spec, folder, joint_ranges, dtype, device)
         table: dict[str, Any] | None = spec.get("elastostatics")
@@ -75,6 +86,11 @@ def load_flexible(
                 f"name_or_path: the description of {spec['name']} has no [elastostatics] table; "
                 "flexible ones: " + ", ".join(n for n in available() if _is_flexible(n))
             )
+        for key in ("stiffness", *(() if table.get("inertials") == "urdf" else ("bodies",))):
+            if key not in table:
+                raise ValueError(
+                    f"name_or_path: the [elastostatics] table of {spec['name']} has no {key!r}"
+                )
         length = _length_unit(spec)
         options: dict[str, Any] = {
             "payload_point": [v * length for v in table.get("payload_point", [0.0, 0.0, 0.0])],
@@ -84,10 +100,16 @@ def load_flexible(
             return FlexibleRobot.from_urdf_inertials(
                 robot, folder / spec["file"], table["stiffness"], **options
             )
-        bodies = [
-            Body(frame, float(mass), tuple(v * length for v in com))
-            for frame, mass, com in table["bodies"]
-        ]
+        bodies = []
+        for entry in table["bodies"]:
+            if not (isinstance(entry, list) and len(entry) == 3 and isinstance(entry[2], list)
+                    and len(entry[2]) == 3):  # fmt: skip
+                raise ValueError(
+                    f"name_or_path: expected bodies of [frame, mass, [x, y, z]] in the "
+                    f"[elastostatics] table of {spec['name']}, got {entry!r}"
+                )
+            frame, mass, com = entry
+            bodies.append(Body(frame, float(mass), tuple(v * length for v in com)))
         return FlexibleRobot(robot, bodies, table["stiffness"], **options)
 
 
