@@ -24,6 +24,7 @@ against 10^4 nodes. Timings are medians of repeated runs; batch 1 is 20 targets 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import subprocess
 import sys
@@ -42,6 +43,19 @@ from torch_psom.plan import paired_grid
 from torch_psom.pose import orientation_error_deg, position_error_mm
 from torch_psom.robot import Robot
 from torch_psom.robots import load
+
+# pytorch-kinematics' PseudoInverseIK (10 random restarts, inside the joint limits) as a user
+# would call it: with its defaults (tolerances 1 mm and 0.01 rad, 50 iterations, all restarts
+# run), and tuned to stop at the first converged restart (0.01 mm, 1e-4 rad, 100 iterations).
+PK_CONFIGS: dict[str, dict[str, object]] = {
+    "pk defaults": {},
+    "pk early stop": {
+        "pos_tolerance": 1e-5, "rot_tolerance": 1e-4, "max_iterations": 100,
+        "early_stopping_any_converged": True,
+    },
+}  # fmt: skip
+# Issue 13's ratios: (figure, what must be reached).
+SPEED_TARGETS = {"throughput": 8.0, "cold": 8.0, "warm": 40.0}
 
 # (name, method, nodes per joint) of the learned IKs measured.
 IK_MODELS: list[tuple[str, Method, int]] = [
@@ -158,6 +172,86 @@ def ik_table(device: torch.device, repeats: int) -> None:
         print(f"{'':14s} peak memory of a 10^4 solve: {memory} MB")
 
 
+def _one_by_one(solve: Callable[..., object], *columns: torch.Tensor) -> float:
+    """Seconds per call of ``solve`` on the rows of ``columns``, one row at a time (the median
+    of three passes)."""
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        for row in zip(*columns, strict=True):
+            solve(*row)
+        times.append((time.perf_counter() - start) / columns[0].shape[0])
+    return statistics.median(times)
+
+
+def speed_table(repeats: int) -> None:
+    """Issue 13's ratios against pytorch-kinematics' PseudoInverseIK on the exact PUMA model,
+    the same targets, this run: throughput at batch 10^4, and batch-1 latency cold (the start
+    search included) and warm-started from joints 0.01 rad (per joint) from a solution. With
+    the machine's thread count and load; ours on CUDA where a GPU is present."""
+    cpu = torch.device("cpu")
+    robot = load("puma560")
+    model = learn("composite", robot, 8)
+    joints, targets = draw_targets(robot, 10_000, seed=1)
+    g = torch.Generator().manual_seed(2)
+    few, near = (
+        targets[:20],
+        joints[:20] + 0.01 * (2 * torch.randint(0, 2, (20, 6), generator=g) - 1),
+    )
+    model.solve(targets[:10])  # one-time costs of a process's first solve
+    load1, load5, _ = os.getloadavg()
+    print(
+        f"threads {torch.get_num_threads()}, load average {load1:.2f} (1 min) {load5:.2f} (5 min)"
+    )
+    ours = {
+        "throughput": 10_000 / median_seconds(partial(model.solve, targets), cpu, repeats),
+        "cold": _one_by_one(model.solve, few),
+        "warm": _one_by_one(lambda t, j: model.solve(t, initial=j), few, near),
+    }
+    checks = [model.solve(targets), model.solve(few), model.solve(few, initial=near)]
+    for name, result, goal in zip(
+        ("10^4", "cold", "warm"), checks, (targets, few, few), strict=True
+    ):
+        error = position_error_mm(goal, robot.fk(result.joints))
+        print(f"ours, {name}: converged {100 * result.converged.double().mean():.2f} %, "
+              f"max error {error.max():.2e} mm")  # fmt: skip
+    theirs = {}
+    for name, options in PK_CONFIGS.items():
+        start = time.perf_counter()
+        pseudo_inverse_ik(robot, targets, **options)
+        theirs[name] = {
+            "throughput": 10_000 / (time.perf_counter() - start),
+            "batch 1": _one_by_one(
+                lambda t, o=options: pseudo_inverse_ik(robot, t[None], **o), few
+            ),
+        }
+    head = f"{'figure':44s} {'ours':>12s}" + "".join(f" {n:>14s} {'ratio':>6s}" for n in theirs)
+    print(head + f" {'must reach':>10s}")
+    rows = (
+        ("batch 10^4 throughput (solves/s)", "throughput", "throughput"),
+        ("batch 1, cold (ms)", "cold", "batch 1"),
+        ("batch 1, warm from 0.01 rad (ms)", "warm", "batch 1"),
+    )
+    for label, mine, other in rows:
+        value = ours[mine]
+        line = f"{label:44s} " + (
+            f"{value:12.0f}" if mine == "throughput" else f"{1e3 * value:12.3f}"
+        )
+        for numbers in theirs.values():
+            ratio = value / numbers[other] if mine == "throughput" else numbers[other] / value
+            shown = numbers[other] if mine == "throughput" else 1e3 * numbers[other]
+            line += f" {shown:14.3f} {ratio:5.1f}x"
+        print(line + f" {SPEED_TARGETS[mine]:9.0f}x")
+    if torch.cuda.is_available():
+        gpu = model.to("cuda")
+        on_gpu = targets.to("cuda")
+        rate = 10_000 / median_seconds(partial(gpu.solve, on_gpu), torch.device("cuda"), repeats)
+        print(f"GPU ({torch.cuda.get_device_name()}): batch 10^4 {rate:.0f} solves/s, "
+              f"batch 1 cold {1e3 * _one_by_one(gpu.solve, on_gpu[:20]):.2f} ms")  # fmt: skip
+    else:
+        print("GPU: unmeasured (no CUDA device here)")
+
+
 def unreachable_cost(repeats: int) -> None:
     """Issue 10's check: a batch of 1000 targets of which 10 % are moved out of reach (radially
     away from the base by 0.5, 1 or 2 m) against the 900 reachable ones alone: the time ratio
@@ -255,7 +349,8 @@ def baselines() -> None:
         # Numerical IK always has the nominal model: exact for the nominal arm, wrong for the other.
         theirs = report(
             f"PseudoInverseIK on the {'exact' if arm is nominal else 'nominal'} model",
-            arm, targets, partial(pseudo_inverse_ik, nominal, targets),
+            arm, targets,
+            partial(pseudo_inverse_ik, nominal, targets, **PK_CONFIGS["pk early stop"]),
         )  # fmt: skip
         print(f"{'':58s} speed ratio ours/theirs: {rate / theirs:.1f}")
     _, targets = draw_targets(nominal, 1000)
@@ -313,6 +408,8 @@ def main() -> None:
         ik_table(device, args.repeats)
         print()
         if device.type == "cpu":
+            speed_table(args.repeats)
+            print()
             unreachable_cost(args.repeats)
             print()
         psom_table(device, args.repeats)

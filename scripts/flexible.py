@@ -140,8 +140,9 @@ def main(argv: list[str] | None = None) -> None:
 def _model_ik(model: Robot, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """PseudoInverseIK on a rigid model; converged: within its tolerance on that model."""
     answer = pseudo_inverse_ik(
-        model, targets, retries=10, position_tolerance=1e-6, rotation_tolerance=1e-5
-    )
+        model, targets, pos_tolerance=1e-6, rot_tolerance=1e-5, max_iterations=100,
+        early_stopping_any_converged=True,
+    )  # fmt: skip
     return answer, position_error_mm(targets, model.fk(answer)) <= 1e-3
 
 

@@ -105,6 +105,9 @@ def test_the_posture_picks_the_nearer_of_two_known_solutions() -> None:
         result = model.solve(target, posture=near)
         assert bool(result.converged)
         torch.testing.assert_close(result.joints, wanted, rtol=0, atol=1e-6)
+        # One (n,) posture for a batch is the same posture for every target.
+        batch = model.solve(target.expand(3, 4, 4), posture=near)
+        assert torch.equal(batch.joints, result.joints.expand(3, 6))
 
 
 def test_a_seven_dof_path_solved_one_by_one_moves_continuously(iiwa, iiwa_27) -> None:

@@ -183,9 +183,26 @@ def test_a_region_without_movements_is_named(puma) -> None:
     with pytest.raises(ValueError, match=r"fourier degree 2 \(125 functions\): " + region):
         CompositeIK.fit(joints, *measured(puma, joints), k=3, basis="fourier", degree=2,
                         ranges=ranges)  # fmt: skip
-    # Degree 1 is exact for a rigid joint from any three angles: no region is needed.
-    model = CompositeIK.fit(joints, *measured(puma, joints), k=3, basis="fourier", ranges=ranges)
+    # Degree 1 is exact for a rigid joint from any three angles: no region is needed, but the
+    # model extrapolates there (and would magnify noisy sensors' errors): a warning says so.
+    extrapolates = r"robot A: joint 3 has no movement in \[0.1\d+, 1.396\] \(60 % of its"
+    with pytest.warns(UserWarning, match=extrapolates):
+        model = CompositeIK.fit(
+            joints, *measured(puma, joints), k=3, basis="fourier", ranges=ranges
+        )
     assert model_error_mm(model, puma).max() < 1e-9
+
+
+def test_the_default_fit_refuses_to_only_interpolate_a_coarse_grid(puma) -> None:
+    joints = plan.paired_grid(puma.joint_ranges, 2, 3)  # 8 movements: 2 values per joint
+    message = (
+        r"the default fit of robot A needs at least the degree-1 trigonometric basis .*"
+        r"fourier degree 1 \(27 functions\) needs at least 27 movements, got 8\. "
+        r"Only lagrange 2x2x2 \(the grid's nodes\) fits the 8 movements.*basis='lagrange'"
+    )
+    with pytest.raises(ValueError, match=message):
+        CompositeIK.fit(joints, *measured(puma, joints), k=3)
+    CompositeIK.fit(joints, *measured(puma, joints), k=3, basis="lagrange")  # asked for: fine
 
 
 def test_a_revolute_range_wider_than_one_turn_needs_a_periodic_basis(puma) -> None:

@@ -257,26 +257,15 @@ def markdown_table(rows: list[Row]) -> str:
 
 
 def pseudo_inverse_ik(
-    model: Robot,
-    targets: Tensor,
-    *,
-    retries: int = 10,
-    position_tolerance: float = 1e-5,
-    rotation_tolerance: float = 1e-4,
-    seed: int = 0,
+    model: Robot, targets: Tensor, *, retries: int = 10, seed: int = 0, **options: Any
 ) -> Tensor:
     """pytorch-kinematics' numerical IK (``PseudoInverseIK``) on ``model``: the best of
-    ``retries`` random restarts inside the joint ranges, stopping once any has converged to the
-    tolerances (m, rad). ``targets: (N, 4, 4)`` -> joints ``(N, n)``."""
+    ``retries`` random restarts inside the joint ranges; ``options`` are its other keyword
+    arguments (its defaults otherwise: tolerances 1 mm and 0.01 rad, 50 iterations, no early
+    stop). ``targets: (N, 4, 4)`` -> joints ``(N, n)``."""
     torch.manual_seed(seed)  # its restarts are drawn from the global generator
     solver = pk.PseudoInverseIK(
-        model.chain,
-        num_retries=retries,
-        joint_limits=model.joint_ranges,
-        max_iterations=100,
-        pos_tolerance=position_tolerance,
-        rot_tolerance=rotation_tolerance,
-        early_stopping_any_converged=True,
+        model.chain, num_retries=retries, joint_limits=model.joint_ranges, **options
     )
     solution = solver.solve(pk.Transform3d(matrix=targets))
     best = (solution.err_pos + solution.err_rot).argmin(-1)  # (N,)

@@ -17,6 +17,7 @@ choose the basis and its degree, as scikit-learn's ``RidgeCV`` chooses its ``alp
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -265,11 +266,22 @@ def fit_psom(
     if not usable:
         raise ValueError(tried[0][0].note)
     best = min(c.loo_rms for c, _ in usable)
+    if basis is None and best == math.inf and all(f[0].is_lagrange for _, f in usable):
+        # Only the grid's own interpolation fits: nothing is left to judge it by, and no basis
+        # that holds a rigid arm exactly.
+        raise ValueError(
+            f"joints: the default fit of {what} needs at least the degree-1 trigonometric basis "
+            f"(exact for a rigid arm) or a basis whose error it can estimate; "
+            f"{tried[0][0].note.removeprefix('joints: ')}. Only {usable[0][0].label} fits the "
+            f"{M} movements, interpolating every one: pass basis='lagrange' to use it anyway, "
+            "or measure more movements"
+        )
     # The simplest basis whose error is within reach of the best (any, where none has one).
     chosen, (psom, factor, residual_rms) = next(
         (c, fitted) for c, fitted in usable
         if best == math.inf or c.loo_rms <= PREFER * best + NANOMETRE
     )  # fmt: skip
+    _warn_of_gaps(s, axes, what)
     report = FitReport(chosen.label, float(M), ridge, residual_rms, [c for c, _ in tried])
     return Fitted(psom, report, factor)
 
@@ -433,6 +445,29 @@ def _check_feasible(
                 )
     if problems:
         raise ValueError(f"joints: {head}: " + "; ".join(problems))
+
+
+def _warn_of_gaps(s: Tensor, axes: Sequence[Axis], what: str) -> None:
+    """Warn of a region of an axis's learned range without movements: wider than a quarter of
+    the range and than 2.5 times the gap evenly spread values would leave. The fit is
+    well-posed, but the model extrapolates there (and magnifies the sensors' noise)."""
+    for i, axis in enumerate(axes):
+        values = s[:, i].unique()
+        ends = values.new_tensor([axis.low, axis.high])
+        edges = torch.cat([ends[:1], values, ends[1:]]).clamp(axis.low, axis.high).sort().values
+        gaps = edges.diff()
+        widest = int(gaps.argmax())
+        span = axis.high - axis.low
+        even = span / max(values.numel() - 1, 1)
+        if float(gaps[widest]) > max(0.25 * span, 2.5 * even):
+            warnings.warn(
+                f"{what}: {axis.name} has no movement in [{float(edges[widest]):.4g}, "
+                f"{float(edges[widest + 1]):.4g}] ({100 * float(gaps[widest]) / span:.0f} % of "
+                f"its learned range [{axis.low:.4g}, {axis.high:.4g}]): the model extrapolates "
+                "there; add movements or validate there",
+                UserWarning,
+                stacklevel=4,
+            )
 
 
 # ---------------------------------------------------------------------------- solving

@@ -359,6 +359,9 @@ class _LearnedIK(nn.Module):
 
     def _bounds(self) -> tuple[Tensor, Tensor]:
         """The joints' learned ranges, ``(lower (n,), upper (n,))``."""
+        return self._cached("bounds", self._compute_bounds)
+
+    def _compute_bounds(self) -> tuple[Tensor, Tensor]:
         bounds = [[b[: p.dim - self.contexts] for b in p.bounds()] for p in self.psoms]
         return torch.cat([b[0] for b in bounds]), torch.cat([b[1] for b in bounds])
 
@@ -480,19 +483,24 @@ class _LearnedIK(nn.Module):
                 ``add_scalar``/``add_histogram``): logs at ``global_step`` the converged,
                 restarted and per-status fractions, the iterations, histograms of the residuals
                 against the model (and of the errors against the arm, with ``fk``).
-            initial: ``(..., n)`` joints to start from (a controller's previous solution):
+            initial: ``(..., n)`` joints to start from (a controller's previous solution), or
+                ``(n,)`` for every target:
                 no start search; further starts only where the target is not reached from it.
                 Unless ``posture`` is given, the solution nearest ``initial`` is sought (for an
                 arm of more than 6 joints, with ``initial`` as the posture); without
                 ``initial``, a ``posture`` is where the solve starts.
-            posture: ``(..., n)`` preferred joints: of the solutions (a redundant arm has a
-                family of them), the one nearest this posture. A weighted regulariser: the
-                solve first minimises ``||r||^2 + posture_weight ||theta - posture||^2``, then
-                takes the regulariser away and converges from there, so the target is reached
-                exactly and the posture is the regularised optimum's. A larger weight pulls
-                harder toward the posture (and leaves more for the second solve, when the
-                posture is far from every solution); a small one lets the solver's own path
-                decide more.
+            posture: ``(..., n)`` (or ``(n,)`` for all) preferred joints: of the solutions (a
+                redundant arm has a family of them), one near this posture. A weighted
+                regulariser: the solve first minimises ``||r||^2 + posture_weight ||theta -
+                posture||^2``, then takes the regulariser away and converges from there, so
+                the target is reached exactly, near the regularised optimum. The default weight
+                (1e-3) leaves that optimum close to the target, so the second solve moves
+                little; a much larger weight pulls the optimum toward the posture but far from
+                the target, and the second solve can then land on another solution (0.1 made a
+                path step of 0.4 rad on a 7-DOF arm where 1e-3 kept 0.05). For a redundant arm
+                tracking a path, give ``posture`` (a home posture) as well as ``initial``:
+                with ``initial`` alone each answer is the solution nearest the last one, and
+                the arm drifts along its self-motion over a long path.
             posture_weight: the regulariser's weight, per squared radian (metre for prismatic
                 joints) against the squared pose residual.
             context: for a model learned with context inputs (``fit(..., context=)``): their
@@ -524,10 +532,12 @@ class _LearnedIK(nn.Module):
         check_like("targets", flat, ref, "the model's buffers")
         joints = {}
         for name, value in (("initial", initial), ("posture", posture)):
-            if value is not None:
-                check_tensor(name, value, (*batch, self.dof))
+            if value is not None:  # one per target, or one (n,) for all
+                one = isinstance(value, Tensor) and tuple(value.shape) == (self.dof,)
+                check_tensor(name, value, (self.dof,) if one else (*batch, self.dof))
                 check_like(name, value, ref, "the model's buffers")
-                joints[name] = value.reshape(-1, self.dof)
+                count = math.prod(batch)
+                joints[name] = value.expand(count, self.dof) if one else value.reshape(-1, self.dof)
         if not (isinstance(posture_weight, (int, float)) and posture_weight > 0):
             raise ValueError(f"posture_weight: expected a positive number, got {posture_weight!r}")
         values = self._check_context(context, batch)  # (N, p) or None
