@@ -261,17 +261,19 @@ def unreachable_cost(repeats: int) -> None:
     _, targets = draw_targets(robot, 1000, seed=3)
     reachable = targets[100:]
     alone = median_seconds(partial(model.solve, reachable), torch.device("cpu"), repeats)
-    print(f"{'10 % out of reach by':22s} {'time / reachable alone':>23s} {'flagged':>8s} "
-          f"{'converged, reachable':>21s}")  # fmt: skip
+    print(f"{'10 % out of reach by':22s} {'time / reachable alone':>23s} {'not converged':>14s} "
+          f"{'proven unreachable':>19s} {'converged, reachable':>21s}")  # fmt: skip
     for distance in (0.5, 1.0, 2.0):
         far = targets.clone()
         radial = far[:100, :3, 3] / far[:100, :3, 3].norm(dim=-1, keepdim=True)
         far[:100, :3, 3] += distance * radial
         seconds = median_seconds(partial(model.solve, far), torch.device("cpu"), repeats)
         result = model.solve(far)
-        flagged = (result.status[:100] == IKStatus.UNREACHABLE).double().mean()
-        print(f"{distance:20.1f} m {seconds / alone:23.2f} {100 * flagged:7.1f}% "
-              f"{100 * result.converged[100:].double().mean():20.1f}%")  # fmt: skip
+        flagged = (~result.converged[:100]).double().mean()
+        proven = (result.status[:100] == IKStatus.UNREACHABLE).double().mean()
+        kept = result.converged[100:].double().mean()
+        print(f"{distance:20.1f} m {seconds / alone:23.2f} {100 * flagged:13.1f}% "
+              f"{100 * proven:18.1f}% {100 * kept:20.1f}%")  # fmt: skip
 
 
 def _errors(arm: Robot, targets: torch.Tensor, joints: torch.Tensor) -> tuple[float, float, float]:

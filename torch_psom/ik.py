@@ -95,6 +95,8 @@ _CLOSE_ENOUGH = 1e-6
 _SPREAD = 4
 # Joint values this far outside the learned ranges (relative to the span) are refused.
 _RANGE_SLACK = 1e-9
+# Targets whose further starts are picked at once (their (r, K, K) comparisons: 16 MB each).
+_DIVERSE_ROWS = 1024
 # How many context values a model keeps its fixed-context models for.
 _KEPT_CONTEXTS = 16
 
@@ -1197,8 +1199,11 @@ def _diverse(pairs: tuple[Tensor, Tensor, Tensor], k: int) -> tuple[Tensor, Tens
     ia, ib, d2 = pairs
     K = ia.shape[1]
     earlier = torch.ones(K, K, dtype=torch.bool, device=ia.device).tril(-1)
-    repeats = ((ia[:, :, None] == ia[:, None, :]) | (ib[:, :, None] == ib[:, None, :])) & earlier
-    order = repeats.any(-1).to(torch.int8).argsort(dim=1, stable=True)[:, :k]
+    orders = []
+    for a, b in zip(ia.split(_DIVERSE_ROWS), ib.split(_DIVERSE_ROWS), strict=True):  # (r, K, K)
+        repeats = ((a[:, :, None] == a[:, None, :]) | (b[:, :, None] == b[:, None, :])) & earlier
+        orders.append(repeats.any(-1).to(torch.int8).argsort(dim=1, stable=True)[:, :k])
+    order = torch.cat(orders)
     return ia.gather(1, order), ib.gather(1, order), d2.gather(1, order)
 
 

@@ -95,7 +95,9 @@ class PairIndex:
         index_a = torch.empty(n, k, dtype=torch.long, device=transforms.device)
         index_b = torch.empty_like(index_a)
         cost = transforms.new_empty(n, k)
-        chunk = max(1, _CHUNK_ELEMENTS // (_ROUND * self.b.shape[0]))
+        # The larger intermediate bounds the chunk: the bounds (n, P, 3) or a round's scores.
+        per_target = max(_ROUND * self.b.shape[0], 3 * self.a.shape[0])
+        chunk = max(1, _CHUNK_ELEMENTS // per_target)
         for start in range(0, n, chunk):
             part = slice(start, start + chunk)
             index_a[part], index_b[part], cost[part] = self._search_chunk(transforms[part], k)
