@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import re
+import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -19,6 +20,7 @@ def script(name: str) -> ModuleType:
     spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
@@ -118,3 +120,25 @@ def test_flexible_quick_meets_issue_14_and_draws_the_figure(tmp_path: Path) -> N
     assert text.count(": met") == 3 and "NOT met" not in text
     assert is_png(out / "flexible.png")
     assert list((tmp_path / "runs").glob("events.out.tfevents.*"))
+
+
+def test_least_squares_quick_meets_every_row_of_issue_11(tmp_path: Path) -> None:
+    script("least_squares").main(["--quick", "--out", str(tmp_path)])
+    text = (tmp_path / "least_squares.md").read_text()
+    rows = [
+        line.split(" | ")
+        for line in text.splitlines()
+        if line.startswith("| ") and "---" not in line
+    ][1:]
+    assert len(rows) == 9 and all(row[-1] == "yes |" for row in rows)
+    # The exact rows are exact, the noisy ones near half the noise.
+    means = [float(row[3]) for row in rows]
+    assert means[0] < 1e-9 and 0.03 < means[4] < 0.08
+
+
+def test_cuts_quick_meets_issue_12(tmp_path: Path) -> None:
+    script("cuts").main(["--quick", "--out", str(tmp_path)])
+    text = (tmp_path / "cuts.md").read_text()
+    met = re.findall(r"\| (yes|no) \|$", text, re.M)
+    assert len(met) == 7 and set(met) == {"yes"}
+    assert "| (1, 3, 5) | 4 | 3 | 9 | fourier |" in text
