@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +22,7 @@ import torch
 from tqdm import tqdm
 
 from torch_psom import CompositeIK, plan, robots
-from torch_psom.experiments import TEST_COUNT, draw_targets, evaluate
+from torch_psom.experiments import TEST_COUNT, draw_targets, evaluate, write_report
 from torch_psom.robot import Robot
 from torch_psom.virtual import VirtualSplit
 
@@ -145,14 +144,11 @@ def main(argv: list[str] | None = None) -> None:
             f"| {cuts} | {len(cuts) + 1} | {q} | {moves} | {basis} | {e.position.mean:.3g} "
             f"| {e.position.max:.3g} | {100 * e.converged:.1f} % |"
         )
-    command = "python scripts/cuts.py " + " ".join(argv or sys.argv[1:])
-    text = (
-        "# More than two virtual robots\n\n"
-        f"`{command.strip()}`: {count} test targets (seed 0), position errors against the true "
-        "arm in mm, orientation in degrees.\n\n" + "\n".join(lines) + "\n"
-    )
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "cuts.md").write_text(text)
+    text = write_report(
+        args.out / "cuts.md", "cuts", argv, "More than two virtual robots",
+        f"{count} test targets (seed 0), position errors against the true arm in mm, "
+        "orientation in degrees.", "\n".join(lines),
+    )  # fmt: skip
     print(text)
     print(f"wrote {args.out / 'cuts.md'}")
 

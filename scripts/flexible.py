@@ -27,7 +27,6 @@ longer: ``OMP_NUM_THREADS=1`` helps there). Writes ``results/flexible.md`` and
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -36,7 +35,7 @@ from tqdm import tqdm
 
 from torch_psom import CompositeIK, figures, plan, robots
 from torch_psom.calibration import Calibration, calibrate
-from torch_psom.experiments import TEST_COUNT, draw_targets, pseudo_inverse_ik
+from torch_psom.experiments import TEST_COUNT, draw_targets, pseudo_inverse_ik, write_report
 from torch_psom.flexible import FlexibleRobot
 from torch_psom.pose import position_error_mm
 from torch_psom.robot import Robot
@@ -122,12 +121,12 @@ def main(argv: list[str] | None = None) -> None:
             converged[name].append(float(ok.double().mean()))
 
     floor = {kg: coupling_mm(arm, kg, 20 if args.quick else 100) for kg in (0.0, 5.0)}
-    text = report(arm, joints.shape[0], count, errors, converged, context, everywhere, floor)
-    print(text)
+    intro, body = report(
+        arm, joints.shape[0], count, errors, converged, context, everywhere, floor
+    ).split("\n\n", 1)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    command = " ".join(["scripts/flexible.py", *(sys.argv[1:] if argv is None else argv)])
-    (out / "flexible.md").write_text(f"$ python {command}\n\n{text}")
+    print(write_report(out / "flexible.md", "flexible", argv, "A flexible arm under payload",
+                       intro, body))  # fmt: skip
     fig = figures.error_vs_context(JUDGED, errors, LEARNED)
     if args.logdir:
         from torch.utils.tensorboard import SummaryWriter

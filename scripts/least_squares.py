@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from torch_psom import ClassicIK, CompositeIK, plan, robots
-from torch_psom.experiments import TEST_COUNT, Evaluation, draw_targets, evaluate
+from torch_psom.experiments import TEST_COUNT, Evaluation, draw_targets, evaluate, write_report
 from torch_psom.robot import Robot
 from torch_psom.virtual import VirtualSplit, add_sensor_noise
 
@@ -153,15 +152,12 @@ def main(argv: list[str] | None = None) -> None:
             f"| {e.position.median:.3g} | {e.position.max:.3g} | {e.orientation.mean:.3g} "
             f"| {100 * e.converged:.2f} % | {requirement} | {'yes' if ok else 'NO'} |"
         )
-    command = "python scripts/least_squares.py " + " ".join(argv or sys.argv[1:])
-    text = (
-        "# Least squares from real logs\n\n"
-        f"`{command.strip()}`: PUMA 560 (paper workspace unless stated), CompositeIK (k = 3) "
-        f"unless stated, {count} test targets (seed 0), position errors against the true arm "
-        "in mm, orientation in degrees.\n\n" + "\n".join(lines) + "\n"
-    )
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "least_squares.md").write_text(text)
+    text = write_report(
+        args.out / "least_squares.md", "least_squares", argv, "Least squares from real logs",
+        f"PUMA 560 (paper workspace unless stated), CompositeIK (k = 3) unless stated, {count} "
+        "test targets (seed 0), position errors against the true arm in mm, orientation in "
+        "degrees.", "\n".join(lines),
+    )  # fmt: skip
     print(text)
     print(f"wrote {args.out / 'least_squares.md'}; rows met: {sum(met)} of {len(met)}")
 

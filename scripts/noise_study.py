@@ -18,14 +18,13 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
-import sys
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
 from torch_psom import robots
-from torch_psom.experiments import TEST_COUNT, draw_targets, evaluate, learn
+from torch_psom.experiments import TEST_COUNT, draw_targets, evaluate, learn, write_report
 
 SIGMAS_MM = (0.0, 0.01, 0.1, 1.0)
 LEVER_M = 0.5  # the matching angle: sigma / LEVER_M radians
@@ -68,16 +67,11 @@ def main(argv: list[str] | None = None) -> None:
             f"| {e.position.p95:.3g} | {e.position.max:.3g} | {e.orientation.mean:.3g} "
             f"| {100 * e.converged:.1f} % | {ratio} | {chosen} |"
         )
-    command = "python scripts/noise_study.py " + " ".join(argv or sys.argv[1:])
-    text = (
-        "# Sensor noise\n\n"
-        f"`{command.strip()}`: PUMA 560 learned by CompositeIK (k = 3) from noisy F and F_I, "
-        f"{count} test targets (seed 0), errors against the true arm in mm and degrees.\n\n"
-        + "\n".join(lines)
-        + "\n"
-    )
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "noise.md").write_text(text)
+    text = write_report(
+        args.out / "noise.md", "noise_study", argv, "Sensor noise",
+        f"PUMA 560 learned by CompositeIK (k = 3) from noisy F and F_I, {count} test targets "
+        "(seed 0), errors against the true arm in mm and degrees.", "\n".join(lines),
+    )  # fmt: skip
     print(text)
     print(f"wrote {args.out / 'noise.md'}")
 

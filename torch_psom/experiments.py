@@ -9,9 +9,11 @@ the rotation angle in degrees. See ``DESIGN.md``.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import pytorch_kinematics as pk
@@ -270,6 +272,20 @@ def pseudo_inverse_ik(
     solution = solver.solve(pk.Transform3d(matrix=targets))
     best = (solution.err_pos + solution.err_rot).argmin(-1)  # (N,)
     return solution.solutions[torch.arange(targets.shape[0]), best]
+
+
+def write_report(
+    path: Path, script: str, argv: list[str] | None, title: str, intro: str, body: str
+) -> str:
+    """Write a script's results page to ``path`` (a title, the command that wrote it and what
+    it measured, then ``body``) and return its text. ``argv``: the script's arguments as its
+    ``main`` got them (None: the command line's)."""
+    arguments = sys.argv[1:] if argv is None else argv
+    command = " ".join(["python", f"scripts/{script}.py", *arguments])
+    text = f"# {title}\n\n`{command}`: {intro}\n\n{body.rstrip()}\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return text
 
 
 def resident_mb() -> float:

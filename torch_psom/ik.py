@@ -1023,13 +1023,7 @@ class _LearnedIK(nn.Module):
     def _part_outputs(self, F: Tensor, F_I: Tensor) -> list[Tensor]:
         """What each virtual robot outputs, from measured ``F (M, 4, 4)`` and ``F_I (M, c, 4,
         4)``: ``F_I1``, ``F_Ij^-1 F_I(j+1)``, ..., ``F^-1 F_Ic`` (``F`` alone for the classic)."""
-        if not self._right:
-            return [F]
-        cuts = F_I.shape[1]
-        outs = [F_I[:, 0]]
-        outs += [invert_frames(F_I[:, j]) @ F_I[:, j + 1] for j in range(cuts - 1)]
-        outs.append(invert_frames(F) @ F_I[:, -1])
-        return outs
+        return _virtual_outputs(F, F_I) if self._right else [F]
 
     # ------------------------------------------------------------------ online updates
     def update(
@@ -1189,6 +1183,15 @@ class _LearnedIK(nn.Module):
         except (KeyError, TypeError, ValueError, AttributeError) as error:
             raise ValueError(f"path: {str(path)!r} holds an inconsistent model: {error}") from None
         return model.to(map_location)
+
+
+def _virtual_outputs(F: Tensor, F_I: Tensor) -> list[Tensor]:
+    """What each virtual robot of a split outputs, from measured end frames ``F (M, 4, 4)`` and
+    cut-point frames ``F_I (M, c, 4, 4)``: ``F_I1``, ``F_Ij^-1 F_I(j+1)``, ..., ``F^-1 F_Ic``."""
+    outs = [F_I[:, 0]]
+    outs += [invert_frames(F_I[:, j]) @ F_I[:, j + 1] for j in range(F_I.shape[1] - 1)]
+    outs.append(invert_frames(F) @ F_I[:, -1])
+    return outs
 
 
 def _diverse(pairs: tuple[Tensor, Tensor, Tensor], k: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -1658,9 +1661,7 @@ class CompositeIK(_LearnedIK):
         bounds = [0, *chosen, n]
         columns = [slice(a, b) for a, b in itertools.pairwise(bounds)]
         names = _part_names(len(columns))
-        outputs = [F_I[:, 0]]
-        outputs += [invert_frames(F_I[:, j]) @ F_I[:, j + 1] for j in range(len(chosen) - 1)]
-        outputs.append(invert_frames(F) @ F_I[:, -1])
+        outputs = _virtual_outputs(F, F_I)
         fit_options, settings = _split_options(options)
         weight = float(settings.get("position_weight", 4.0))
         values = _check_fit_context(context, joints)
