@@ -184,6 +184,15 @@ def _one_by_one(solve: Callable[..., object], *columns: torch.Tensor) -> float:
     return statistics.median(times)
 
 
+def _warm_pk(
+    robot: Robot, options: dict[str, object], target: torch.Tensor, start: torch.Tensor
+) -> torch.Tensor:
+    """PseudoInverseIK on one target ``(4, 4)`` from one start ``(n,)``."""
+    return pseudo_inverse_ik(
+        robot, target[None], retries=None, retry_configs=start[None], **options
+    )
+
+
 def speed_table(repeats: int) -> None:
     """Issue 13's ratios against pytorch-kinematics' PseudoInverseIK on the exact PUMA model,
     the same targets, this run: throughput at batch 10^4, and batch-1 latency cold (the start
@@ -217,31 +226,30 @@ def speed_table(repeats: int) -> None:
               f"max error {error.max():.2e} mm")  # fmt: skip
     theirs = {}
     for name, options in PK_CONFIGS.items():
-        start = time.perf_counter()
-        pseudo_inverse_ik(robot, targets, **options)
+        everything = partial(pseudo_inverse_ik, robot, targets, **options)
         theirs[name] = {
-            "throughput": 10_000 / (time.perf_counter() - start),
-            "batch 1": _one_by_one(
-                lambda t, o=options: pseudo_inverse_ik(robot, t[None], **o), few
-            ),
+            "throughput": 10_000 / median_seconds(everything, cpu, 1),
+            "cold": _one_by_one(lambda t, o=options: pseudo_inverse_ik(robot, t[None], **o), few),
+            # Warm: started from the same joints as ours, that one start only.
+            "warm": _one_by_one(partial(_warm_pk, robot, options), few, near),
         }
     head = f"{'figure':44s} {'ours':>12s}" + "".join(f" {n:>14s} {'ratio':>6s}" for n in theirs)
     print(head + f" {'must reach':>10s}")
     rows = (
-        ("batch 10^4 throughput (solves/s)", "throughput", "throughput"),
-        ("batch 1, cold (ms)", "cold", "batch 1"),
-        ("batch 1, warm from 0.01 rad (ms)", "warm", "batch 1"),
+        ("batch 10^4 throughput (solves/s)", "throughput"),
+        ("batch 1, cold (ms)", "cold"),
+        ("batch 1, warm from 0.01 rad (ms, both warm)", "warm"),
     )
-    for label, mine, other in rows:
-        value = ours[mine]
-        line = f"{label:44s} " + (
-            f"{value:12.0f}" if mine == "throughput" else f"{1e3 * value:12.3f}"
-        )
+    for label, figure in rows:
+        value, rate = ours[figure], figure == "throughput"
+        line = f"{label:44s} " + (f"{value:12.0f}" if rate else f"{1e3 * value:12.3f}")
         for numbers in theirs.values():
-            ratio = value / numbers[other] if mine == "throughput" else numbers[other] / value
-            shown = numbers[other] if mine == "throughput" else 1e3 * numbers[other]
+            ratio = value / numbers[figure] if rate else numbers[figure] / value
+            shown = numbers[figure] if rate else 1e3 * numbers[figure]
             line += f" {shown:14.3f} {ratio:5.1f}x"
-        print(line + f" {SPEED_TARGETS[mine]:9.0f}x")
+        print(line + f" {SPEED_TARGETS[figure]:9.0f}x")
+    cold_over_warm = theirs["pk defaults"]["cold"] / ours["warm"]
+    print(f"(pk defaults cold / ours warm, as issue 13's table reads: {cold_over_warm:.1f}x)")
     if torch.cuda.is_available():
         gpu = model.to("cuda")
         on_gpu = targets.to("cuda")

@@ -137,5 +137,5 @@ def test_bad_input_is_named():
     with pytest.raises(ValueError, match="no \\[elastostatics\\] table"):
         robots.load_flexible("stanford")
     soft = FlexibleRobot(puma.rigid, puma.bodies, [1e5, 30.0, 5e4, 1.5e4, 1.5e4, 1e4])
-    with pytest.raises(ValueError, match="stiffness: the joints do not settle"):
+    with pytest.raises(ValueError, match=r"stiffness: the fixed point .* does not settle"):
         soft.fk(joints, payload=5.0)

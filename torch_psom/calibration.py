@@ -3,11 +3,18 @@
 Identify the arm's kinematic parameters from measured poses (as pybotics, robotkinecal or RoboDK
 do), then solve IK on the calibrated model. Here every DH parameter of every link (``a``,
 ``alpha``, ``d`` and the joint offset ``theta``), the base frame (the four parameters a base
-adds to the first joint's ``d`` and ``theta``) and the tool frame (six) are identified by
+adds to the first joint's ``d`` and ``theta``) and the tool frame (six) are fitted by
 Levenberg–Marquardt least squares on the same pose-vector residual the learner fits: position
 (m) times the square root of ``position_weight``, then the last two rotation columns. The
 Jacobian is forward-mode autograd through the DH product; the calibrated model is a
 pytorch-kinematics chain again (:meth:`~torch_psom.robot.Robot.from_dh`), for any IK solver.
+
+The parameters are not minimal: the last link's against the tool are redundant, and so are the
+``d`` of parallel axes (the PUMA's joints 2 and 3). The damped solver fits the end pose all the
+same, but the table it returns is one of many equivalent ones; and a small tilt between
+parallel axes is not representable in DH at all (Hayati's parameters would be), so on a real
+arm this baseline can be weaker than a minimal, tilt-aware calibration. Nor does it identify
+joint compliances (elastostatic calibration): it is the rigid-model baseline.
 
 A rigid model cannot represent joints that yield under a load that changes with the pose: what
 calibration leaves on a flexible arm is what learning can remove (``scripts/flexible.py``).
@@ -100,13 +107,12 @@ def calibrate(
         return (frame_to_vector(table_of(x).fk(joints)) * root_p - measured).flatten()
 
     def residual(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
-        r = residual_of(x[0])
-        J = torch.func.jacfwd(residual_of)(x[0])  # (9 M, P)
-        return r[None], J[None]
+        J, r = torch.func.jacfwd(lambda v: (residual_of(v),) * 2, has_aux=True)(x[0])
+        return r[None], J[None]  # (1, 9 M), (1, 9 M, P)
 
     size = 4 * n + _BASE + _TOOL
     x0 = joints.new_zeros(1, size)
-    scale = (root_p.square() * (1 + frame_to_vector(F).square())).sum() * M
+    scale = (root_p.square() * (1 + frame_to_vector(F).square())).sum()  # over all 9 M entries
     result = levenberg_marquardt(
         residual, x0, max_iterations=max_iterations, damping_range=(1e-12, 1e15),
         cost_tolerance=rounding_floor(scale[None]), **default_tolerances(joints.dtype),

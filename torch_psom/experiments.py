@@ -259,17 +259,20 @@ def markdown_table(rows: list[Row]) -> str:
 
 
 def pseudo_inverse_ik(
-    model: Robot, targets: Tensor, *, retries: int = 10, seed: int = 0, **options: Any
+    model: Robot, targets: Tensor, *, retries: int | None = 10, seed: int = 0, **options: Any
 ) -> Tensor:
     """pytorch-kinematics' numerical IK (``PseudoInverseIK``) on ``model``: the best of
-    ``retries`` random restarts inside the joint ranges; ``options`` are its other keyword
-    arguments (its defaults otherwise: tolerances 1 mm and 0.01 rad, 50 iterations, no early
-    stop). ``targets: (N, 4, 4)`` -> joints ``(N, n)``."""
-    torch.manual_seed(seed)  # its restarts are drawn from the global generator
-    solver = pk.PseudoInverseIK(
-        model.chain, num_retries=retries, joint_limits=model.joint_ranges, **options
-    )
-    solution = solver.solve(pk.Transform3d(matrix=targets))
+    ``retries`` random restarts inside the joint ranges (or of ``retry_configs=`` given in
+    ``options``); ``options`` are its other keyword arguments, its defaults otherwise
+    (tolerances 1 mm and 0.01 rad, 50 iterations, every restart run to its end or until it
+    stops improving). ``targets: (N, 4, 4)`` -> joints ``(N, n)``. The restarts are drawn with
+    ``seed`` without touching the caller's global generator."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)  # pytorch-kinematics draws its restarts from the global one
+        solver = pk.PseudoInverseIK(
+            model.chain, num_retries=retries, joint_limits=model.joint_ranges, **options
+        )
+        solution = solver.solve(pk.Transform3d(matrix=targets))
     best = (solution.err_pos + solution.err_rot).argmin(-1)  # (N,)
     return solution.solutions[torch.arange(targets.shape[0]), best]
 

@@ -203,6 +203,11 @@ def fit_psom(
     # A context axis's degree is always chosen from the data, up to what its values determine.
     contexts = [i for i, a in enumerate(axes) if a.kind == "context"]
     context_degrees: list[int | None] = [None]
+    if context_degree is not None and (not contexts or basis == "lagrange"):
+        raise ValueError(
+            "context_degree: only for context inputs (fit(..., context=)) with a basis other "
+            "than 'lagrange', whose context axes have the measured values as nodes"
+        )
     if contexts and context_degree is not None:
         context_degrees = [check_positive_int("context_degree", context_degree)]
     elif contexts:
@@ -424,10 +429,7 @@ def _check_feasible(
         resolution = b.size - 1 if not isinstance(b, LagrangeBasis) else b.window - 1
         if resolution >= 2 or isinstance(b, LagrangeBasis):
             span = axis.high - axis.low
-            ends = torch.tensor([axis.low, axis.high], dtype=s.dtype, device=s.device)
-            edges = torch.cat([ends[:1], s[:, i].sort().values, ends[1:]])
-            gaps = edges.diff()
-            widest = int(gaps.argmax())
+            gap_low, gap_high = _widest_gap(s[:, i], axis)
             allowed = 1.5 * span / max(resolution, 1) if not isinstance(b, LagrangeBasis) else None
             if isinstance(b, LagrangeBasis):
                 # Its nodes must each have data within half a cell.
@@ -437,11 +439,10 @@ def _check_feasible(
                     bare = b.nodes[~near][:3].tolist()
                     problems.append(f"{axis.name} has no movement near its node(s) "
                                     f"{', '.join(f'{v:.4g}' for v in bare)}")  # fmt: skip
-            elif float(gaps[widest]) > allowed:  # type: ignore[operator]
+            elif gap_high - gap_low > allowed:  # type: ignore[operator]
                 problems.append(
-                    f"{axis.name} has no movement in [{float(edges[widest]):.4g}, "
-                    f"{float(edges[widest + 1]):.4g}] of its range [{axis.low:.4g}, "
-                    f"{axis.high:.4g}]"
+                    f"{axis.name} has no movement in [{gap_low:.4g}, {gap_high:.4g}] of its "
+                    f"range [{axis.low:.4g}, {axis.high:.4g}]"
                 )
     if problems:
         raise ValueError(f"joints: {head}: " + "; ".join(problems))
@@ -452,22 +453,26 @@ def _warn_of_gaps(s: Tensor, axes: Sequence[Axis], what: str) -> None:
     the range and than 2.5 times the gap evenly spread values would leave. The fit is
     well-posed, but the model extrapolates there (and magnifies the sensors' noise)."""
     for i, axis in enumerate(axes):
-        values = s[:, i].unique()
-        ends = values.new_tensor([axis.low, axis.high])
-        edges = torch.cat([ends[:1], values, ends[1:]]).clamp(axis.low, axis.high).sort().values
-        gaps = edges.diff()
-        widest = int(gaps.argmax())
+        low, high = _widest_gap(s[:, i], axis)
         span = axis.high - axis.low
-        even = span / max(values.numel() - 1, 1)
-        if float(gaps[widest]) > max(0.25 * span, 2.5 * even):
+        even = span / max(s[:, i].unique().numel() - 1, 1)
+        if high - low > max(0.25 * span, 2.5 * even):
             warnings.warn(
-                f"{what}: {axis.name} has no movement in [{float(edges[widest]):.4g}, "
-                f"{float(edges[widest + 1]):.4g}] ({100 * float(gaps[widest]) / span:.0f} % of "
-                f"its learned range [{axis.low:.4g}, {axis.high:.4g}]): the model extrapolates "
-                "there; add movements or validate there",
+                f"{what}: {axis.name} has no movement in [{low:.4g}, {high:.4g}] "
+                f"({100 * (high - low) / span:.0f} % of its learned range [{axis.low:.4g}, "
+                f"{axis.high:.4g}]): the model extrapolates there; add movements or validate "
+                "there",
                 UserWarning,
-                stacklevel=4,
+                stacklevel=5,  # the user's call of fit
             )
+
+
+def _widest_gap(values: Tensor, axis: Axis) -> tuple[float, float]:
+    """The widest interval of the axis's range without a value of ``values: (M,)``."""
+    ends = values.new_tensor([axis.low, axis.high])
+    edges = torch.cat([ends[:1], values.clamp(axis.low, axis.high).sort().values, ends[1:]])
+    widest = int(edges.diff().argmax())
+    return float(edges[widest]), float(edges[widest + 1])
 
 
 # ---------------------------------------------------------------------------- solving
@@ -536,13 +541,10 @@ def _coverage(s: Tensor, axes: Sequence[Axis]) -> str:
     """Per axis its number of distinct values and its widest gap, for messages."""
     parts = []
     for i, axis in enumerate(axes):
-        values = s[:, i].unique()
-        edges = torch.cat([values.new_tensor([axis.low]), values, values.new_tensor([axis.high])])
-        gaps = edges.diff()
-        w = int(gaps.argmax())
+        low, high = _widest_gap(s[:, i], axis)
         parts.append(
-            f"{axis.name}: {values.numel()} distinct values, widest gap "
-            f"[{float(edges[w]):.4g}, {float(edges[w + 1]):.4g}]"
+            f"{axis.name}: {s[:, i].unique().numel()} distinct values, widest gap "
+            f"[{low:.4g}, {high:.4g}]"
         )
     return "; ".join(parts)
 

@@ -36,9 +36,9 @@ from torch_psom._batch import flatten_batch, unflatten_batch
 from torch_psom._checks import check_like, check_tensor
 from torch_psom.robot import DHTable, Robot
 
-# The fixed point is iterated until no joint moves by more than this (radians or metres, relative
-# to 1 + |theta|), or refused after _MAX_ITERATIONS.
-_FIXED_POINT_TOLERANCE = 1e-14
+# The fixed point is iterated until no joint moves by more than this many units of the dtype's
+# rounding (relative to 1 + |theta|), or refused after _MAX_ITERATIONS.
+_FIXED_POINT_ULPS = 100.0
 _MAX_ITERATIONS = 100
 STANDARD_GRAVITY = 9.80665
 
@@ -66,6 +66,9 @@ class FlexibleRobot(Robot):
         gravity: ``(3,)`` the gravitational acceleration in the base frame (m/s^2).
         name: a label; the rigid arm's with " (flexible)" if None.
 
+    Attributes:
+        rigid: the same chain without compliance (the nominal model of the arm).
+
     ``fk``, ``frames`` and :meth:`deflected` take a ``payload`` (kg): a number, or one per
     movement (broadcast against the joints' batch dims). With every stiffness infinite the arm
     is the rigid one exactly.
@@ -87,7 +90,7 @@ class FlexibleRobot(Robot):
                 robot.chain, robot.joint_ranges, robot.link_names,
                 name or f"{robot.name} (flexible)", robot.dh,
             )  # fmt: skip
-        self.rigid_name = robot.name
+        self.rigid: Robot = robot.rigid if isinstance(robot, FlexibleRobot) else robot
         dtype, device = self.dtype, self.device
         k = torch.as_tensor(stiffness, dtype=dtype, device=device)
         k = check_tensor("stiffness", k, (self.dof,), finite=False)
@@ -171,7 +174,7 @@ class FlexibleRobot(Robot):
             rigid, self.bodies, self.stiffness, payload_point=self.payload_point,
             gravity=self.gravity, name=name,
         )  # fmt: skip
-        flexible.rigid_name = self.rigid_name
+        flexible.rigid.name = self.rigid.name
         return flexible
 
     def __repr__(self) -> str:
@@ -179,11 +182,6 @@ class FlexibleRobot(Robot):
             f"FlexibleRobot(name={self.name!r}, dof={self.dof}, bodies={len(self.bodies)}, "
             f"mass={float(self._masses.sum()):.3g} kg)"
         )
-
-    @property
-    def rigid(self) -> Robot:
-        """The same chain without compliance (the nominal model of the arm)."""
-        return Robot(self.chain, self.joint_ranges, self.link_names, self.rigid_name, self.dh)
 
     # ------------------------------------------------------------------ statics
     def _payload(self, payload: float | Tensor, batch: tuple[int, ...]) -> Tensor:
@@ -261,17 +259,19 @@ class FlexibleRobot(Robot):
 
     def _deflected(self, joints: Tensor, payload: Tensor) -> Tensor:
         if not bool(self.compliance.any()):
-            return joints
+            return joints.clone()
+        tolerance = _FIXED_POINT_ULPS * torch.finfo(joints.dtype).eps
         current = joints
         for _ in range(_MAX_ITERATIONS):
             after = joints + self.compliance * self._torques(current, payload)
             moved = ((after - current).abs() / (1 + joints.abs())).amax()
             current = after
-            if float(moved) <= _FIXED_POINT_TOLERANCE:
+            if float(moved) <= tolerance:
                 return current
         raise ValueError(
-            f"stiffness: the joints do not settle under the load within {_MAX_ITERATIONS} "
-            f"iterations (last change {float(moved):.3g}): the arm is too compliant for it"
+            f"stiffness: the fixed point theta + K^-1 tau(theta*) does not settle within "
+            f"{_MAX_ITERATIONS} iterations (last change {float(moved):.3g}): the iteration "
+            "needs joints stiff against how the load's torque changes with them"
         )
 
     # ------------------------------------------------------------------ kinematics

@@ -369,10 +369,10 @@ class _LearnedIK(nn.Module):
 
     def _cached(self, name: str, compute: Callable[[], Any]) -> Any:
         """``compute()``, kept until the weights change (in place, by ``load_state_dict``,
-        ``.to()`` or :meth:`update`)."""
-        key = tuple(
-            (p.weights.data_ptr(), p.weights._version, p.weights.device, self.position_weight)
-            for p in self.psoms
+        ``.to()`` or :meth:`update`) or a setting does."""
+        key = (
+            tuple((p.weights.data_ptr(), p.weights._version, p.weights.device) for p in self.psoms),
+            tuple(self._settings().values()),
         )
         if name not in self._cache or self._cache[name][0] != key:
             self._cache[name] = (key, compute())
@@ -626,10 +626,13 @@ class _LearnedIK(nn.Module):
 
     def _at(self, values: Tensor) -> _LearnedIK:
         """The model at context ``values: (p,)``: its PSOMs over the joints only, the context
-        axes fixed (:meth:`~torch_psom.psom.PSOM.at`). Kept for the last few values asked."""
+        axes fixed (:meth:`~torch_psom.psom.PSOM.at`). Kept for the values last asked (the
+        least recently used is dropped first)."""
         table: dict[tuple[float, ...], _LearnedIK] = self._cached("at", dict)
         key = tuple(values.tolist())
-        if key not in table:
+        if key in table:
+            table[key] = table.pop(key)  # the most recently used last
+        else:
             if len(table) >= _KEPT_CONTEXTS:
                 table.pop(next(iter(table)))
             table[key] = type(self)._build(
@@ -939,8 +942,10 @@ class _LearnedIK(nn.Module):
     def forward_frames(self, joints: Tensor, context: float | Tensor | None = None) -> Tensor:
         """The learned forward kinematics: the model's end frame at ``joints: (..., n)`` (and
         ``context``, as :meth:`solve` takes it): ``(..., 4, 4)`` (rotations orthonormalised
-        from the pose vectors)."""
+        from the pose vectors). Joints and context outside the learned ranges are refused,
+        not extrapolated."""
         flat, batch = flatten_batch(self._check_joints("joints", joints), 1)
+        self._check_inside(flat)
         frames = self._part_frames(flat, self._check_context(context, batch))
         return unflatten_batch(_end_frame(frames, self._right), batch)
 

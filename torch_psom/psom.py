@@ -16,6 +16,7 @@ query's result does not depend on the other queries of its batch.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, cast
@@ -209,7 +210,8 @@ class PSOM(nn.Module):
     def at(self, values: Tensor) -> PSOM:
         """The PSOM over the first ``m - p`` axes with the last ``p`` fixed at ``values: (p,)``:
         its reference vectors are these contracted with the fixed axes' functions at
-        ``values``, so it equals this PSOM on that slice exactly. Its bases are this one's."""
+        ``values``, so it equals this PSOM on that slice exactly. Its bases are copies of this
+        one's (moving it moves nothing here)."""
         p = check_tensor("values", values, (None,)).shape[0]
         check_like("values", values, self.weights, "the PSOM's buffers")
         if not 1 <= p < self.dim:
@@ -218,7 +220,7 @@ class PSOM(nn.Module):
         for i in range(self.dim - 1, self.dim - p - 1, -1):  # the last axis first
             phi = self.axes[i](values[i - (self.dim - p), None])[0]  # (P_i,)
             W = torch.einsum("...pd,p->...d", W, phi)  # (P_1, ..., P_(i-1), d)
-        return PSOM(self.axes[: self.dim - p], W)
+        return PSOM(copy.deepcopy(self.axes[: self.dim - p]), W)
 
     def _check_points(self, name: str, s: Tensor) -> Tensor:
         check_tensor(name, s, ("...", self.dim))

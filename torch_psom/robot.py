@@ -86,7 +86,7 @@ def dh_transform(a: Tensor, alpha: Tensor, d: Tensor, theta: Tensor, convention:
     return torch.stack([torch.stack(row, -1) for row in rows], -2)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DHTable:
     """The Denavit–Hartenberg description an arm was built from (:meth:`Robot.from_dh`).
 
@@ -206,17 +206,17 @@ class Robot:
             joint_ranges: ``(n, 2)``: radians for revolute joints, metres for prismatic ones.
             tool: optional ``(4, 4)`` constant frame after the last link.
             convention: ``"standard"`` or ``"modified"`` (Craig).
-            base: optional ``(4, 4)`` constant frame before the first link.
             joint_types: ``"revolute"`` or ``"prismatic"`` per joint; all revolute if None. A
                 revolute joint's value adds to the row's theta, a prismatic joint's (metres) to
                 its d; the other stays the row's constant.
+            base: optional ``(4, 4)`` constant frame before the first link.
 
         The chain has frames ``base``, then per joint ``joint{i}`` (the joint's motion along or
         about its z axis) and ``link{i}`` (DH frame ``i``), then ``tool`` when given.
         """
         if convention not in Conventions:
             raise ValueError(f"convention: expected one of {Conventions}, got {convention!r}")
-        table = torch.as_tensor(dh, dtype=torch.float64)
+        table = torch.as_tensor(dh, dtype=torch.float64).cpu()  # the chain is built on the CPU
         check_tensor("dh", table, (None, 4))
         types = ["revolute"] * len(table) if joint_types is None else list(joint_types)
         if len(types) != len(table) or any(t not in JointTypes for t in types):

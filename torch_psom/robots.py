@@ -97,13 +97,20 @@ def load_flexible(
             "gravity": table.get("gravity", [0.0, 0.0, -STANDARD_GRAVITY]),
         }
         if table.get("inertials") == "urdf":
+            if spec.get("kind") != "urdf":
+                raise ValueError(
+                    f"name_or_path: inertials = 'urdf' in the [elastostatics] table of "
+                    f"{spec['name']}, a {spec.get('kind')!r} description: give bodies instead"
+                )
             return FlexibleRobot.from_urdf_inertials(
                 robot, folder / spec["file"], table["stiffness"], **options
             )
         bodies = []
         for entry in table["bodies"]:
-            if not (isinstance(entry, list) and len(entry) == 3 and isinstance(entry[2], list)
-                    and len(entry[2]) == 3):  # fmt: skip
+            if not (isinstance(entry, list) and len(entry) == 3 and isinstance(entry[0], str)
+                    and isinstance(entry[1], (int, float)) and isinstance(entry[2], list)
+                    and len(entry[2]) == 3
+                    and all(isinstance(v, (int, float)) for v in entry[2])):  # fmt: skip
                 raise ValueError(
                     f"name_or_path: expected bodies of [frame, mass, [x, y, z]] in the "
                     f"[elastostatics] table of {spec['name']}, got {entry!r}"
