@@ -54,6 +54,25 @@ def test_a_rigid_arm_is_recovered_exactly() -> None:
     assert float(nominal) > 1e-3  # the nominal model was millimetres off
 
 
+@pytest.mark.parametrize("convention", ["standard", "modified"])
+def test_a_base_turned_and_raised_about_z_is_absorbed(convention: str) -> None:
+    # The base's rotation about and translation along z are not among its four parameters:
+    # the first row's theta and d take them (and in the modified convention, with its alpha_0
+    # and a_0 before the first joint, the four and those together).
+    g = torch.Generator().manual_seed(2)
+    dh = torch.rand(5, 4, generator=g, dtype=torch.float64) * torch.tensor([0.4, 3, 0.3, 3])
+    ranges = torch.tensor([[-1.5, 1.5]] * 5, dtype=torch.float64)
+    nominal = Robot.from_dh(dh, ranges, convention=convention)
+    tool = frame((0.01, 0.002, -0.003), (0.001, -0.002, 0.004))
+    base = frame((0.004, -0.003, 0.02), (0.003, 0.001, 0.05))
+    truth = Robot.from_dh(dh, ranges, tool, convention, base=base)
+    joints = nominal.random_joints(80, g)
+    result = calibrate(nominal, joints, truth.fk(joints))
+    check = nominal.random_joints(200, g)
+    assert float((result.robot.fk(check) - truth.fk(check)).abs().max()) < 1e-10
+    assert float((nominal.fk(check) - truth.fk(check))[:, :3, 3].norm(dim=-1).mean()) > 5e-3
+
+
 def test_a_flexible_arm_leaves_what_a_rigid_model_cannot_hold() -> None:
     arm = robots.load_flexible("puma560")
     joints = plan.paired_grid(arm.joint_ranges, 5, 3)

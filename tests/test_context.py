@@ -169,3 +169,53 @@ def test_update_with_context_equals_one_fit() -> None:
     check = arm_at(0.7).random_joints(30, torch.Generator().manual_seed(7))
     difference = grown.forward_frames(check, context=0.7) - whole.forward_frames(check, 0.7)
     assert float(difference.abs().max()) < 1e-10
+
+
+def test_two_context_inputs_through_fit_and_solve() -> None:
+    # The upper arm stretches with c1 and the tool with c2: p = 2 context axes.
+    def arm(c1: float, c2: float) -> Robot:
+        rows = arm_at(c1).dh.rows.clone()
+        rows[5, 2] += 0.02 * c2
+        return Robot.from_dh(rows, arm_at(0.0).joint_ranges)
+
+    grid = plan.paired_grid(arm_at(0.0).joint_ranges, 4, 3)  # more movements than functions
+    rows = []
+    for c1 in (0.0, 0.75, 1.5):
+        for c2 in (-1.0, 1.0):
+            F, F_I = VirtualSplit(arm(c1, c2), 3).measure(grid)
+            context = torch.tensor([c1, c2], dtype=torch.float64).expand(grid.shape[0], 2)
+            rows.append((grid, F, F_I, context))
+    joints, F, F_I, context = (torch.cat(column) for column in zip(*rows, strict=True))
+    model = CompositeIK.fit(joints, F, F_I, 3, context=context)
+    # Each context axis gets its own degree: quadratic in c1 and linear in c2 for robot A,
+    # linear in both for robot B.
+    labels = [r.label for r in model.fit_reports]
+    assert labels == [
+        "fourier degree 1, context degree (2, 1)",
+        "fourier degree 1, context degree 1",
+    ]
+    assert model.contexts == 2
+    check = arm_at(0.0).random_joints(20, torch.Generator().manual_seed(8))
+    truth = arm(0.6, 0.3)
+    result = model.solve(truth.fk(check), context=torch.tensor([0.6, 0.3]).double())
+    assert bool(result.converged.all())
+    error = (truth.fk(result.joints) - truth.fk(check))[:, :3, 3].norm(dim=-1)
+    assert float(error.max()) < 1e-9
+    with pytest.raises(ValueError, match=re.escape("context: expected (2,) or (20, 2)")):
+        model.solve(truth.fk(check), context=0.6)  # one value for two inputs
+
+
+def test_the_models_kept_per_context_follow_the_settings_and_stay_right() -> None:
+    joints, F, F_I, context = movements()
+    model = CompositeIK.fit(joints, F, F_I, 3, context=context)
+    targets = arm_at(0.9).fk(arm_at(0.9).random_joints(8, torch.Generator().manual_seed(9)))
+    before = model.solve(targets, context=0.9)
+    model.max_iterations = 1
+    limited = model.solve(targets, context=0.9)
+    assert int(limited.iterations.max()) <= model.starts  # one iteration per start
+    assert not bool(limited.converged.all())
+    model.max_iterations = 100
+    # More context values than are kept: the oldest are dropped, the answers do not change.
+    for c in torch.linspace(0.0, 1.5, 20).tolist():
+        model.solve(targets[:1], context=c)
+    assert torch.equal(model.solve(targets, context=0.9).joints, before.joints)

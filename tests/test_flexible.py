@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from torch_psom import plan, robots
-from torch_psom.flexible import Body, FlexibleRobot
+from torch_psom.flexible import STANDARD_GRAVITY, Body, FlexibleRobot
+from torch_psom.robot import Robot
 from torch_psom.virtual import VirtualSplit
 
 FLEXIBLE = ["puma560", "ur5", "panda", "iiwa14"]
@@ -48,6 +49,42 @@ def test_fixed_point_balances_the_springs_against_gravity(arm: FlexibleRobot, pa
     torch.testing.assert_close(springs, -gradient, atol=1e-6 * float(scale), rtol=0)
     torch.testing.assert_close(arm.gravity_torques(settled, payload), -gradient,
                                atol=1e-6 * float(scale), rtol=0)  # fmt: skip
+
+
+def planar_2r(stiffness: float) -> tuple[FlexibleRobot, float, float, float, float, float]:
+    """A planar 2R arm in the x-y plane, gravity along -y: uniform links, a payload at the tip."""
+    a1, a2, m1, m2, mp = 0.5, 0.3, 4.0, 2.0, 3.0
+    rigid = Robot.from_dh([[a1, 0, 0, 0], [a2, 0, 0, 0]], [[-3, 3], [-3, 3]])
+    # DH frame i sits at the far end of link i, its x axis along the link.
+    bodies = [Body("link1", m1, (-a1 / 2, 0, 0)), Body("link2", m2, (-a2 / 2, 0, 0))]
+    arm = FlexibleRobot(rigid, bodies, [stiffness] * 2, gravity=(0, -STANDARD_GRAVITY, 0))
+    return arm, a1, a2, m1, m2, mp
+
+
+def test_gravity_torques_of_a_planar_arm_match_the_textbook():
+    arm, a1, a2, m1, m2, mp = planar_2r(1e4)
+    joints = arm.random_joints(20, torch.Generator().manual_seed(4))
+    t1, t12 = joints[:, 0], joints[:, 0] + joints[:, 1]
+    g = STANDARD_GRAVITY
+    # tau = -dV/dtheta, V = g sum_i m_i y_i with y the height of each centre of mass.
+    tau2 = -g * (m2 * a2 / 2 + mp * a2) * t12.cos()
+    tau1 = -g * (m1 * a1 / 2 + (m2 + mp) * a1) * t1.cos() + tau2
+    expected = torch.stack([tau1, tau2], -1)
+    torch.testing.assert_close(arm.gravity_torques(joints, mp), expected, atol=1e-12, rtol=0)
+
+
+def test_a_stiff_arm_deflects_by_its_compliance_times_the_torque():
+    # First order in 1/k: theta* - theta = K^-1 tau(theta) + O(1/k^2), so the linear forecast's
+    # relative error falls as 1/k (here about 25 N m/rad over k).
+    relative = []
+    for k in (1e5, 1e7):
+        arm, *_, mp = planar_2r(k)
+        joints = arm.random_joints(20, torch.Generator().manual_seed(5))
+        moved = arm.deflected(joints, mp) - joints
+        linear = arm.gravity_torques(joints, mp) / k
+        relative.append(float((moved - linear).abs().max() / linear.abs().max()))
+        assert relative[-1] <= 100 / k
+    assert 80 < relative[0] / relative[1] < 120
 
 
 def test_infinite_stiffness_is_the_rigid_arm_exactly():

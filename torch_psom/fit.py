@@ -16,6 +16,7 @@ choose the basis and its degree, as scikit-learn's ``RidgeCV`` chooses its ``alp
 
 from __future__ import annotations
 
+import itertools
 import math
 import warnings
 from collections.abc import Sequence
@@ -25,7 +26,6 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torch_psom._checks import check_positive_int
 from torch_psom.basis import Basis, FourierBasis, LagrangeBasis, PolynomialBasis, nodes
 from torch_psom.grid import Grid, find_grid, grid_mean
 from torch_psom.psom import PSOM
@@ -161,7 +161,7 @@ def fit_psom(
     metric: Tensor,
     basis: str | None = None,
     degree: int | Sequence[int] | None = None,
-    context_degree: int | None = None,
+    context_degree: int | Sequence[int] | None = None,
     nodes_: int | Sequence[int] | Sequence[Tensor] | None = None,
     local: int | None = None,
     ridge: float = 0.0,
@@ -180,9 +180,9 @@ def fit_psom(
             Fourier degrees 1-3 and, on a grid, the Lagrange basis of its nodes.
         degree: the Fourier/polynomial degree of the joint axes, an int or one per joint axis
             (``basis="fourier"``).
-        context_degree: the polynomial degree of the context axes; None to choose it by
-            leave-one-out error, from 1 to one less than the fewest distinct values of a
-            context axis (at most 3).
+        context_degree: the polynomial degree of the context axes (an int, or one per context
+            axis); None to choose each by leave-one-out error, from 1 to one less than the
+            distinct values of that axis (at most 3).
         nodes_: Lagrange nodes: ``None`` for the grid's own, an int or one per axis for that
             many Chebyshev nodes over each range, or ``m`` node tensors.
         local: the LPSOM subgrid size for the Lagrange basis (``local`` or ``nodes_`` without
@@ -200,19 +200,19 @@ def fit_psom(
         basis = "lagrange"  # nodes and subgrids are the Lagrange basis's
     names = [a.name for a in axes]
     grid, reason = find_grid(s, tolerance, names, f"{what}'s grid")
-    # A context axis's degree is always chosen from the data, up to what its values determine.
+    # Each context axis's degree is chosen from the data, up to what its own values determine.
     contexts = [i for i, a in enumerate(axes) if a.kind == "context"]
-    context_degrees: list[int | None] = [None]
+    context_degrees: list[tuple[int, ...]]
     if context_degree is not None and (not contexts or basis == "lagrange"):
         raise ValueError(
             "context_degree: only for context inputs (fit(..., context=)) with a basis other "
             "than 'lagrange', whose context axes have the measured values as nodes"
         )
-    if contexts and context_degree is not None:
-        context_degrees = [check_positive_int("context_degree", context_degree)]
-    elif contexts:
-        distinct = min(int(s[:, i].unique().numel()) for i in contexts)
-        context_degrees = list(range(1, min(max(DEGREES), distinct - 1) + 1))
+    if context_degree is not None:
+        context_degrees = [tuple(_per_axis("context_degree", context_degree, len(contexts)))]
+    else:
+        highest = [min(max(DEGREES), int(s[:, i].unique().numel()) - 1) for i in contexts]
+        context_degrees = list(itertools.product(*(range(1, h + 1) for h in highest)))
     options: list[tuple[str, list[int], object]]  # (family, degrees, nodes) per candidate
     if basis is None:
         options = [
@@ -306,12 +306,12 @@ def fold(factor: Tensor, design: Tensor, values: Tensor, forget: float) -> Tenso
 # ---------------------------------------------------------------------------- candidates
 
 
-def _degrees(axes: Sequence[Axis], joint: object, context: int | None) -> list[int]:
+def _degrees(axes: Sequence[Axis], joint: object, context: Sequence[int]) -> list[int]:
     """The degree of every axis: ``joint`` (an int, or one per joint axis) on the joints,
-    ``context`` on the context axes."""
+    ``context`` (one per context axis) on the context axes."""
     joints = [a for a in axes if a.kind != "context"]
-    per_joint = iter(_per_axis("degree", joint, len(joints)))
-    return [int(context or 1) if a.kind == "context" else next(per_joint) for a in axes]
+    per_joint, per_context = iter(_per_axis("degree", joint, len(joints))), iter(context)
+    return [next(per_context) if a.kind == "context" else next(per_joint) for a in axes]
 
 
 def _fourier_size(axes: Sequence[Axis], degrees: Sequence[int]) -> int:

@@ -610,16 +610,17 @@ class _LearnedIK(nn.Module):
         else:
             raise TypeError(f"context: expected a number or a tensor, got {type(context).__name__}")
         count = math.prod(batch)
-        if values.shape in ((), (p,)):
+        if values.shape == (p,) or (p == 1 and values.shape == ()):
             values = values.reshape(1, p).expand(count, p)
         elif p == 1 and tuple(values.shape) == batch:
             values = values.reshape(count, 1)
         elif tuple(values.shape) == (*batch, p):
             values = values.reshape(count, p)
         else:
+            shapes = f"a number, (1,), {batch}" if p == 1 else f"({p},)"
             raise ValueError(
-                f"context: expected a number, ({p},), the targets' batch {batch} or "
-                f"{(*batch, p)}, got {tuple(values.shape)}"
+                f"context: expected {shapes} or {(*batch, p)} for {p} context input(s), got "
+                f"{tuple(values.shape)}"
             )
         _check_in_ranges("context", values, ranges, "context input")
         return values
@@ -1390,7 +1391,7 @@ class _Fit(TypedDict, total=False):
 
     basis: str | None
     degree: int | Sequence[int] | None
-    context_degree: int | None
+    context_degree: int | Sequence[int] | None
     nodes: int | Sequence[int] | Sequence[Tensor] | None
     local: int | None
     ridge: float
@@ -1630,8 +1631,9 @@ class CompositeIK(_LearnedIK):
             context: ``(M,)`` or ``(M, p)`` inputs that are not joints but change the arm's
                 poses (payload in kg, temperature, ...), measured with each movement: every
                 virtual robot gets them as its last axes, with a polynomial basis whose degree
-                the leave-one-out error chooses (up to one less than the distinct values seen,
-                at most 3) unless ``context_degree=`` is given. Their learned ranges are the
+                the leave-one-out error chooses per axis (up to one less than the distinct
+                values seen along it, at most 3) unless ``context_degree=`` (an int or one per
+                context axis) is given. Their learned ranges are the
                 values' spans (:attr:`context_ranges`); :meth:`solve`, :meth:`validate` and
                 :meth:`update` then take the values of each target or movement.
             options: the basis and the solve settings (:class:`Settings`). The basis:
