@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from torch_psom.basis import Layout
-from torch_psom.ik import ClassicIK, CompositeIK, IKResult, Stats
+from torch_psom.ik import ClassicIK, CompositeIK, Errors, IKResult, Stats
 from torch_psom.plan import full_grid, paired_grid
 from torch_psom.pose import orientation_error_deg, position_error_mm
 from torch_psom.robot import Robot
@@ -47,7 +47,7 @@ PAPER_COMPOSITE = {
 
 
 @dataclass
-class Evaluation:
+class Evaluation(Errors):
     """How a learned IK did on a test set.
 
     Attributes:
@@ -61,16 +61,6 @@ class Evaluation:
     orientation_deg: Tensor
     result: IKResult
     seconds: float
-
-    @property
-    def position(self) -> Stats:
-        """Statistics of the position errors (mm)."""
-        return Stats.of(self.position_mm)
-
-    @property
-    def orientation(self) -> Stats:
-        """Statistics of the orientation errors (degrees)."""
-        return Stats.of(self.orientation_deg)
 
     @property
     def converged(self) -> float:

@@ -174,8 +174,27 @@ class Stats:
         )
 
 
+class Errors:
+    """Per-movement or per-target errors, ``position_mm (N,)`` and ``orientation_deg (N,)``,
+    and their :class:`Stats` (a base of :class:`Validation` and of the experiments'
+    evaluations)."""
+
+    position_mm: Tensor
+    orientation_deg: Tensor
+
+    @property
+    def position(self) -> Stats:
+        """Statistics of the position errors (mm)."""
+        return Stats.of(self.position_mm)
+
+    @property
+    def orientation(self) -> Stats:
+        """Statistics of the orientation errors (degrees)."""
+        return Stats.of(self.orientation_deg)
+
+
 @dataclass
-class Validation:
+class Validation(Errors):
     """The learned forward map against measured movements (:meth:`_LearnedIK.validate`).
 
     Attributes:
@@ -188,16 +207,6 @@ class Validation:
     position_mm: Tensor
     orientation_deg: Tensor
     parts: list[tuple[Tensor, Tensor]]
-
-    @property
-    def position(self) -> Stats:
-        """Statistics of the position errors (mm)."""
-        return Stats.of(self.position_mm)
-
-    @property
-    def orientation(self) -> Stats:
-        """Statistics of the orientation errors (degrees)."""
-        return Stats.of(self.orientation_deg)
 
     def summary(self) -> str:
         """The statistics as text, one line each."""
