@@ -95,7 +95,9 @@ def test_context_outside_the_learned_range_is_refused(model: CompositeIK) -> Non
         model.validate(arm_at(0.0).joint_ranges[:, :1].T, targets[:1], context=2.0)
     with pytest.raises(ValueError, match="context: this model was learned with 1 context"):
         model.solve(targets)
-    with pytest.raises(ValueError, match=re.escape("context: expected a number, (1,)")):
+    with pytest.raises(
+        ValueError, match=re.escape("context: expected one of a number, (1,), (4,), (4, 1)")
+    ):
         model.solve(targets, context=torch.zeros(3, dtype=torch.float64))
     with pytest.raises(TypeError, match="context: expected a number or a tensor"):
         model.solve(targets, context="heavy")  # type: ignore[arg-type]
@@ -197,11 +199,11 @@ def test_two_context_inputs_through_fit_and_solve() -> None:
     assert model.contexts == 2
     check = arm_at(0.0).random_joints(20, torch.Generator().manual_seed(8))
     truth = arm(0.6, 0.3)
-    result = model.solve(truth.fk(check), context=torch.tensor([0.6, 0.3]).double())
+    result = model.solve(truth.fk(check), context=torch.tensor([0.6, 0.3], dtype=torch.float64))
     assert bool(result.converged.all())
     error = (truth.fk(result.joints) - truth.fk(check))[:, :3, 3].norm(dim=-1)
-    assert float(error.max()) < 1e-9
-    with pytest.raises(ValueError, match=re.escape("context: expected (2,) or (20, 2)")):
+    assert float(error.max()) < 1e-12
+    with pytest.raises(ValueError, match=re.escape("context: expected one of (2,), (20, 2)")):
         model.solve(truth.fk(check), context=0.6)  # one value for two inputs
 
 
@@ -215,7 +217,29 @@ def test_the_models_kept_per_context_follow_the_settings_and_stay_right() -> Non
     assert int(limited.iterations.max()) <= model.starts  # one iteration per start
     assert not bool(limited.converged.all())
     model.max_iterations = 100
-    # More context values than are kept: the oldest are dropped, the answers do not change.
+
+    # More context values than are kept: the least recently used are dropped (0.9, asked
+    # between the others, stays), and the answers do not change.
+    def at(c: float) -> object:
+        return model._at(torch.tensor([c], dtype=torch.float64))
+
+    kept, oldest = at(0.9), at(0.0)
     for c in torch.linspace(0.0, 1.5, 20).tolist():
         model.solve(targets[:1], context=c)
+        model.solve(targets[:1], context=0.9)
+    assert at(0.9) is kept
+    assert at(0.0) is not oldest  # dropped and built again
     assert torch.equal(model.solve(targets, context=0.9).joints, before.joints)
+
+
+def test_a_given_context_degree_is_kept_and_checked() -> None:
+    joints, F, F_I, context = movements()
+    model = CompositeIK.fit(joints, F, F_I, 3, context=context, context_degree=3)
+    # The grid's Lagrange basis (its context nodes the measured values) cannot honour it.
+    for report in model.fit_reports:
+        assert report.label.endswith("context degree 3")
+        assert not any(c.label.startswith("lagrange") for c in report.candidates)
+    with pytest.raises(TypeError, match="context_degree: expected an int or 1 of them, got float"):
+        CompositeIK.fit(joints, F, F_I, 3, context=context, context_degree=2.0)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"context_degree: expected an int >= 1 or 1 of them"):
+        CompositeIK.fit(joints, F, F_I, 3, context=context, context_degree=[1, 2])

@@ -256,8 +256,8 @@ def pseudo_inverse_ik(
     ``options``); ``options`` are its other keyword arguments, its defaults otherwise
     (tolerances 1 mm and 0.01 rad, 50 iterations, every restart run to its end or until it
     stops improving). ``targets: (N, 4, 4)`` -> joints ``(N, n)``. The restarts are drawn with
-    ``seed`` without touching the caller's global generator."""
-    with torch.random.fork_rng(devices=[]):
+    ``seed`` without touching the caller's global generators (CPU and CUDA)."""
+    with torch.random.fork_rng(devices=range(torch.cuda.device_count())):
         torch.manual_seed(seed)  # pytorch-kinematics draws its restarts from the global one
         solver = pk.PseudoInverseIK(
             model.chain, num_retries=retries, joint_limits=model.joint_ranges, **options

@@ -21,7 +21,7 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor
@@ -182,7 +182,8 @@ def fit_psom(
             (``basis="fourier"``).
         context_degree: the polynomial degree of the context axes (an int, or one per context
             axis); None to choose each by leave-one-out error, from 1 to one less than the
-            distinct values of that axis (at most 3).
+            distinct values of that axis (at most 3). Given, the default fit leaves out the
+            grid's Lagrange basis, whose context nodes are the measured values.
         nodes_: Lagrange nodes: ``None`` for the grid's own, an int or one per axis for that
             many Chebyshev nodes over each range, or ``m`` node tensors.
         local: the LPSOM subgrid size for the Lagrange basis (``local`` or ``nodes_`` without
@@ -219,7 +220,7 @@ def fit_psom(
             ("fourier", _degrees(axes, d, c), None) for d in DEGREES for c in context_degrees
         ]
         options.sort(key=lambda option: _fourier_size(axes, option[1]))  # simplest first
-        if grid is not None:
+        if grid is not None and context_degree is None:  # its context nodes are the values
             options.append(("lagrange", [], None))
     elif basis == "fourier":
         if nodes_ is not None or local is not None:
@@ -378,12 +379,17 @@ def _lagrange_bases(
 
 def _per_axis(name: str, value: object, m: int, minimum: int = 1) -> list[int]:
     """An int for every axis, or one int per axis."""
-    values = [value] * m if isinstance(value, int) else list(value)  # type: ignore[call-overload]
+    if isinstance(value, int):
+        values: list[object] = [value] * m
+    elif isinstance(value, Sequence) and not isinstance(value, str):
+        values = list(value)
+    else:
+        raise TypeError(f"{name}: expected an int or {m} of them, got {type(value).__name__}")
     if len(values) != m or any(
         isinstance(v, bool) or not isinstance(v, int) or v < minimum for v in values
     ):
         raise ValueError(f"{name}: expected an int >= {minimum} or {m} of them, got {value!r}")
-    return values
+    return cast(list[int], values)
 
 
 def _degree_label(degree: object) -> str:

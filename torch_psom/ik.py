@@ -515,9 +515,9 @@ class _LearnedIK(nn.Module):
             posture_weight: the regulariser's weight, per squared radian (metre for prismatic
                 joints) against the squared pose residual.
             context: for a model learned with context inputs (``fit(..., context=)``): their
-                values at each target, a number or ``(p,)`` for all, ``(...)`` (one input) or
-                ``(..., p)``; inside the learned ranges (:attr:`context_ranges`), never
-                extrapolated. The solve runs over the joints with the context fixed: targets
+                values at each target, ``(p,)`` for all (a number for one input), ``(...)``
+                (one input) or ``(..., p)``; inside the learned ranges (:attr:`context_ranges`),
+                never extrapolated. The solve runs over the joints with the context fixed: targets
                 that share a context value are solved in one batch, and each distinct value
                 costs the set-up of its own start search (about 15 ms on a 2-core CPU), so a
                 batch of 1000 distinct payloads runs at about 70 solves/s against 5000/s for
@@ -607,7 +607,8 @@ class _LearnedIK(nn.Module):
         if context is None:
             raise ValueError(
                 f"context: this model was learned with {p} context input(s) over "
-                f"{ranges.tolist()}: give their values (a number, (p,) or one per target)"
+                f"{ranges.tolist()}: give their values, "
+                + ("a number or one per target" if p == 1 else f"({p},) or ({p},) per target")
             )
         ref = self.psoms[0].weights
         if isinstance(context, Tensor):
@@ -626,9 +627,11 @@ class _LearnedIK(nn.Module):
         elif tuple(values.shape) == (*batch, p):
             values = values.reshape(count, p)
         else:
-            shapes = f"a number, (1,), {batch}" if p == 1 else f"({p},)"
+            shapes = ["a number", "(1,)"] if p == 1 else [f"({p},)"]
+            if batch:  # one value per target
+                shapes += [str(batch), str((*batch, p))] if p == 1 else [str((*batch, p))]
             raise ValueError(
-                f"context: expected {shapes} or {(*batch, p)} for {p} context input(s), got "
+                f"context: expected one of {', '.join(shapes)} for {p} context input(s), got "
                 f"{tuple(values.shape)}"
             )
         _check_in_ranges("context", values, ranges, "context input")
