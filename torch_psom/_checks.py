@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -100,28 +101,56 @@ def check_positive_int(name: str, value: object, minimum: int = 1) -> int:
 FRAME_TOLERANCE = 1e-6
 
 
-def check_frames(name: str, T: object, count: int | None = None) -> Tensor:
-    """Check homogeneous frames ``(N, 4, 4)`` (``N == count`` if given): finite, bottom rows
-    ``[0, 0, 0, 1]``, rotations orthonormal with determinant +1 within ``FRAME_TOLERANCE``."""
-    T = check_tensor(name, T, (count, 4, 4))
+class FrameFaults(NamedTuple):
+    """Per frame ``(N,)``: not finite, a bottom row other than ``[0, 0, 0, 1]``, a rotation
+    off ``R^T R = I, det R = 1`` by more than ``FRAME_TOLERANCE`` (bool), and the largest
+    ``|R^T R - I|`` and the determinant (float)."""
+
+    nonfinite: Tensor
+    bottom: Tensor
+    rotation: Tensor
+    defect: Tensor
+    det: Tensor
+
+    @property
+    def any(self) -> Tensor:
+        """``(N,)`` bool: the frame has a fault."""
+        return self.nonfinite | self.bottom | self.rotation
+
+
+def frame_faults(T: Tensor) -> FrameFaults:
+    """What is wrong with each frame of ``T (N, 4, 4)`` (pure tensor code, no host sync: for
+    compiled solves, which check their targets inside the graph)."""
+    nonfinite = ~torch.isfinite(T).flatten(1).all(-1)
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=T.dtype, device=T.device)
-    bad = (T[:, 3] - bottom).abs().amax(-1) > FRAME_TOLERANCE
-    if bool(bad.any()):
-        i = int(torch.nonzero(bad)[0, 0])
-        raise ValueError(
-            f"{name}: expected bottom rows [0, 0, 0, 1], got {T[i, 3].tolist()} in frame {i}"
-        )
+    bad_bottom = (T[:, 3] - bottom).abs().amax(-1) > FRAME_TOLERANCE
     R = T[:, :3, :3]
     eye = torch.eye(3, dtype=T.dtype, device=T.device)
     defect = (R.mT @ R - eye).abs().flatten(1).amax(-1)
-    det = torch.linalg.det(R)
-    bad = (defect > FRAME_TOLERANCE) | ((det - 1).abs() > FRAME_TOLERANCE)
-    if bool(bad.any()):
-        i = int(torch.nonzero(bad)[0, 0])
+    det = (torch.linalg.cross(R[..., 0], R[..., 1], dim=-1) * R[..., 2]).sum(-1)  # of columns
+    bad_rotation = (defect > FRAME_TOLERANCE) | ((det - 1).abs() > FRAME_TOLERANCE)
+    return FrameFaults(nonfinite, bad_bottom, bad_rotation, defect, det)
+
+
+def check_frames(name: str, T: object, count: int | None = None) -> Tensor:
+    """Check homogeneous frames ``(N, 4, 4)`` (``N == count`` if given): finite, bottom rows
+    ``[0, 0, 0, 1]``, rotations orthonormal with determinant +1 within ``FRAME_TOLERANCE``.
+    One host sync when they are (the checks run at every solve)."""
+    T = check_tensor(name, T, (count, 4, 4), finite=False)
+    faults = frame_faults(T)
+    if bool(faults.any.any()):
+        if bool(faults.nonfinite.any()):
+            raise ValueError(f"{name}: expected finite values, got NaN or inf")
+        if bool(faults.bottom.any()):
+            i = int(torch.nonzero(faults.bottom)[0, 0])
+            raise ValueError(
+                f"{name}: expected bottom rows [0, 0, 0, 1], got {T[i, 3].tolist()} in frame {i}"
+            )
+        i = int(torch.nonzero(faults.rotation)[0, 0])
         raise ValueError(
             f"{name}: expected rotations (R^T R = I, det R = 1 within {FRAME_TOLERANCE:g}), "
-            f"got |R^T R - I| = {defect[i].item():.3g} and det R = {det[i].item():.6g} "
-            f"in frame {i}"
+            f"got |R^T R - I| = {faults.defect[i].item():.3g} and det R = "
+            f"{faults.det[i].item():.6g} in frame {i}"
         )
     return T
 

@@ -24,11 +24,13 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
+from functools import partial
 from pathlib import Path
-from typing import Any, TypedDict
+from typing import Any, NamedTuple, TypedDict
 
 import torch
 from torch import Tensor, nn
@@ -42,6 +44,7 @@ from torch_psom._checks import (
     check_like,
     check_positive_int,
     check_tensor,
+    frame_faults,
 )
 from torch_psom.basis import basis_from_config
 from torch_psom.fit import Axis, FitReport, fit_psom, fold, refit
@@ -54,15 +57,21 @@ from torch_psom.pose import (
     frame_errors,
     frame_to_vector,
     invert_frames,
+    pose_frames,
+    pose_vectors,
     rotate_vectors,
     vector_to_frame,
 )
 from torch_psom.psom import PSOM
 from torch_psom.solve import (
     LMResult,
+    Rules,
     Status,
     default_tolerances,
+    finished,
     levenberg_marquardt,
+    lm_start,
+    lm_step,
     multistart,
     rounding_floor,
 )
@@ -89,6 +98,8 @@ _ROUNDING = 32.0
 # warm start, which is near its solution.
 _COLD_DAMPING = 1e-3
 _WARM_DAMPING = 1e-8
+# Iterations of the compiled solve's first start (see compile_solver).
+_COMPILED_ITERATIONS = 8
 # Any residual this small is close enough (see reached()).
 _CLOSE_ENOUGH = 1e-6
 # Further starts are picked among this many times as many closest pairs (see _diverse).
@@ -247,21 +258,112 @@ class Settings(TypedDict, total=False):
 
 @dataclass
 class _Problem:
-    """One chunk of targets as least squares over all joints.
+    """The start search of one chunk of targets.
 
     Attributes:
-        evaluate: ``(x (r, n), rows (r,), jacobian) -> (left (r, 9), right (r, 9), J (r, 9, n)
-            | None, end (r, 9) | None)``: the two pose vectors whose weighted difference is the
-            residual, ``d(left - right)/dx``, and the last PSOM's vector (composite) before it
-            is moved by the target.
         starts: ``(rows, count) -> (joints (r, count', n), distance (r, count'))``: starting
             joints from the closest pairs, best first, and each pair's distance.
         closest: ``(rows) -> (r,)`` squared distance of each target's closest pair.
     """
 
-    evaluate: Callable[[Tensor, Tensor, bool], tuple[Tensor, Tensor, Tensor | None, Tensor | None]]
     starts: Callable[[Tensor, int], tuple[Tensor, Tensor]]
     closest: Callable[[Tensor], Tensor]
+
+
+class _Constants(NamedTuple):
+    """What a solve reads of the model: per PSOM itself, its joints and a contiguous copy of its
+    pose weights; the square roots of the pose components' weights ``(9,)``; the learned ranges
+    ``lower, upper (n,)``."""
+
+    parts: list[tuple[PSOM, slice, Tensor]]
+    root_p: Tensor
+    lower: Tensor
+    upper: Tensor
+
+
+class _Verdict(NamedTuple):
+    """How a chunk's solve ended, per target (``(b,)`` each): the :class:`IKResult` fields it
+    judges, and whether the target counts as reached for the restart decision (``settled``,
+    judged with the solve's tighter slack)."""
+
+    converged: Tensor
+    status: Tensor
+    position_mm: Tensor
+    orientation_deg: Tensor
+    residual: Tensor
+    tolerance: Tensor
+    settled: Tensor
+
+
+class _CompiledSolve:
+    """Small batches through one graph compiled by ``torch.compile`` (see
+    :meth:`_LearnedIK.compile_solver`): the first start, ``iterations`` solver iterations at a
+    fixed count (an iteration leaves a stopped target as it is), and the verdict, with one host
+    sync; batches are padded to a power of two so that few graphs serve every size."""
+
+    def __init__(self, max_batch: int, iterations: int) -> None:
+        self.max_batch = max_batch
+        self.iterations = iterations
+
+    def solve(
+        self, model: _LearnedIK, targets: Tensor, initial: Tensor | None
+    ) -> tuple[Tensor, ...] | None:
+        """The fields of :class:`IKResult` for ``targets (b, 4, 4)`` (checked in the graph)
+        from ``initial (b, n)`` or the closest pairs: the first start compiled, then the eager
+        multistart for the targets it leaves unsettled; None if the compiled graph failed (the
+        model then solves eagerly)."""
+        b = targets.shape[0]
+        reachable = None
+        if initial is None:  # the start search stays eager: its chunked top-k does not compile
+            everyone = torch.arange(b, device=targets.device)
+            points, distance = model._problem(targets).starts(everyone, 1)
+            x0, reachable = points[:, 0], distance[:, 0] <= _COVER_SAFETY * model._cover()
+            damping = _COLD_DAMPING
+        else:
+            x0, damping = initial, _WARM_DAMPING
+        pad = (1 << (b - 1).bit_length()) - b  # to the next power of two
+        if pad:
+            x0 = torch.cat([x0, x0[:1].expand(pad, -1)])
+            targets = torch.cat([targets, targets[:1].expand(pad, 4, 4)])
+        block = model._cached(f"compiled {self.iterations}", partial(_compile, model, self))
+        try:
+            out = block(x0, targets, targets.new_tensor(damping))
+        except Exception as error:  # no compiler toolchain, a backend without support, ...
+            warnings.warn(
+                f"compile_solver: the compiled solve failed ({type(error).__name__}: "
+                f"{str(error).strip().splitlines()[0] if str(error).strip() else ''}); this "
+                "model solves eagerly from now on",
+                RuntimeWarning,
+                stacklevel=4,
+            )
+            model._compiled = None
+            return None
+        x, *verdict, iterations, settled, valid = (t[:b] for t in out) if pad else out
+        if not bool(valid.all()):
+            check_frames("targets", targets[:b])  # raises, naming the first bad frame
+        restarted = torch.zeros(b, dtype=torch.bool, device=x.device)
+        fields = (x, *verdict, iterations, restarted)
+        if reachable is not None:  # proven out of reach: the eager solve's short solve
+            settled = settled & reachable
+        if bool(settled.all()):
+            return fields
+        # The others as the eager solve does them; their iterations include the block's.
+        rest = torch.nonzero(~settled).squeeze(1)
+        eager = model._solve_chunk(
+            targets[rest], None, None if initial is None else initial[rest], None
+        )
+        merged = [f.index_put((rest,), e) for f, e in zip(fields, eager, strict=True)]
+        merged[-2] = merged[-2].index_put((rest,), eager[-2] + iterations[rest])
+        return tuple(merged)
+
+
+def _compile(model: _LearnedIK, compiled: _CompiledSolve) -> Callable[..., tuple[Tensor, ...]]:
+    """``torch.compile`` of ``model``'s solve block as it is now (rebuilt when it changes)."""
+    cpu = model.psoms[0].weights.device.type == "cpu"
+    options: dict[str, str | int | bool | Callable[..., Any]] = {"cpp_wrapper": cpu}
+    return torch.compile(
+        model._block(compiled.iterations), fullgraph=True, dynamic=False, options=options
+    )
 
 
 class _LearnedIK(nn.Module):
@@ -338,6 +440,7 @@ class _LearnedIK(nn.Module):
         if len(self.joint_types) != n:
             raise ValueError(f"joint_types: expected {n}, got {len(self.joint_types)}")
         self._cache: dict[str, tuple[tuple[object, ...], Any]] = {}
+        self._compiled: _CompiledSolve | None = None
 
     @property
     def psoms(self) -> tuple[PSOM, ...]:
@@ -347,7 +450,7 @@ class _LearnedIK(nn.Module):
     @property
     def dof(self) -> int:
         """``n``, the number of joints."""
-        return sum(p.dim - self.contexts for p in self.psoms)
+        return len(self.joint_types)
 
     @property
     def context_ranges(self) -> Tensor:
@@ -537,9 +640,8 @@ class _LearnedIK(nn.Module):
             ``converged=False`` and status ``UNREACHABLE``; it is never an exception.
         """
         ref = self.psoms[0].weights
-        check_tensor("targets", targets, ("...", 4, 4))
+        check_tensor("targets", targets, ("...", 4, 4), finite=False)  # check_frames: finite
         flat, batch = flatten_batch(targets, 2)
-        flat = check_frames("targets", flat)
         check_like("targets", flat, ref, "the model's buffers")
         joints = {}
         for name, value in (("initial", initial), ("posture", posture)):
@@ -558,28 +660,19 @@ class _LearnedIK(nn.Module):
         prefer = joints.get("posture", joints.get("initial") if self.dof > 6 else None)
         begin = joints.get("initial", joints.get("posture"))  # a posture is a start too
         log = SolveLog() if writer is not None and trace else None
-        everyone = torch.arange(flat.shape[0], device=flat.device)
-        groups: list[tuple[_LearnedIK, Tensor]] = [(self, everyone)]
-        if values is not None:  # one model per context value, the context fixed in its PSOMs
-            unique, which = torch.unique(values, dim=0, return_inverse=True)
-            groups = [(self._at(v), torch.nonzero(which == g).squeeze(1))
-                      for g, v in enumerate(unique)]  # fmt: skip
-        solved, order = [], []
-        for model, rows in groups:
-            defect = model.reach_defect()
-            for r in rows.split(_SOLVE_CHUNK):
-                solved.append(
-                    model._solve_chunk(
-                        flat[r],
-                        defect,
-                        log,
-                        None if begin is None else begin[r],
-                        None if prefer is None else (prefer[r], float(posture_weight)),
-                    )
-                )
-                order.append(r)
-        back = torch.cat(order).argsort()  # the targets' own order
-        out = IKResult(*(torch.cat(p)[back] for p in zip(*solved, strict=True)))
+        fields, compiled = None, self._compiled
+        if (
+            compiled is not None
+            and len(flat) <= compiled.max_batch
+            and prefer is None
+            and log is None
+        ):
+            fields = compiled.solve(self, flat, begin)  # None if compiling failed
+        if fields is None:
+            check_frames("targets", flat)
+            weighted = None if prefer is None else (prefer, float(posture_weight))
+            fields = self._solve_batch(flat, values, log, begin, weighted)
+        out = IKResult(*fields)
         if writer is not None:
             write_solve(
                 writer, tag, out, global_step, None if fk is None else (flat, fk(out.joints))
@@ -589,6 +682,40 @@ class _LearnedIK(nn.Module):
         return IKResult(
             *(unflatten_batch(getattr(out, f), batch) for f in IKResult.__dataclass_fields__)
         )
+
+    def _solve_batch(
+        self,
+        targets: Tensor,
+        context: Tensor | None,
+        log: SolveLog | None,
+        initial: Tensor | None,
+        posture: tuple[Tensor, float] | None,
+    ) -> tuple[Tensor, ...]:
+        """The fields of :class:`IKResult` for ``targets (N, 4, 4)`` at ``context (N, p)``
+        (or None), from ``initial (N, n)`` and toward ``posture`` (as :meth:`_solve_chunk`
+        takes them), in chunks of at most ``_SOLVE_CHUNK`` targets of one context value."""
+        everyone = torch.arange(targets.shape[0], device=targets.device)
+        groups: list[tuple[_LearnedIK, Tensor]] = [(self, everyone)]
+        if context is not None:  # one model per context value, the context fixed in its PSOMs
+            unique, which = torch.unique(context, dim=0, return_inverse=True)
+            groups = [(self._at(v), torch.nonzero(which == g).squeeze(1))
+                      for g, v in enumerate(unique)]  # fmt: skip
+        solved, order = [], []
+        for model, rows in groups:
+            for r in rows.split(_SOLVE_CHUNK):
+                solved.append(
+                    model._solve_chunk(
+                        targets[r],
+                        log,
+                        None if initial is None else initial[r],
+                        None if posture is None else (posture[0][r], posture[1]),
+                    )
+                )
+                order.append(r)
+        if len(solved) == 1:  # one chunk of one model: the targets in their own order
+            return solved[0]
+        back = torch.cat(order).argsort()  # the targets' own order
+        return tuple(torch.cat(p)[back] for p in zip(*solved, strict=True))
 
     def _check_context(
         self, context: float | Tensor | None, batch: tuple[int, ...]
@@ -668,31 +795,28 @@ class _LearnedIK(nn.Module):
     def _solve_chunk(
         self,
         targets: Tensor,
-        defect: float,
         log: SolveLog | None,
         initial: Tensor | None,
         posture: tuple[Tensor, float] | None,
     ) -> tuple[Tensor, ...]:
         """Solve ``targets: (b, 4, 4)`` from ``initial (b, n)`` or the closest pairs, toward
-        ``posture = (joints (b, n), weight)`` if given; the fields of :class:`IKResult`."""
+        ``posture = (joints (b, n), weight)`` if given, by multistart Levenberg-Marquardt; the
+        fields of :class:`IKResult`."""
         problem = self._problem(targets)
+        consts, defect = self._constants(), self.reach_defect()
         b, n = targets.shape[0], self.dof
         everyone = torch.arange(b, device=targets.device)
-        lower, upper = self._bounds()
-        root_p = self._root_p()
+        lower, upper = consts.lower, consts.upper
 
         def pose(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
-            left, right, J, _ = problem.evaluate(x, rows, True)
-            return root_p * (left - right), J  # type: ignore[return-value]
+            return self._pose_residual(x, targets[rows], consts)
 
         def judge(x: Tensor, rows: Tensor, slack: float) -> tuple[Tensor, Tensor]:
-            left, right, _, _ = problem.evaluate(x, rows, False)
-            left_over = (root_p * (left - right)).norm(dim=-1)
+            left, right, _, _ = self._poses(x, targets[rows], False, consts)
+            left_over = (consts.root_p * (left - right)).norm(dim=-1)
             return self.reached(left, right, left_over, defect, rounding[rows], slack)
 
-        scale = (root_p.square() * (1 + frame_to_vector(targets).square())).sum(-1)
-        floor = rounding_floor(scale)
-        rounding = (2 * floor).sqrt()  # the residual of the cost floor
+        floor, rounding = self._floors(targets, consts)
         options: dict[str, Any] = {
             "max_iterations": self.max_iterations,
             # A warm start is near its solution: Gauss-Newton steps from the first.
@@ -798,27 +922,124 @@ class _LearnedIK(nn.Module):
             x[hopeless], status[hopeless] = short.x, short.status
             iterations[hopeless] = short.iterations
 
-        left, right, J, end = problem.evaluate(x, everyone, True)
-        r = root_p * (left - right)
+        verdict = self._verdict(x, targets, status, unreachable, defect, rounding, consts)
+        return (x, *verdict[:-1], iterations, restarted)
+
+    def _verdict(
+        self,
+        x: Tensor,
+        targets: Tensor,
+        status: Tensor,
+        unreachable: Tensor,
+        defect: float,
+        rounding: Tensor,
+        consts: _Constants,
+    ) -> _Verdict:
+        """How the solve of ``targets (b, 4, 4)`` ended at ``x (b, n)``, from the solver's
+        ``status (b,)`` (a :class:`~torch_psom.solve.Status`), the targets proven
+        ``unreachable (b,)`` and the residual of each target's cost floor ``rounding (b,)``.
+        Pure tensor code (it is part of compiled solves)."""
+        left, right, J, end = self._poses(x, targets, True, consts)
+        r = consts.root_p * (left - right)
         residual_norm = r.norm(dim=-1)
         converged, tolerance = self.reached(left, right, residual_norm, defect, rounding)
+        settled = self.reached(left, right, residual_norm, defect, rounding, 2.0)[0]
         # Pressing on the learned ranges: a joint on a bound that the gradient pushes outward.
+        lower, upper = consts.lower, consts.upper
         g = (J.mT @ r[..., None])[..., 0]  # type: ignore[union-attr]
         pressing = (((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))).any(-1)
         why = torch.where(
-            status == Status.MAX_ITERATIONS, int(IKStatus.ITERATION_LIMIT), int(IKStatus.STALLED)
+            status == int(Status.MAX_ITERATIONS),
+            int(IKStatus.ITERATION_LIMIT),
+            int(IKStatus.STALLED),
         )
         why = torch.where(pressing, int(IKStatus.OUT_OF_RANGE), why)
         why = torch.where(unreachable, int(IKStatus.UNREACHABLE), why)
         why = torch.where(converged, int(IKStatus.CONVERGED), why)
-        model = vector_to_frame(left)
+        model = pose_frames(left)
         if end is not None:  # composite: F = F_Ic (F^-1 F_Ic)^-1
-            model = model @ invert_frames(vector_to_frame(end))
+            model = model @ invert_frames(pose_frames(end))
         position_mm, orientation_deg = frame_errors(model, targets)
-        return (
-            x, converged, why, position_mm, orientation_deg, residual_norm, tolerance,
-            iterations, restarted,
-        )  # fmt: skip
+        return _Verdict(
+            converged, why, position_mm, orientation_deg, residual_norm, tolerance, settled
+        )
+
+    def _block(self, iterations: int) -> Callable[[Tensor, Tensor, Tensor], tuple[Tensor, ...]]:
+        """The compiled solve's graph (:class:`_CompiledSolve`): ``(x0 (b, n), targets (b, 4,
+        4), initial damping ()) -> (x, the verdict's IKResult fields, iterations, settled)``,
+        each ``(b, ...)``. The model's constants are read now."""
+        consts, defect = self._constants(), self.reach_defect()
+        rules = Rules(**default_tolerances(consts.root_p.dtype))
+        count = min(iterations, self.max_iterations)
+
+        def block(x0: Tensor, targets: Tensor, damping: Tensor) -> tuple[Tensor, ...]:
+            b = x0.shape[0]
+            floor, rounding = self._floors(targets, consts)
+
+            def residual(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
+                return self._pose_residual(x, targets, consts)
+
+            lower, upper = consts.lower.expand(b, -1), consts.upper.expand(b, -1)
+            state, limits = lm_start(residual, x0, lower, upper, floor, 0.0, damping, rules)
+            index = torch.arange(b, device=x0.device)
+            for _ in range(count):
+                state = lm_step(residual, state, limits, index, rules)
+            status = finished(state.status) if count == self.max_iterations else state.status
+            unreachable = torch.zeros_like(state.cost, dtype=torch.bool)
+            verdict = self._verdict(state.x, targets, status, unreachable, defect, rounding, consts)
+            # Settled as the eager solve would leave it: stopped, and reached as its restart
+            # decision judges (so it would get no further start).
+            settled = (status != int(Status.RUNNING)) & verdict.settled
+            valid = ~frame_faults(targets).any
+            return (state.x, *verdict[:-1], state.iterations, settled, valid)
+
+        return block
+
+    def compile_solver(self, max_batch: int = 1, iterations: int = _COMPILED_ITERATIONS) -> Self:
+        """Solve batches of up to ``max_batch`` targets through one graph compiled by
+        ``torch.compile``: a controller's latency path. Per solve the first start runs
+        ``iterations`` solver iterations, and the verdict, in compiled code with one host sync
+        (warm-started from ``initial`` a PUMA solve needs 4-5 iterations, from the closest pair
+        5-9); the targets not reached by then go on to the eager multistart, so results are the
+        eager solve's (to rounding, 1e-14 rad) whatever the count. The start search of a cold
+        solve stays eager. Solves with ``posture`` or ``trace``, and larger batches, are eager.
+
+        Compiles now, for batch sizes 1, 2, 4, ... up to ``max_batch`` (other sizes are padded
+        to the next), so that no solve pays it later: 25-50 s per size on a 2-core CPU the
+        first time, a few seconds once torch's compile cache on disk holds it. Changing the
+        model (:meth:`update`, ``load_state_dict``, ``.to()``, a setting) recompiles at the next
+        small solve; call this again to pay that at once. If compilation fails (no C++
+        compiler, a backend without support), a ``RuntimeWarning`` says so and the model
+        solves eagerly. ``max_batch=0`` turns the compiled solve off.
+
+        Models with context inputs solve eagerly (each context value is a model of its own).
+
+        Returns:
+            ``self``.
+        """
+        check_positive_int("max_batch", max_batch, minimum=0)
+        check_positive_int("iterations", iterations)
+        if self.contexts and max_batch:
+            raise ValueError(
+                "compile_solver: a model with context inputs solves eagerly (each context "
+                "value is a model of its own); max_batch must be 0"
+            )
+        self._compiled = _CompiledSolve(max_batch, iterations) if max_batch else None
+        lower, upper = self._bounds()
+        middle = (lower + upper) / 2
+        target = self.forward_frames(middle)
+        size = 1
+        while self._compiled is not None and size <= max_batch:  # None once compiling fails
+            self.solve(target.expand(size, 4, 4), initial=middle)
+            size *= 2
+        return self
+
+    def _floors(self, targets: Tensor, consts: _Constants) -> tuple[Tensor, Tensor]:
+        """The cost floor of each target ``(b, 4, 4)`` (:func:`~torch_psom.solve.rounding_floor`
+        of the values its residual compares) and that floor's residual: ``(b,)`` twice."""
+        scale = (consts.root_p.square() * (1 + pose_vectors(targets).square())).sum(-1)
+        floor = rounding_floor(scale)
+        return floor, (2 * floor).sqrt()
 
     @staticmethod
     def _toward(
@@ -840,38 +1061,58 @@ class _LearnedIK(nn.Module):
 
         return residual
 
+    def _poses(
+        self, x: Tensor, targets: Tensor, jacobian: bool, consts: _Constants
+    ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+        """The relation's two sides at joints ``x (b, n)`` for ``targets (b, 4, 4)``: the pose
+        vectors ``left, right (b, 9)`` whose weighted difference is the residual, ``d(left -
+        right)/dx`` with rows scaled by the weights' roots ``(b, 9, n)`` (if ``jacobian``), and
+        the last PSOM's vector before the target moves it ``(b, 9)`` (composite; else None).
+        Pure tensor code (it is part of compiled solves)."""
+        root_p = consts.root_p[:, None]  # (9, 1): scales the Jacobian's rows
+        outs = [p._evaluate(x[:, c], jacobian, w) for p, c, w in consts.parts]  # (b, 1 + m_j, 9)
+        left_parts = len(outs) - 1 if self._right else len(outs)
+        left = outs[0][:, 0]
+        slopes = [outs[0][:, 1:]] if jacobian else []
+        for out in outs[1:left_parts]:  # N_1 ... N_c, composed left to right
+            before = torch.cat(slopes, 1) if jacobian else None
+            left, d_before, d_part = compose_vectors(
+                left, out[:, 0], before, out[:, 1:] if jacobian else None
+            )
+            slopes = [d for d in (d_before, d_part) if d is not None]  # none without jacobian
+        if not self._right:
+            J = torch.cat(slopes, 1).mT * root_p if jacobian else None
+            return left, pose_vectors(targets), J, None
+        # The last PSOM moved by the target, value and derivative channels at once: the
+        # rotation turns every 3-vector of a pose vector, the translation only the value's.
+        end = outs[-1]
+        moved = rotate_vectors(targets[:, None, :3, :3], end)  # (b, 1 + m, 9)
+        right = moved[:, 0] + torch.nn.functional.pad(targets[:, :3, 3], (0, 6))
+        J = torch.cat([*slopes, -moved[:, 1:]], 1).mT * root_p if jacobian else None
+        return left, right, J, end[:, 0]
+
+    def _pose_residual(
+        self, x: Tensor, targets: Tensor, consts: _Constants
+    ) -> tuple[Tensor, Tensor]:
+        """The weighted residual ``(b, 9)`` at ``x (b, n)`` for ``targets (b, 4, 4)`` and its
+        Jacobian ``(b, 9, n)``."""
+        left, right, J, _ = self._poses(x, targets, True, consts)
+        return consts.root_p * (left - right), J  # type: ignore[return-value]
+
+    def _constants(self) -> _Constants:
+        """What a solve reads of the model, gathered once (see :class:`_Constants`)."""
+        return self._cached("constants", self._compute_constants)
+
+    def _compute_constants(self) -> _Constants:
+        parts = [
+            (p, c, p.weights[..., :POSE_DIM].contiguous())
+            for p, c in zip(self.psoms, self._columns(), strict=True)
+        ]
+        return _Constants(parts, self._root_p(), *self._bounds())
+
     def _problem(self, targets: Tensor) -> _Problem:
-        """Residuals, starts and the closest pairs' distances for ``targets: (b, 4, 4)``."""
-        psoms = self.psoms
-        parts = self._cached("parts", self._parts)  # (psom, columns, pose weights) each
-        left_parts = len(psoms) - 1 if self._right else len(psoms)
-        goal = frame_to_vector(targets)  # (b, 9)
-        root_p = self._root_p()[:, None]  # (9, 1): scales the Jacobian's rows
-        rotation, translation = targets[:, :3, :3], targets[:, :3, 3]
-
-        def evaluate(
-            x: Tensor, rows: Tensor, jacobian: bool
-        ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
-            outs = [p._evaluate(x[:, c], jacobian, w) for p, c, w in parts]  # (r, 1 + m_j, 9)
-            left = outs[0][:, 0]
-            slopes = [outs[0][:, 1:]] if jacobian else []
-            for out in outs[1:left_parts]:  # N_1 ... N_c, composed left to right
-                before = torch.cat(slopes, 1) if jacobian else None
-                left, d_before, d_part = compose_vectors(
-                    left, out[:, 0], before, out[:, 1:] if jacobian else None
-                )
-                slopes = [d_before, d_part] if jacobian else []
-            if not self._right:
-                J = torch.cat(slopes, 1).mT * root_p if jacobian else None
-                return left, goal[rows], J, None
-            # The last PSOM moved by the target, value and derivative channels at once: the
-            # rotation turns every 3-vector of a pose vector, the translation only the value's.
-            end = outs[-1]
-            moved = rotate_vectors(rotation[rows, None], end)  # (r, 1 + m, 9)
-            right = moved[:, 0] + torch.nn.functional.pad(translation[rows], (0, 6))
-            J = torch.cat([*slopes, -moved[:, 1:]], 1).mT * root_p if jacobian else None
-            return left, right, J, end[:, 0]
-
+        """The start search for ``targets: (b, 4, 4)``: starts and the closest pairs'
+        distances."""
         # Every target's closest pairs, searched once, when first asked for (a warm start that
         # reaches its target needs none): the best for all at first, then all the starts a
         # target may use the first time it needs more than one.
@@ -914,7 +1155,7 @@ class _LearnedIK(nn.Module):
         def closest(rows: Tensor) -> Tensor:
             return search(rows, 1)[2][:, 0]
 
-        return _Problem(evaluate, starts, closest)
+        return _Problem(starts, closest)
 
     def _anchor_joints(self) -> list[Tensor]:
         """The joints of the search's stored poses: of every combination of the left side's
@@ -924,13 +1165,6 @@ class _LearnedIK(nn.Module):
         if self._right:
             points.append(self.psoms[-1].anchor_points())
         return points
-
-    def _parts(self) -> list[tuple[PSOM, slice, Tensor]]:
-        """Per PSOM: itself, its joints and a contiguous copy of its pose weights."""
-        return [
-            (p, c, p.weights[..., :POSE_DIM].contiguous())
-            for p, c in zip(self.psoms, self._columns(), strict=True)
-        ]
 
     def _search_index(self) -> PairIndex:
         """The start search over the stored poses (anchors), positions scaled as in the cost.

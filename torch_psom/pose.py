@@ -20,6 +20,11 @@ POSE_DIM = 9
 def frame_to_vector(T: Tensor) -> Tensor:
     """``T: (..., 4, 4)`` -> pose vectors ``(..., 9)``: ``(t, R[:, 1], R[:, 2])``."""
     check_tensor("T", T, ("...", 4, 4))
+    return pose_vectors(T)
+
+
+def pose_vectors(T: Tensor) -> Tensor:
+    """:func:`frame_to_vector` without the input check (no host sync: for compiled code)."""
     return torch.cat([T[..., :3, 3], T[..., :3, 1], T[..., :3, 2]], -1)
 
 
@@ -30,6 +35,11 @@ def vector_to_frame(v: Tensor) -> Tensor:
     (the first column by cross product) is normalised, and ``y = z x x`` restores orthogonality.
     """
     check_tensor("v", v, ("...", POSE_DIM))
+    return pose_frames(v)
+
+
+def pose_frames(v: Tensor) -> Tensor:
+    """:func:`vector_to_frame` without the input check (no host sync: for compiled code)."""
     t, y, z = v[..., :3], v[..., 3:6], v[..., 6:9]
     z = torch.nn.functional.normalize(z, dim=-1)
     x = torch.nn.functional.normalize(torch.linalg.cross(y, z, dim=-1), dim=-1)

@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any, TypedDict
+from typing import Any, NamedTuple, TypedDict
 
 import torch
 from torch import Tensor
@@ -149,8 +149,40 @@ def _free_step(JtJ: Tensor, g: Tensor, blocked: Tensor, damping: Tensor) -> tupl
     coupled = (free[:, :, None] & free[:, None, :]).to(JtJ.dtype)
     # Blocked variables: an identity row; g is zero there (projected), so h is too.
     A = JtJ * coupled + torch.diag_embed(torch.where(free, damping[:, None] * scale, 1.0))
+    if torch.compiler.is_compiling():
+        return _unrolled_cholesky_solve(A, -g)
     L, info = torch.linalg.cholesky_ex(A)
     return torch.cholesky_solve(-g[..., None], L)[..., 0], info
+
+
+def _unrolled_cholesky_solve(A: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+    """``A^-1 b`` by Cholesky for small symmetric ``A (B, m, m)``, ``b (B, m)``, written as
+    elementwise operations on ``(B,)`` columns: compiled code fuses them into one loop, where
+    LAPACK's factorisation is a call per matrix outside the compiled kernel. Returns ``x (B, m)``
+    and ``info (B,)``, nonzero where ``A`` is not positive definite, as ``cholesky_ex``'s."""
+    m = A.shape[-1]
+    L = [[A[:, i, j] for j in range(i + 1)] for i in range(m)]  # the lower triangle, by rows
+    pivots = []
+    for j in range(m):
+        for k in range(j):
+            L[j][j] = L[j][j] - L[j][k] * L[j][k]
+        pivots.append(L[j][j])
+        L[j][j] = L[j][j].sqrt()
+        for i in range(j + 1, m):
+            for k in range(j):
+                L[i][j] = L[i][j] - L[i][k] * L[j][k]
+            L[i][j] = L[i][j] / L[j][j]
+    y = [b[:, i] for i in range(m)]
+    for i in range(m):  # L y = b
+        for k in range(i):
+            y[i] = y[i] - L[i][k] * y[k]
+        y[i] = y[i] / L[i][i]
+    for i in reversed(range(m)):  # L^T x = y, in place
+        for k in range(i + 1, m):
+            y[i] = y[i] - L[k][i] * y[k]
+        y[i] = y[i] / L[i][i]
+    info = (~(torch.stack(pivots, -1) > 0)).any(-1).long()  # a nonpositive (or NaN) pivot
+    return torch.stack(y, -1), info
 
 
 def _box(bound: Tensor | None, fill: float, B: int, m: int, like: Tensor, name: str) -> Tensor:
@@ -160,6 +192,151 @@ def _box(bound: Tensor | None, fill: float, B: int, m: int, like: Tensor, name: 
     if bound.shape not in ((m,), (B, m)):
         raise ValueError(f"{name}: expected shape ({m},) or ({B}, {m}), got {tuple(bound.shape)}")
     return bound.to(like).expand(B, m)
+
+
+class Rules(NamedTuple):
+    """The scalar settings of an iteration (see :func:`levenberg_marquardt`)."""
+
+    gradient_tolerance: float = 1e-12
+    step_tolerance: float = 1e-12
+    reduction_tolerance: float = 0.0
+    damping_range: tuple[float, float] = (1e-15, 1e15)
+
+
+class Limits(NamedTuple):
+    """Per-problem constants of a solve, ``(b, m)`` or ``(b,)``: the box, the cost floor, the
+    residual norm of that floor, and the cost below which the reduction test is off."""
+
+    lower: Tensor
+    upper: Tensor
+    tolerance: Tensor
+    rounding: Tensor
+    slow: Tensor
+
+
+class Iterate(NamedTuple):
+    """The solver's state per problem: ``x (b, m)``, ``r (b, d)``, ``J (b, d, m)``, the cost,
+    the projected gradient ``g (b, m)`` and its blocked components, its norm, the damping,
+    Nielsen's ``nu``, the iterations done and the :class:`Status` (``(b,)`` each)."""
+
+    x: Tensor
+    r: Tensor
+    J: Tensor
+    cost: Tensor
+    g: Tensor
+    blocked: Tensor
+    grad_norm: Tensor
+    damping: Tensor
+    nu: Tensor
+    iterations: Tensor
+    status: Tensor
+
+
+def lm_start(
+    residual_fn: ResidualFn,
+    x0: Tensor,
+    lower: Tensor,
+    upper: Tensor,
+    cost_tolerance: float | Tensor,
+    reduction_floor: float | Tensor,
+    initial_damping: float | Tensor,
+    rules: Rules,
+) -> tuple[Iterate, Limits]:
+    """The state at ``x0 (b, m)`` clamped into the box ``lower, upper: (b, m)``, and the
+    problems' constants; ``cost_tolerance``, ``reduction_floor`` and ``initial_damping`` are
+    floats or ``(b,)``. Pure tensor code (it is part of compiled solves)."""
+    B = x0.shape[0]
+    dtype, device = x0.dtype, x0.device
+    x = torch.minimum(torch.maximum(x0, lower), upper)
+    r, J = residual_fn(x, torch.arange(B, device=device))  # (B, d), (B, d, m): read only
+    cost = 0.5 * r.square().sum(-1)
+    g, blocked = _projected_gradient(J, r, x, lower, upper)
+    grad_norm = g.norm(dim=-1)
+    tolerance = torch.as_tensor(cost_tolerance, dtype=dtype, device=device).expand(B)
+    slow = torch.as_tensor(reduction_floor, dtype=dtype, device=device).expand(B)
+    floor, ceiling = rules.damping_range
+    damping = torch.as_tensor(initial_damping, dtype=dtype, device=device)
+    damping = damping.clamp(floor, ceiling).expand(B).clone()
+    status = torch.where(cost <= tolerance, int(Status.COST), int(Status.RUNNING))
+    status = torch.where(grad_norm <= rules.gradient_tolerance, int(Status.GRADIENT), status)
+    status = status.masked_fill(~torch.isfinite(cost), int(Status.STALLED))
+    state = Iterate(
+        x, r, J, cost, g, blocked, grad_norm, damping, torch.full_like(cost, 2.0),
+        torch.zeros(B, dtype=torch.long, device=device), status,
+    )  # fmt: skip
+    # The residual norm of rounding noise.
+    return state, Limits(lower, upper, tolerance, (2 * tolerance).sqrt(), slow)
+
+
+def lm_step(
+    residual_fn: ResidualFn, state: Iterate, limits: Limits, index: Tensor, rules: Rules
+) -> Iterate:
+    """One iteration for the problems ``index (b,)`` of the batch; problems that have stopped
+    are left as they are, so any number of iterations past a problem's stop change nothing.
+    Pure tensor code, no host sync (it is part of compiled solves)."""
+    x, r, J, cost, g, blocked, grad_norm, damping, nu, iterations, status = state
+    lo, hi, tolerance, rounding, slow = limits
+    floor, ceiling = rules.damping_range
+    tiny, eps = torch.finfo(x.dtype).tiny, torch.finfo(x.dtype).eps
+    running = status == int(Status.RUNNING)
+    JtJ = torch.bmm(J.mT, J)  # (b, m, m)
+    h, info = _free_step(JtJ, g, blocked, damping)
+    x_free = x + h
+    x_trial = torch.minimum(torch.maximum(x_free, lo), hi)
+    # The box cut the step: its forecast is not the model's.
+    projected = (x_trial != x_free).any(-1)
+    h = x_trial - x
+    r_trial, J_trial = residual_fn(x_trial, index)
+    cost_trial = 0.5 * r_trial.square().sum(-1)
+    # The decrease the Gauss-Newton model predicts for the step taken (h is zero on the
+    # blocked variables, so the full J^T J gives the free-variable model).
+    predicted = -(g * h).sum(-1) - 0.5 * torch.bmm(J, h[..., None]).square().sum((-2, -1))
+    decrease = cost - cost_trial
+    rho = decrease / predicted.clamp_min(tiny)
+    # Below the cost's resolution, the model's own forecast for a step taken at a damping
+    # that has not grown since the last accepted step (or the start) says no step can gain.
+    resolution = 4 * eps * cost + rounding * r.norm(dim=-1)
+    exhausted = (nu == 2.0) & ~projected & (predicted <= resolution)
+    good = (rho > 1e-4) | (cost_trial <= tolerance)
+    accept = running & (info == 0) & torch.isfinite(cost_trial) & good
+
+    # Nielsen's rule, but a step the model predicts well (rho near 1) cuts the damping
+    # tenfold: near a solution the steps become Gauss-Newton's at once.
+    shrink = torch.where(rho > 0.9, 0.1, torch.clamp(1 - (2 * rho - 1) ** 3, min=1 / 3))
+    grown = torch.where(accept, damping * shrink, damping * nu).clamp(floor, ceiling)
+    damping = torch.where(running, grown, damping)
+    nu = torch.where(accept, 2.0, torch.where(running, 2 * nu, nu))
+
+    step = rules.step_tolerance
+    step_small = h.norm(dim=-1) <= step * (x.norm(dim=-1) + step)
+    a = accept[:, None]
+    x = torch.where(a, x_trial, x)
+    r = torch.where(a, r_trial, r)
+    J = torch.where(a[..., None], J_trial, J)
+    cost = torch.where(accept, cost_trial, cost)
+    g, blocked = _projected_gradient(J, r, x, lo, hi)
+    grad_norm = g.norm(dim=-1)
+    iterations = iterations + running
+
+    # Why a running problem stops; rejected steps never converge.
+    flat = accept & (decrease <= rules.reduction_tolerance * (cost + decrease)) & (cost > slow)
+    at_cost = (cost <= tolerance) | flat | exhausted
+    stalled = ~accept & ~exhausted & (damping >= ceiling)
+    stopped = torch.where(
+        at_cost,
+        int(Status.COST),
+        torch.where(
+            grad_norm <= rules.gradient_tolerance,
+            int(Status.GRADIENT),
+            torch.where(
+                accept & step_small,
+                int(Status.STEP),
+                torch.where(stalled, int(Status.STALLED), int(Status.RUNNING)),
+            ),
+        ),
+    )
+    status = torch.where(running, stopped, status)
+    return Iterate(x, r, J, cost, g, blocked, grad_norm, damping, nu, iterations, status)
 
 
 def levenberg_marquardt(
@@ -223,131 +400,54 @@ def levenberg_marquardt(
     """
     x0 = check_tensor("x0", x0, (None, None))
     B, m = x0.shape
-    device, dtype = x0.device, x0.dtype
+    rules = Rules(gradient_tolerance, step_tolerance, reduction_tolerance, damping_range)
     lo = _box(lower, float("-inf"), B, m, x0, "lower")
     hi = _box(upper, float("inf"), B, m, x0, "upper")
-    everyone = torch.arange(B, device=device)
-    x = torch.minimum(torch.maximum(x0, lo), hi)
-    r, J = residual_fn(x, everyone)  # (B, d), (B, d, m): read only
-    cost = 0.5 * r.square().sum(-1)
-    g, blocked = _projected_gradient(J, r, x, lo, hi)
-    grad_norm = g.norm(dim=-1)
-    tolerance = torch.as_tensor(cost_tolerance, dtype=dtype, device=device).expand(B)
-    slow = torch.as_tensor(reduction_floor, dtype=dtype, device=device).expand(B)
-    rounding = (2 * tolerance).sqrt()  # the residual norm of rounding noise
-    floor, ceiling = damping_range
-    damping = torch.full_like(cost, min(max(initial_damping, floor), ceiling))
-    nu = torch.full_like(cost, 2.0)
-    iterations = torch.zeros(B, dtype=torch.long, device=device)
-    status = torch.where(cost <= tolerance, Status.COST, Status.RUNNING)
-    status = torch.where(grad_norm <= gradient_tolerance, Status.GRADIENT, status)
-    status = status.masked_fill(~torch.isfinite(cost), Status.STALLED)
-    out = LMResult(x.clone(), cost.clone(), grad_norm.clone(), iterations.clone(), status.clone())
+    state, limits = lm_start(
+        residual_fn, x0, lo, hi, cost_tolerance, reduction_floor, initial_damping, rules
+    )
+    out = LMResult(*(t.clone() for t in (state.x, state.cost, state.grad_norm,
+                                         state.iterations, state.status)))  # fmt: skip
 
     # The working set: rows `index` of the batch, with their own copies of the state.
-    index = everyone
-    tiny, eps = torch.finfo(dtype).tiny, torch.finfo(dtype).eps
+    index = torch.arange(B, device=x0.device)
     for iteration in range(max_iterations):
         # A small working set is checked every iteration: there a sync costs less than an
         # iteration of problems that have stopped.
         if iteration % compact_every == 0 or index.numel() <= _SMALL:
-            keep = torch.nonzero(status == Status.RUNNING).squeeze(1)  # the only host sync
+            keep = torch.nonzero(state.status == Status.RUNNING).squeeze(1)  # the only host sync
             if keep.numel() == 0:
                 break
             if keep.numel() < index.numel():
-                _write(out, index, x, cost, grad_norm, iterations, status)
+                _write(out, index, state)
                 index = index[keep]
-                x, r, J, cost, g = x[keep], r[keep], J[keep], cost[keep], g[keep]
-                grad_norm, blocked, lo, hi = grad_norm[keep], blocked[keep], lo[keep], hi[keep]
-                tolerance, rounding, slow = tolerance[keep], rounding[keep], slow[keep]
-                damping, nu = damping[keep], nu[keep]
-                iterations, status = iterations[keep], status[keep]
-        running = status == Status.RUNNING
-        JtJ = torch.bmm(J.mT, J)  # (b, m, m)
-        h, info = _free_step(JtJ, g, blocked, damping)
-        x_free = x + h
-        x_trial = torch.minimum(torch.maximum(x_free, lo), hi)
-        # The box cut the step: its forecast is not the model's.
-        projected = (x_trial != x_free).any(-1)
-        h = x_trial - x
-        r_trial, J_trial = residual_fn(x_trial, index)
-        cost_trial = 0.5 * r_trial.square().sum(-1)
-        # The decrease the Gauss-Newton model predicts for the step taken (h is zero on the
-        # blocked variables, so the full J^T J gives the free-variable model).
-        predicted = -(g * h).sum(-1) - 0.5 * torch.bmm(J, h[..., None]).square().sum((-2, -1))
-        decrease = cost - cost_trial
-        rho = decrease / predicted.clamp_min(tiny)
-        # Below the cost's resolution, the model's own forecast for a step taken at a damping
-        # that has not grown since the last accepted step (or the start) says no step can gain.
-        resolution = 4 * eps * cost + rounding * r.norm(dim=-1)
-        exhausted = (nu == 2.0) & ~projected & (predicted <= resolution)
-        good = (rho > 1e-4) | (cost_trial <= tolerance)
-        accept = running & (info == 0) & torch.isfinite(cost_trial) & good
-
-        # Nielsen's rule, but a step the model predicts well (rho near 1) cuts the damping
-        # tenfold: near a solution the steps become Gauss-Newton's at once.
-        shrink = torch.where(rho > 0.9, 0.1, torch.clamp(1 - (2 * rho - 1) ** 3, min=1 / 3))
-        grown = torch.where(accept, damping * shrink, damping * nu).clamp(floor, ceiling)
-        damping = torch.where(running, grown, damping)
-        nu = torch.where(accept, 2.0, torch.where(running, 2 * nu, nu))
-
-        step_small = h.norm(dim=-1) <= step_tolerance * (x.norm(dim=-1) + step_tolerance)
-        a = accept[:, None]
-        x = torch.where(a, x_trial, x)
-        r = torch.where(a, r_trial, r)
-        J = torch.where(a[..., None], J_trial, J)
-        cost = torch.where(accept, cost_trial, cost)
-        g, blocked = _projected_gradient(J, r, x, lo, hi)
-        grad_norm = g.norm(dim=-1)
-        iterations = iterations + running
-
-        # Why a running problem stops; rejected steps never converge.
-        flat = accept & (decrease <= reduction_tolerance * (cost + decrease)) & (cost > slow)
-        at_cost = (cost <= tolerance) | flat | exhausted
-        stalled = ~accept & ~exhausted & (damping >= ceiling)
-        stopped = torch.where(
-            at_cost,
-            Status.COST,
-            torch.where(
-                grad_norm <= gradient_tolerance,
-                Status.GRADIENT,
-                torch.where(
-                    accept & step_small,
-                    Status.STEP,
-                    torch.where(stalled, Status.STALLED, Status.RUNNING),
-                ),
-            ),
-        )
-        status = torch.where(running, stopped, status)
-
+                state = Iterate(*(t[keep] for t in state))
+                limits = Limits(*(t[keep] for t in limits))
+        state = lm_step(residual_fn, state, limits, index, rules)
         if callback is not None:
-            _write(out, index, x, cost, grad_norm, iterations, status)
-            full_damping = torch.zeros_like(out.cost).index_put_((index,), damping)
+            _write(out, index, state)
+            full_damping = torch.zeros_like(out.cost).index_put_((index,), state.damping)
             callback(
                 LMState(out.x, out.cost, out.grad_norm, full_damping,
                         out.status == Status.RUNNING, out.iterations),
                 iteration,
             )  # fmt: skip
-    status = status.masked_fill(status == Status.RUNNING, Status.MAX_ITERATIONS)
-    _write(out, index, x, cost, grad_norm, iterations, status)
+    _write(out, index, state._replace(status=finished(state.status)))
     return out
 
 
-def _write(
-    out: LMResult,
-    index: Tensor,
-    x: Tensor,
-    cost: Tensor,
-    grad_norm: Tensor,
-    iterations: Tensor,
-    status: Tensor,
-) -> None:
+def finished(status: Tensor) -> Tensor:
+    """``status (b,)`` with the problems still running marked ``MAX_ITERATIONS``."""
+    return status.masked_fill(status == Status.RUNNING, int(Status.MAX_ITERATIONS))
+
+
+def _write(out: LMResult, index: Tensor, state: Iterate) -> None:
     """Copy the working set's state into rows ``index`` of the full-batch result."""
-    out.x[index] = x
-    out.cost[index] = cost
-    out.grad_norm[index] = grad_norm
-    out.iterations[index] = iterations
-    out.status[index] = status
+    out.x[index] = state.x
+    out.cost[index] = state.cost
+    out.grad_norm[index] = state.grad_norm
+    out.iterations[index] = state.iterations
+    out.status[index] = state.status
 
 
 # (problems (r,) long, count) -> (starting points (r, count', m), best first, count' <= count;

@@ -1,0 +1,166 @@
+"""The compiled small-batch solve (``compile_solver``): the eager solve's answers to rounding,
+its flags exactly; unsettled targets handed to the eager multistart; targets checked inside the
+graph; a clean fallback when compiling fails."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+import torch_psom.ik
+from torch_psom import CompositeIK, plan
+from torch_psom.experiments import draw_targets, learn
+from torch_psom.ik import IKResult, IKStatus
+from torch_psom.virtual import VirtualSplit
+
+FLAGS = ("converged", "status", "restarted")
+
+
+def has_cpp_compiler() -> bool:
+    """Whether inductor finds the C++ compiler its CPU kernels need."""
+    try:
+        from torch._inductor.cpp_builder import get_cpp_compiler
+
+        get_cpp_compiler()
+    except Exception:  # whatever it raises, there is none
+        return False
+    return True
+
+
+def near(joints: torch.Tensor, seed: int, step: float = 0.01) -> torch.Tensor:
+    """``joints`` moved by ``+-step`` per joint."""
+    g = torch.Generator().manual_seed(seed)
+    return joints + step * (2 * torch.randint(0, 2, joints.shape, generator=g) - 1)
+
+
+def assert_same(compiled: IKResult, eager: IKResult, iterations: bool = True) -> None:
+    """The same answers to rounding, the same flags, and the same iteration counts; or (not
+    ``iterations``) at least as many: a target the compiled first start leaves unsettled is
+    solved again eagerly, and its count includes the compiled start's."""
+    torch.testing.assert_close(compiled.joints, eager.joints, rtol=0, atol=1e-12)
+    torch.testing.assert_close(compiled.residual, eager.residual, rtol=0, atol=1e-14)
+    torch.testing.assert_close(compiled.position_mm, eager.position_mm, rtol=0, atol=1e-10)
+    torch.testing.assert_close(compiled.tolerance, eager.tolerance, rtol=1e-12, atol=0)
+    for name in FLAGS:
+        assert torch.equal(getattr(compiled, name), getattr(eager, name)), name
+    if iterations:
+        assert torch.equal(compiled.iterations, eager.iterations)
+    else:
+        assert bool((compiled.iterations >= eager.iterations).all())
+
+
+@pytest.fixture(scope="module")
+def puma_64(puma) -> CompositeIK:
+    return learn("composite", puma, 4)
+
+
+def eager_backend(model: torch_psom.ik._LearnedIK, compiled: object) -> object:
+    """``torch.compile`` without inductor: dynamo traces the whole graph (fullgraph) in a second,
+    so the logic around it is tested without a C++ build per case."""
+    block = model._block(compiled.iterations)  # type: ignore[attr-defined]
+    return torch.compile(block, backend="eager", fullgraph=True, dynamic=False)
+
+
+@pytest.fixture
+def traced(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(torch_psom.ik, "_compile", eager_backend)
+
+
+@pytest.mark.skipif(not has_cpp_compiler(), reason="no C++ compiler for inductor")
+def test_compiled_solves_match_eager_ones_warm_and_cold(puma, puma_64) -> None:
+    """The real thing: inductor's C++ kernel at batch 1, one target at a time."""
+    model = copy.deepcopy(puma_64)
+    joints, targets = draw_targets(puma, 12, seed=21)
+    starts = near(joints, seed=22)
+    eager_warm = [model.solve(t, initial=x) for t, x in zip(targets, starts, strict=True)]
+    eager_cold = [model.solve(t) for t in targets]
+    assert model.compile_solver() is model and model._compiled is not None
+    for t, x, e in zip(targets, starts, eager_warm, strict=True):
+        assert_same(model.solve(t, initial=x), e)
+    for t, e in zip(targets, eager_cold, strict=True):
+        assert_same(model.solve(t), e, iterations=False)
+    assert model._compiled is not None  # nothing failed on the way
+
+
+def test_a_small_batch_is_padded_and_its_hard_targets_solved_eagerly(puma, puma_64, traced) -> None:
+    model = copy.deepcopy(puma_64).compile_solver(max_batch=4)
+    joints, targets = draw_targets(puma, 3, seed=23)
+    far = targets.clone()
+    far[0, :3, 3] *= 3.0  # out of reach: proven by the start search, a short eager solve
+    starts = near(joints, seed=24)
+    starts[1] = joints[1] + 1.0  # far from its solution: the block cannot settle it
+    for batch, initial in ((far, None), (targets, starts), (targets[:2], starts[:2])):
+        compiled = model.solve(batch, initial=initial)
+        model._compiled, kept = None, model._compiled
+        eager = model.solve(batch, initial=initial)
+        model._compiled = kept
+        assert_same(compiled, eager, iterations=False)
+    assert model.solve(far).status[0] == IKStatus.UNREACHABLE
+    # Larger batches than max_batch are solved eagerly, the same way.
+    assert_same(model.solve(targets.repeat(2, 1, 1)), model.solve(targets.repeat(2, 1, 1)))
+
+
+def test_the_graph_checks_the_targets_as_the_eager_solve_does(puma, puma_64, traced) -> None:
+    model = copy.deepcopy(puma_64).compile_solver()
+    joints, targets = draw_targets(puma, 1, seed=25)
+    nan = targets.clone()
+    nan[0, 0, 3] = float("nan")
+    skewed = targets.clone()
+    skewed[0, :3, 0] *= 1.01
+    bottom = targets.clone()
+    bottom[0, 3, 0] = 0.5
+    for bad, message in ((nan, "finite"), (skewed, "rotations"), (bottom, "bottom rows")):
+        for initial in (None, joints):
+            with pytest.raises(ValueError, match=f"targets: expected {message}"):
+                model.solve(bad, initial=initial)
+
+
+def test_a_failing_compiler_warns_once_and_the_model_solves_eagerly(
+    puma, puma_64, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def no_toolchain(*args: object, **kwargs: object) -> object:
+        def fail(*args: object) -> None:
+            raise RuntimeError("Compiler: cc is not found\nmore detail")
+
+        return fail
+
+    monkeypatch.setattr(torch, "compile", no_toolchain)
+    model = copy.deepcopy(puma_64)
+    with pytest.warns(RuntimeWarning, match="compiled solve failed .*cc is not found.*eagerly"):
+        model.compile_solver(max_batch=4)
+    assert model._compiled is None
+    _, targets = draw_targets(puma, 2, seed=26)
+    assert_same(model.solve(targets), puma_64.solve(targets))
+
+
+def test_a_changed_model_is_compiled_again(puma, traced) -> None:
+    model = learn("composite", puma, 3).compile_solver()
+    joints, targets = draw_targets(puma, 1, seed=27)
+    before = model._cached("compiled 8", lambda: None)
+    deformed = puma.perturbed(seed=2)
+    moves = plan.paired_grid(puma.joint_ranges, 3, 3)
+    end, mid = VirtualSplit(deformed, 3).measure(moves)
+    model.update(moves, end, mid, forget=0.0)
+    compiled = model.solve(targets, initial=joints)
+    assert model._cached("compiled 8", lambda: None) is not before
+    model._compiled = None
+    assert_same(compiled, model.solve(targets, initial=joints))
+
+
+def test_compile_solver_checks_its_arguments(puma, puma_64) -> None:
+    model = copy.deepcopy(puma_64)
+    with pytest.raises(TypeError, match="max_batch: expected an int"):
+        model.compile_solver(max_batch=1.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="iterations: expected an int >= 1"):
+        model.compile_solver(iterations=0)
+    assert model.compile_solver(max_batch=0)._compiled is None
+    grid = plan.paired_grid(puma.joint_ranges, 3, 3)
+    end, mid = VirtualSplit(puma, 3).measure(grid)
+    payload = torch.cat([torch.zeros(27), torch.ones(27)]).double()  # the grid twice
+    with_context = CompositeIK.fit(
+        grid.repeat(2, 1), end.repeat(2, 1, 1), mid.repeat(2, 1, 1), k=3, context=payload
+    )
+    with pytest.raises(ValueError, match="context inputs solves eagerly"):
+        with_context.compile_solver()
