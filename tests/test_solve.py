@@ -3,7 +3,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torch_psom.solve import LMState, Status, levenberg_marquardt, multistart
+from torch_psom.solve import (
+    LMState,
+    Status,
+    _unrolled_cholesky_solve,
+    levenberg_marquardt,
+    multistart,
+)
 
 
 def rosenbrock(a: torch.Tensor, b: torch.Tensor):
@@ -185,3 +191,15 @@ def test_multistart_skips_the_starts_not_worth_a_solve() -> None:
                                    cost_tolerance=torch.zeros(3, dtype=torch.float64))  # fmt: skip
     assert max(calls) == 3 and not bool(restarted.any())  # only the first round ran
     torch.testing.assert_close(result.x, torch.full((3, 1), 2.0, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("m", [1, 6, 7])
+def test_the_unrolled_cholesky_of_compiled_solves_is_lapacks(m: int, generator) -> None:
+    M = torch.randn(5, m, m, generator=generator, dtype=torch.float64)
+    A = M @ M.mT + 0.1 * torch.eye(m, dtype=torch.float64)
+    b = torch.randn(5, m, generator=generator, dtype=torch.float64)
+    A[3] = -A[3]  # not positive definite: flagged as cholesky_ex flags it
+    x, info = _unrolled_cholesky_solve(A, b)
+    assert torch.equal(info, torch.linalg.cholesky_ex(A).info.clamp(max=1))
+    ok = info == 0
+    torch.testing.assert_close(x[ok], torch.linalg.solve(A[ok], b[ok]), rtol=1e-10, atol=1e-12)
