@@ -196,34 +196,51 @@ def _warm_pk(
 def speed_table(repeats: int) -> None:
     """Issue 13's ratios against pytorch-kinematics' PseudoInverseIK on the exact PUMA model,
     the same targets, this run: throughput at batch 10^4, and batch-1 latency cold (the start
-    search included) and warm-started from joints 0.01 rad (per joint) from a solution. With
-    the machine's thread count and load; ours on CUDA where a GPU is present."""
+    search included) and warm-started from joints 0.01 rad (per joint) from a solution, eager
+    and through the compiled small-batch solve (``compile_solver``). With the machine's thread
+    count and load; ours on CUDA where a GPU is present."""
     cpu = torch.device("cpu")
     robot = load("puma560")
     model = learn("composite", robot, 8)
     joints, targets = draw_targets(robot, 10_000, seed=1)
     g = torch.Generator().manual_seed(2)
     few, near = (
-        targets[:20],
-        joints[:20] + 0.01 * (2 * torch.randint(0, 2, (20, 6), generator=g) - 1),
+        targets[:40],
+        joints[:40] + 0.01 * (2 * torch.randint(0, 2, (40, 6), generator=g) - 1),
     )
     model.solve(targets[:10])  # one-time costs of a process's first solve
+
+    def warm(t: torch.Tensor, j: torch.Tensor) -> object:
+        return model.solve(t, initial=j)
+
+    ours = {
+        "throughput": 10_000 / median_seconds(partial(model.solve, targets), cpu, repeats),
+        "cold": _one_by_one(model.solve, few),
+        "warm": _one_by_one(warm, few, near),
+    }
+    eager = [model.solve(targets), model.solve(few), model.solve(few, initial=near)]
+    start = time.perf_counter()
+    model.compile_solver()
+    print(f"compile_solver(): {time.perf_counter() - start:.1f} s")
+    ours["cold, compiled"] = _one_by_one(model.solve, few)
+    ours["warm, compiled"] = _one_by_one(warm, few, near)
+    compiled = [
+        torch.cat([model.solve(t[None]).joints for t in few]),
+        torch.cat([warm(t[None], j[None]).joints for t, j in zip(few, near, strict=True)]),
+    ]
     load1, load5, _ = os.getloadavg()
     print(
         f"threads {torch.get_num_threads()}, load average {load1:.2f} (1 min) {load5:.2f} (5 min)"
     )
-    ours = {
-        "throughput": 10_000 / median_seconds(partial(model.solve, targets), cpu, repeats),
-        "cold": _one_by_one(model.solve, few),
-        "warm": _one_by_one(lambda t, j: model.solve(t, initial=j), few, near),
-    }
-    checks = [model.solve(targets), model.solve(few), model.solve(few, initial=near)]
     for name, result, goal in zip(
-        ("10^4", "cold", "warm"), checks, (targets, few, few), strict=True
+        ("10^4", "cold", "warm"), eager, (targets, few, few), strict=True
     ):
         error = position_error_mm(goal, robot.fk(result.joints))
         print(f"ours, {name}: converged {100 * result.converged.double().mean():.2f} %, "
               f"max error {error.max():.2e} mm")  # fmt: skip
+    for name, found, result in zip(("cold", "warm"), compiled, eager[1:], strict=True):
+        print(f"ours compiled, {name}, one by one: max joint difference from the eager batch "
+              f"{(found - result.joints).abs().max():.1e} rad")  # fmt: skip
     theirs = {}
     for name, options in PK_CONFIGS.items():
         everything = partial(pseudo_inverse_ik, robot, targets, **options)
@@ -233,23 +250,27 @@ def speed_table(repeats: int) -> None:
             # Warm: started from the same joints as ours, that one start only.
             "warm": _one_by_one(partial(_warm_pk, robot, options), few, near),
         }
-    head = f"{'figure':44s} {'ours':>12s}" + "".join(f" {n:>14s} {'ratio':>6s}" for n in theirs)
+    head = f"{'figure':46s} {'ours':>10s}" + "".join(f" {n:>14s} {'ratio':>6s}" for n in theirs)
     print(head + f" {'must reach':>10s}")
     rows = (
-        ("batch 10^4 throughput (solves/s)", "throughput"),
-        ("batch 1, cold (ms)", "cold"),
-        ("batch 1, warm from 0.01 rad (ms, both warm)", "warm"),
+        ("batch 10^4 throughput (solves/s)", "throughput", "throughput"),
+        ("batch 1, cold (ms), eager", "cold", "cold"),
+        ("batch 1, cold (ms), compiled", "cold, compiled", "cold"),
+        ("batch 1, warm from 0.01 rad (ms), eager", "warm", "warm"),
+        ("batch 1, warm from 0.01 rad (ms), compiled", "warm, compiled", "warm"),
     )
-    for label, figure in rows:
-        value, rate = ours[figure], figure == "throughput"
-        line = f"{label:44s} " + (f"{value:12.0f}" if rate else f"{1e3 * value:12.3f}")
+    for label, ours_key, figure in rows:
+        value, rate = ours[ours_key], figure == "throughput"
+        line = f"{label:46s} " + (f"{value:10.0f}" if rate else f"{1e3 * value:10.3f}")
         for numbers in theirs.values():
             ratio = value / numbers[figure] if rate else numbers[figure] / value
             shown = numbers[figure] if rate else 1e3 * numbers[figure]
             line += f" {shown:14.3f} {ratio:5.1f}x"
-        print(line + f" {SPEED_TARGETS[figure]:9.0f}x")
-    cold_over_warm = theirs["pk defaults"]["cold"] / ours["warm"]
-    print(f"(pk defaults cold / ours warm, as issue 13's table reads: {cold_over_warm:.1f}x)")
+        goal = "" if ours_key in ("cold", "warm") else f"{SPEED_TARGETS[figure]:9.0f}x"
+        print(line + f" {goal:>10s}")
+    cold_over_warm = theirs["pk defaults"]["cold"] / ours["warm, compiled"]
+    print(f"(pk defaults cold / ours compiled warm, as issue 13's table reads: "
+          f"{cold_over_warm:.1f}x)")  # fmt: skip
     if torch.cuda.is_available():
         gpu = model.to("cuda")
         on_gpu = targets.to("cuda")
@@ -402,6 +423,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--memory", nargs=2, metavar=("METHOD", "Q"), help=argparse.SUPPRESS)
     parser.add_argument("--skip-baselines", action="store_true")
+    parser.add_argument("--speed", action="store_true", help="issue 13's speed table only")
     args = parser.parse_args()
     torch.manual_seed(0)
     if args.memory:
@@ -411,6 +433,9 @@ def main() -> None:
     names = [args.device] if args.device else ["cpu"] + ["cuda"] * torch.cuda.is_available()
 
     print(f"$ {' '.join(sys.argv)}")
+    if args.speed:
+        speed_table(args.repeats)
+        return
     for device in map(torch.device, names):
         print(f"torch {torch.__version__}, device {device}, {torch.get_num_threads()} threads")
         print(f"best_match, 10^5 queries x 10^4 nodes, d=12: {best_match_memory(device)}")

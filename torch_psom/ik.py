@@ -590,6 +590,10 @@ class _LearnedIK(nn.Module):
     ) -> IKResult:
         """Joint values that reach each target frame.
 
+        After :meth:`compile_solver`, a batch of up to its ``max_batch`` targets without
+        ``posture`` or ``trace`` (and, for an arm of more than 6 joints, without ``initial``)
+        starts in the compiled graph; the answers are the eager solve's.
+
         Args:
             targets: ``(..., 4, 4)`` desired end-effector frames (one ``(4, 4)`` frame is a
                 batch of one), in the model's dtype and device.
