@@ -225,8 +225,8 @@ def speed_table(repeats: int) -> None:
     ours["cold, compiled"] = _one_by_one(model.solve, few)
     ours["warm, compiled"] = _one_by_one(warm, few, near)
     compiled = [
-        torch.cat([model.solve(t[None]).joints for t in few]),
-        torch.cat([warm(t[None], j[None]).joints for t, j in zip(few, near, strict=True)]),
+        [model.solve(t[None]) for t in few],
+        [warm(t[None], j[None]) for t, j in zip(few, near, strict=True)],
     ]
     load1, load5, _ = os.getloadavg()
     print(
@@ -239,8 +239,14 @@ def speed_table(repeats: int) -> None:
         print(f"ours, {name}: converged {100 * result.converged.double().mean():.2f} %, "
               f"max error {error.max():.2e} mm")  # fmt: skip
     for name, found, result in zip(("cold", "warm"), compiled, eager[1:], strict=True):
+        joints_found = torch.cat([r.joints for r in found])
+        flags = all(
+            torch.equal(torch.cat([getattr(r, f) for r in found]), getattr(result, f))
+            for f in ("converged", "status", "restarted")
+        )
         print(f"ours compiled, {name}, one by one: max joint difference from the eager batch "
-              f"{(found - result.joints).abs().max():.1e} rad")  # fmt: skip
+              f"{(joints_found - result.joints).abs().max():.1e} rad, "
+              f"same converged/status/restarted flags: {flags}")  # fmt: skip
     theirs = {}
     for name, options in PK_CONFIGS.items():
         everything = partial(pseudo_inverse_ik, robot, targets, **options)
@@ -272,11 +278,14 @@ def speed_table(repeats: int) -> None:
     print(f"(pk defaults cold / ours compiled warm, as issue 13's table reads: "
           f"{cold_over_warm:.1f}x)")  # fmt: skip
     if torch.cuda.is_available():
-        gpu = model.to("cuda")
-        on_gpu = targets.to("cuda")
-        rate = 10_000 / median_seconds(partial(gpu.solve, on_gpu), torch.device("cuda"), repeats)
+        gpu = model.to("cuda").compile_solver(max_batch=0)  # eager first
+        on_gpu, cuda = targets.to("cuda"), torch.device("cuda")
+        rate = 10_000 / median_seconds(partial(gpu.solve, on_gpu), cuda, repeats)
+        eager_ms = 1e3 * _one_by_one(gpu.solve, on_gpu[:20])
+        gpu.compile_solver()
+        compiled_ms = 1e3 * _one_by_one(gpu.solve, on_gpu[:20])
         print(f"GPU ({torch.cuda.get_device_name()}): batch 10^4 {rate:.0f} solves/s, "
-              f"batch 1 cold {1e3 * _one_by_one(gpu.solve, on_gpu[:20]):.2f} ms")  # fmt: skip
+              f"batch 1 cold {eager_ms:.2f} ms eager, {compiled_ms:.2f} ms compiled")  # fmt: skip
     else:
         print("GPU: unmeasured (no CUDA device here)")
 

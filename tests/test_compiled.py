@@ -5,6 +5,7 @@ graph; a clean fallback when compiling fails."""
 from __future__ import annotations
 
 import copy
+import warnings
 
 import pytest
 import torch
@@ -56,16 +57,33 @@ def puma_64(puma) -> CompositeIK:
     return learn("composite", puma, 4)
 
 
-def eager_backend(model: torch_psom.ik._LearnedIK, compiled: object) -> object:
-    """``torch.compile`` without inductor: dynamo traces the whole graph (fullgraph) in a second,
-    so the logic around it is tested without a C++ build per case."""
-    block = model._block(compiled.iterations)  # type: ignore[attr-defined]
-    return torch.compile(block, backend="eager", fullgraph=True, dynamic=False)
+def eager(model: torch_psom.ik._LearnedIK, *args: object, **kwargs: object) -> IKResult:
+    """``model.solve`` with the compiled solve switched off for the call."""
+    kept, model._compiled = model._compiled, None
+    try:
+        return model.solve(*args, **kwargs)  # type: ignore[arg-type]
+    finally:
+        model._compiled = kept
 
 
 @pytest.fixture
-def traced(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(torch_psom.ik, "_compile", eager_backend)
+def graphs(monkeypatch: pytest.MonkeyPatch) -> list[torch.fx.GraphModule]:
+    """Compiles without inductor, recording each graph: dynamo traces the whole block
+    (fullgraph) in a second, so the logic around it is tested without a C++ build per case."""
+    compiled: list[torch.fx.GraphModule] = []
+
+    def record(gm: torch.fx.GraphModule, example_inputs: object) -> object:
+        compiled.append(gm)
+        return gm.forward
+
+    def trace(
+        model: torch_psom.ik._LearnedIK, solve: torch_psom.ik._CompiledSolve, device: object
+    ) -> object:
+        block = model._block(solve.iterations)
+        return torch.compile(block, backend=record, fullgraph=True, dynamic=False)
+
+    monkeypatch.setattr(torch_psom.ik, "_compile", trace)
+    return compiled
 
 
 @pytest.mark.skipif(not has_cpp_compiler(), reason="no C++ compiler for inductor")
@@ -81,29 +99,59 @@ def test_compiled_solves_match_eager_ones_warm_and_cold(puma, puma_64) -> None:
         assert_same(model.solve(t, initial=x), e)
     for t, e in zip(targets, eager_cold, strict=True):
         assert_same(model.solve(t), e, iterations=False)
+    # An update changes the tensors the graph reads, not the graph.
+    moves = plan.paired_grid(puma.joint_ranges, 4, 3)
+    end, mid = VirtualSplit(puma.perturbed(seed=2), 3).measure(moves)
+    model.update(moves, end, mid, forget=0.0)
+    for t, x in zip(targets[:4], starts[:4], strict=True):  # now far: most need restarts
+        assert_same(model.solve(t, initial=x), eager(model, t, initial=x), iterations=False)
     assert model._compiled is not None  # nothing failed on the way
 
 
-def test_a_small_batch_is_padded_and_its_hard_targets_solved_eagerly(puma, puma_64, traced) -> None:
-    model = copy.deepcopy(puma_64).compile_solver(max_batch=4)
+def test_a_small_batch_is_padded_and_its_hard_targets_solved_eagerly(puma, puma_64, graphs) -> None:
+    model = copy.deepcopy(puma_64).compile_solver(max_batch=3)
+    assert len(graphs) == 3  # batch sizes 1, 2 and 4
     joints, targets = draw_targets(puma, 3, seed=23)
     far = targets.clone()
     far[0, :3, 3] *= 3.0  # out of reach: proven by the start search, a short eager solve
     starts = near(joints, seed=24)
     starts[1] = joints[1] + 1.0  # far from its solution: the block cannot settle it
-    for batch, initial in ((far, None), (targets, starts), (targets[:2], starts[:2])):
-        compiled = model.solve(batch, initial=initial)
-        model._compiled, kept = None, model._compiled
-        eager = model.solve(batch, initial=initial)
-        model._compiled = kept
-        assert_same(compiled, eager, iterations=False)
+    for batch, initial in (
+        (far, None),
+        (targets, starts),
+        (targets[:2], starts[:2]),
+        (targets[:1], starts[0]),  # one (n,) start for all: an expanded, strided tensor
+        (targets.transpose(-1, -2).contiguous().transpose(-1, -2), None),  # another layout
+    ):
+        assert_same(model.solve(batch, initial=initial), eager(model, batch, initial=initial),
+                    iterations=False)  # fmt: skip
     assert model.solve(far).status[0] == IKStatus.UNREACHABLE
-    # Larger batches than max_batch are solved eagerly, the same way.
-    assert_same(model.solve(targets.repeat(2, 1, 1)), model.solve(targets.repeat(2, 1, 1)))
+    assert len(graphs) == 3 and model._compiled is not None  # no size or layout compiled again
+    # Larger batches than max_batch are solved eagerly.
+    assert_same(model.solve(targets.repeat(2, 1, 1)), eager(model, targets.repeat(2, 1, 1)))
+    assert len(graphs) == 3
 
 
-def test_the_graph_checks_the_targets_as_the_eager_solve_does(puma, puma_64, traced) -> None:
+def test_a_seven_joint_arm_compiles_its_cold_solves(graphs) -> None:
+    from torch_psom import robots
+
+    arm = robots.load("iiwa14")
+    grid = plan.paired_grid(arm.joint_ranges, 3, cuts=(2, 4))
+    end, mid = VirtualSplit(arm, cuts=(2, 4)).measure(grid)
+    model = CompositeIK.fit(grid, end, mid, cuts=(2, 4), starts=128).compile_solver()
+    assert len(graphs) == 1 and model._compiled is not None
+    joints, targets = draw_targets(arm, 4, seed=28)
+    for target in targets:
+        assert_same(model.solve(target), eager(model, target), iterations=False)
+    # A warm start of a redundant arm seeks the solution nearest it: a posture solve, eager.
+    warm = model.solve(targets[0], initial=joints[0])
+    assert_same(warm, eager(model, targets[0], initial=joints[0]))
+    assert len(graphs) == 1
+
+
+def test_the_graph_checks_the_targets_as_the_eager_solve_does(puma, puma_64, graphs) -> None:
     model = copy.deepcopy(puma_64).compile_solver()
+    assert len(graphs) == 1
     joints, targets = draw_targets(puma, 1, seed=25)
     nan = targets.clone()
     nan[0, 0, 3] = float("nan")
@@ -115,38 +163,50 @@ def test_the_graph_checks_the_targets_as_the_eager_solve_does(puma, puma_64, tra
         for initial in (None, joints):
             with pytest.raises(ValueError, match=f"targets: expected {message}"):
                 model.solve(bad, initial=initial)
+    assert model._compiled is not None and len(graphs) == 1  # checked in the graph
 
 
+@pytest.mark.parametrize("when", ["at the first call", "at once"])
 def test_a_failing_compiler_warns_once_and_the_model_solves_eagerly(
-    puma, puma_64, monkeypatch: pytest.MonkeyPatch
+    puma, puma_64, monkeypatch: pytest.MonkeyPatch, when: str
 ) -> None:
     def no_toolchain(*args: object, **kwargs: object) -> object:
         def fail(*args: object) -> None:
             raise RuntimeError("Compiler: cc is not found\nmore detail")
 
+        if when == "at once":
+            fail()
         return fail
 
     monkeypatch.setattr(torch, "compile", no_toolchain)
     model = copy.deepcopy(puma_64)
-    with pytest.warns(RuntimeWarning, match="compiled solve failed .*cc is not found.*eagerly"):
-        model.compile_solver(max_batch=4)
-    assert model._compiled is None
     _, targets = draw_targets(puma, 2, seed=26)
-    assert_same(model.solve(targets), puma_64.solve(targets))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model.compile_solver(max_batch=4)
+        results = [model.solve(targets), model.solve(targets[0])]
+    assert [str(w.message) for w in caught] == [
+        "compile_solver: the compiled solve failed (RuntimeError: Compiler: cc is not found); "
+        "this model solves eagerly from now on"
+    ]
+    assert caught[0].category is RuntimeWarning and model._compiled is None
+    assert_same(results[0], puma_64.solve(targets))
+    assert_same(results[1], puma_64.solve(targets[0]))
 
 
-def test_a_changed_model_is_compiled_again(puma, traced) -> None:
+def test_a_changed_model_is_compiled_again(puma, graphs) -> None:
     model = learn("composite", puma, 3).compile_solver()
     joints, targets = draw_targets(puma, 1, seed=27)
-    before = model._cached("compiled 8", lambda: None)
     deformed = puma.perturbed(seed=2)
     moves = plan.paired_grid(puma.joint_ranges, 3, 3)
     end, mid = VirtualSplit(deformed, 3).measure(moves)
     model.update(moves, end, mid, forget=0.0)
     compiled = model.solve(targets, initial=joints)
-    assert model._cached("compiled 8", lambda: None) is not before
-    model._compiled = None
-    assert_same(compiled, model.solve(targets, initial=joints))
+    # The graph reads the model's tensors as inputs: the update needs no new one.
+    assert len(graphs) == 1 and model._compiled is not None
+    assert_same(compiled, eager(model, targets, initial=joints))
+    assert float(compiled.position_mm.max()) < 1e-6  # the deformed arm's model, not the old one
+    assert float(eager(model, targets).position_mm.max()) < 1e-6
 
 
 def test_compile_solver_checks_its_arguments(puma, puma_64) -> None:
@@ -164,3 +224,14 @@ def test_compile_solver_checks_its_arguments(puma, puma_64) -> None:
     )
     with pytest.raises(ValueError, match="context inputs solves eagerly"):
         with_context.compile_solver()
+
+
+def test_the_compiled_solve_follows_the_models_device(puma, puma_64, graphs, device) -> None:
+    model = copy.deepcopy(puma_64).to(device).compile_solver()
+    joints, targets = draw_targets(puma, 3, seed=29)
+    joints, targets = joints.to(device), targets.to(device)
+    for target, start in zip(targets, near(joints, seed=30), strict=True):
+        compiled = model.solve(target, initial=start)
+        assert compiled.joints.device == target.device
+        assert_same(compiled, eager(model, target, initial=start))
+    assert len(graphs) == 1 and model._compiled is not None

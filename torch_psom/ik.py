@@ -21,14 +21,14 @@ far the model is from the real arm is what :meth:`~_LearnedIK.validate` measures
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import itertools
 import math
 import os
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 from enum import IntEnum
-from functools import partial
 from pathlib import Path
 from typing import Any, NamedTuple, TypedDict
 
@@ -100,6 +100,9 @@ _COLD_DAMPING = 1e-3
 _WARM_DAMPING = 1e-8
 # Iterations of the compiled solve's first start (see compile_solver).
 _COMPILED_ITERATIONS = 8
+# A compiled first start settles a target only this far inside the restart tolerance: compiled
+# and eager rounding differ near it, and the eager solve decides the targets at the threshold.
+_SETTLE_MARGIN = 1e-6
 # Any residual this small is close enough (see reached()).
 _CLOSE_ENOUGH = 1e-6
 # Further starts are picked among this many times as many closest pairs (see _diverse).
@@ -123,7 +126,7 @@ class IKStatus(IntEnum):
     # needs joints outside them, or (rarely) lies in a basin no start reached
 
 
-@dataclass
+@dataclasses.dataclass
 class IKResult:
     """Solutions for targets of leading shape ``(...)``.
 
@@ -140,7 +143,9 @@ class IKResult:
         residual: ``(...)`` weighted pose-vector distance left, ``sqrt(sum p_j r_j^2)`` (metres
             for position, unitless rotation entries).
         tolerance: ``(...)`` the residual below which ``converged`` is True for each target.
-        iterations: ``(...)`` long, solver iterations used, summed over the starts tried.
+        iterations: ``(...)`` long, solver iterations used, summed over the starts tried
+            (and, for a target whose compiled first start (:meth:`~_LearnedIK.compile_solver`)
+            ran out of its fixed count, that start's too: the eager solve starts it again).
         restarted: ``(...)`` bool: the first start left the target unreached and further
             starts were tried.
     """
@@ -156,7 +161,7 @@ class IKResult:
     restarted: Tensor
 
 
-@dataclass
+@dataclasses.dataclass
 class Stats:
     """Summary of errors ``(N,)``: mean, standard deviation, median, 95th percentile, max."""
 
@@ -204,7 +209,7 @@ class Errors:
         return Stats.of(self.orientation_deg)
 
 
-@dataclass
+@dataclasses.dataclass
 class Validation(Errors):
     """The learned forward map against measured movements (:meth:`_LearnedIK.validate`).
 
@@ -256,7 +261,7 @@ class Settings(TypedDict, total=False):
     residual_tolerance: float | None
 
 
-@dataclass
+@dataclasses.dataclass
 class _Problem:
     """The start search of one chunk of targets.
 
@@ -283,8 +288,8 @@ class _Constants(NamedTuple):
 
 class _Verdict(NamedTuple):
     """How a chunk's solve ended, per target (``(b,)`` each): the :class:`IKResult` fields it
-    judges, and whether the target counts as reached for the restart decision (``settled``,
-    judged with the solve's tighter slack)."""
+    judges, and whether the target counts as reached for the restart decision (``settled``:
+    judged with the solve's tighter slack, ``_SETTLE_MARGIN`` inside it)."""
 
     converged: Tensor
     status: Tensor
@@ -297,13 +302,21 @@ class _Verdict(NamedTuple):
 
 class _CompiledSolve:
     """Small batches through one graph compiled by ``torch.compile`` (see
-    :meth:`_LearnedIK.compile_solver`): the first start, ``iterations`` solver iterations at a
-    fixed count (an iteration leaves a stopped target as it is), and the verdict, with one host
-    sync; batches are padded to a power of two so that few graphs serve every size."""
+    :meth:`_LearnedIK.compile_solver`): the target checks, the first start's ``iterations``
+    solver iterations at a fixed count (an iteration leaves a stopped target as it is) and the
+    verdict, then one host sync; batches are padded to a power of two so that few graphs serve
+    every size."""
 
     def __init__(self, max_batch: int, iterations: int) -> None:
         self.max_batch = max_batch
         self.iterations = iterations
+        # Compiled on first use, one per device (CPU kernels go through a C++ wrapper).
+        self._graphs: dict[torch.device, Callable[..., tuple[Tensor, ...]]] = {}
+
+    @property
+    def sizes(self) -> list[int]:
+        """The batch sizes compiled: 1, 2, 4, ... up to ``max_batch`` padded."""
+        return [1 << i for i in range((self.max_batch - 1).bit_length() + 1)]
 
     def solve(
         self, model: _LearnedIK, targets: Tensor, initial: Tensor | None
@@ -322,47 +335,80 @@ class _CompiledSolve:
         else:
             x0, damping = initial, _WARM_DAMPING
         pad = (1 << (b - 1).bit_length()) - b  # to the next power of two
-        if pad:
-            x0 = torch.cat([x0, x0[:1].expand(pad, -1)])
-            targets = torch.cat([targets, targets[:1].expand(pad, 4, 4)])
-        block = model._cached(f"compiled {self.iterations}", partial(_compile, model, self))
+        # Contiguous, so that the graph's guards on strides hold for any caller's layout.
+        x0 = torch.cat([x0, x0[:1].expand(pad, -1)]) if pad else x0.contiguous()
+        padded = torch.cat([targets, targets[:1].expand(pad, 4, 4)]) if pad else targets
         try:
-            out = block(x0, targets, targets.new_tensor(damping))
+            if targets.device not in self._graphs:
+                self._graphs[targets.device] = _compile(model, self, targets.device)
+            out = self._graphs[targets.device](
+                x0,
+                padded.contiguous(),
+                targets.new_tensor(damping),
+                model._constants(),
+                targets.new_tensor(model.reach_defect()),
+            )
         except Exception as error:  # no compiler toolchain, a backend without support, ...
+            text = str(error).strip()
             warnings.warn(
                 f"compile_solver: the compiled solve failed ({type(error).__name__}: "
-                f"{str(error).strip().splitlines()[0] if str(error).strip() else ''}); this "
-                "model solves eagerly from now on",
+                f"{text.splitlines()[0] if text else ''}); this model solves eagerly from now on",
                 RuntimeWarning,
-                stacklevel=4,
+                stacklevel=3,
             )
             model._compiled = None
             return None
-        x, *verdict, iterations, settled, valid = (t[:b] for t in out) if pad else out
-        if not bool(valid.all()):
-            check_frames("targets", targets[:b])  # raises, naming the first bad frame
-        restarted = torch.zeros(b, dtype=torch.bool, device=x.device)
-        fields = (x, *verdict, iterations, restarted)
+        x, *verdict, iterations, settled, valid, cost, grad_norm, status = (t[:b] for t in out)
         if reachable is not None:  # proven out of reach: the eager solve's short solve
             settled = settled & reachable
-        if bool(settled.all()):
-            return fields
-        # The others as the eager solve does them; their iterations include the block's.
-        rest = torch.nonzero(~settled).squeeze(1)
-        eager = model._solve_chunk(
-            targets[rest], None, None if initial is None else initial[rest], None
-        )
-        merged = [f.index_put((rest,), e) for f, e in zip(fields, eager, strict=True)]
-        merged[-2] = merged[-2].index_put((rest,), eager[-2] + iterations[rest])
-        return tuple(merged)
+        all_valid, all_settled = torch.stack([valid.all(), settled.all()]).tolist()  # one sync
+        if not all_valid:
+            check_frames("targets", targets)  # raises, naming the first bad frame
+        restarted = torch.zeros(b, dtype=torch.bool, device=x.device)
+        fields = [x, *verdict, iterations, restarted]
+        if all_settled:
+            return tuple(fields)
+        # The others as the eager solve does them: where the first start has stopped, its
+        # further starts; else (still running, or proven out of reach) the whole eager solve,
+        # whose iterations then add to the compiled start's.
+        stopped = status != int(Status.RUNNING)
+        if reachable is not None:
+            stopped = stopped & reachable
+        for rows, first in (
+            (~settled & stopped, LMResult(x, cost, grad_norm, iterations, status)),
+            (~settled & ~stopped, None),
+        ):
+            rest = torch.nonzero(rows).squeeze(1)
+            if rest.numel() == 0:
+                continue
+            eager = model._solve_chunk(
+                targets[rest],
+                None,
+                None if initial is None else initial[rest],
+                None,
+                None if first is None else LMResult(*(t[rest] for t in dataclasses.astuple(first))),
+            )
+            spent = eager[-2] + (iterations[rest] if first is None else 0)
+            fields = [f.index_put((rest,), e) for f, e in zip(fields, eager, strict=True)]
+            fields[-2] = fields[-2].index_put((rest,), spent)
+        return tuple(fields)
 
 
-def _compile(model: _LearnedIK, compiled: _CompiledSolve) -> Callable[..., tuple[Tensor, ...]]:
-    """``torch.compile`` of ``model``'s solve block as it is now (rebuilt when it changes)."""
-    cpu = model.psoms[0].weights.device.type == "cpu"
-    options: dict[str, str | int | bool | Callable[..., Any]] = {"cpp_wrapper": cpu}
+def _compile(
+    model: _LearnedIK, compiled: _CompiledSolve, device: torch.device
+) -> Callable[..., tuple[Tensor, ...]]:
+    """``torch.compile`` of ``model``'s solve block for ``device``, with its own recompile
+    budget where torch has one (2.13): a graph per batch size and dtype, whatever else this
+    process compiles."""
+    budget: dict[str, Any] = {}
+    if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
+        budget = {"isolate_recompiles": True, "recompile_limit": 4 * len(compiled.sizes)}
     return torch.compile(
-        model._block(compiled.iterations), fullgraph=True, dynamic=False, options=options
+        model._block(compiled.iterations),
+        fullgraph=True,
+        dynamic=False,
+        options={"cpp_wrapper": device.type == "cpu"},
+        **budget,
     )
 
 
@@ -519,7 +565,7 @@ class _LearnedIK(nn.Module):
         left: Tensor,
         right: Tensor,
         residual: Tensor,
-        defect: float,
+        defect: float | Tensor,
         rounding: Tensor,
         slack: float = 4.0,
     ) -> tuple[Tensor, Tensor]:
@@ -802,10 +848,12 @@ class _LearnedIK(nn.Module):
         log: SolveLog | None,
         initial: Tensor | None,
         posture: tuple[Tensor, float] | None,
+        first: LMResult | None = None,
     ) -> tuple[Tensor, ...]:
         """Solve ``targets: (b, 4, 4)`` from ``initial (b, n)`` or the closest pairs, toward
         ``posture = (joints (b, n), weight)`` if given, by multistart Levenberg-Marquardt; the
-        fields of :class:`IKResult`."""
+        fields of :class:`IKResult`. ``first``: the first start's result, already run (by the
+        compiled solve; not with ``posture``)."""
         problem = self._problem(targets)
         consts, defect = self._constants(), self.reach_defect()
         b, n = targets.shape[0], self.dof
@@ -897,7 +945,8 @@ class _LearnedIK(nn.Module):
         iterations = torch.zeros(b, dtype=torch.long, device=targets.device)
         restarted = torch.zeros(b, dtype=torch.bool, device=targets.device)
         if hopeful.numel() > 0:
-            first = None
+            if first is not None:
+                first = LMResult(*(t[hopeful] for t in dataclasses.astuple(first)))
             if posture is not None:  # the first start toward the posture, then without it
                 toward = self._toward(pose, hopeful, *posture)
                 x0 = starts(torch.arange(hopeful.numel(), device=targets.device), 1)[0][:, 0]
@@ -935,7 +984,7 @@ class _LearnedIK(nn.Module):
         targets: Tensor,
         status: Tensor,
         unreachable: Tensor,
-        defect: float,
+        defect: float | Tensor,
         rounding: Tensor,
         consts: _Constants,
     ) -> _Verdict:
@@ -947,7 +996,8 @@ class _LearnedIK(nn.Module):
         r = consts.root_p * (left - right)
         residual_norm = r.norm(dim=-1)
         converged, tolerance = self.reached(left, right, residual_norm, defect, rounding)
-        settled = self.reached(left, right, residual_norm, defect, rounding, 2.0)[0]
+        restart_tolerance = self.reached(left, right, residual_norm, defect, rounding, 2.0)[1]
+        settled = residual_norm <= (1 - _SETTLE_MARGIN) * restart_tolerance
         # Pressing on the learned ranges: a joint on a bound that the gradient pushes outward.
         lower, upper = consts.lower, consts.upper
         g = (J.mT @ r[..., None])[..., 0]  # type: ignore[union-attr]
@@ -968,15 +1018,19 @@ class _LearnedIK(nn.Module):
             converged, why, position_mm, orientation_deg, residual_norm, tolerance, settled
         )
 
-    def _block(self, iterations: int) -> Callable[[Tensor, Tensor, Tensor], tuple[Tensor, ...]]:
+    def _block(self, iterations: int) -> Callable[..., tuple[Tensor, ...]]:
         """The compiled solve's graph (:class:`_CompiledSolve`): ``(x0 (b, n), targets (b, 4,
-        4), initial damping ()) -> (x, the verdict's IKResult fields, iterations, settled)``,
-        each ``(b, ...)``. The model's constants are read now."""
-        consts, defect = self._constants(), self.reach_defect()
-        rules = Rules(**default_tolerances(consts.root_p.dtype))
-        count = min(iterations, self.max_iterations)
+        4), initial damping (), the model's constants (:meth:`_constants`), reach defect ())
+        -> (x, the verdict's IKResult fields, iterations, settled, valid, cost, grad_norm,
+        solver status)``, each ``(b, ...)``; ``valid``: the target is a frame
+        :func:`check_frames` accepts. The model's tensors are inputs, so an updated model runs
+        in the same graph."""
 
-        def block(x0: Tensor, targets: Tensor, damping: Tensor) -> tuple[Tensor, ...]:
+        def block(
+            x0: Tensor, targets: Tensor, damping: Tensor, consts: _Constants, defect: Tensor
+        ) -> tuple[Tensor, ...]:
+            rules = Rules(**default_tolerances(x0.dtype))
+            count = min(iterations, self.max_iterations)
             b = x0.shape[0]
             floor, rounding = self._floors(targets, consts)
 
@@ -992,29 +1046,36 @@ class _LearnedIK(nn.Module):
             unreachable = torch.zeros_like(state.cost, dtype=torch.bool)
             verdict = self._verdict(state.x, targets, status, unreachable, defect, rounding, consts)
             # Settled as the eager solve would leave it: stopped, and reached as its restart
-            # decision judges (so it would get no further start).
+            # decision judges (so it would get no further start), with a margin for rounding:
+            # a target at the threshold goes on to the eager solve, which decides.
             settled = (status != int(Status.RUNNING)) & verdict.settled
             valid = ~frame_faults(targets).any
-            return (state.x, *verdict[:-1], state.iterations, settled, valid)
+            first = (state.cost, state.grad_norm, status)  # for the eager solve's further starts
+            return (state.x, *verdict[:-1], state.iterations, settled, valid, *first)
 
         return block
 
     def compile_solver(self, max_batch: int = 1, iterations: int = _COMPILED_ITERATIONS) -> Self:
         """Solve batches of up to ``max_batch`` targets through one graph compiled by
-        ``torch.compile``: a controller's latency path. Per solve the first start runs
-        ``iterations`` solver iterations, and the verdict, in compiled code with one host sync
-        (warm-started from ``initial`` a PUMA solve needs 4-5 iterations, from the closest pair
-        5-9); the targets not reached by then go on to the eager multistart, so results are the
-        eager solve's (to rounding, 1e-14 rad) whatever the count. The start search of a cold
-        solve stays eager. Solves with ``posture`` or ``trace``, and larger batches, are eager.
+        ``torch.compile``: a controller's latency path. Per solve the target checks, the first
+        start's ``iterations`` solver iterations and the verdict run in compiled code, with one
+        host sync (warm-started from ``initial`` a PUMA solve needs 4-5 iterations, from the
+        closest pair 5-9); the targets not reached by then go on to the eager multistart (from
+        that start's result where it has stopped, from the beginning where it still runs), so
+        the joints and flags are the eager solve's (to rounding, 1e-14 rad) whatever the count.
+        A cold solve's start search stays eager. Solves with ``posture`` or ``trace`` (and so
+        the warm starts of an arm of more than 6 joints, which seek the solution nearest
+        ``initial``) and larger batches are eager.
 
         Compiles now, for batch sizes 1, 2, 4, ... up to ``max_batch`` (other sizes are padded
         to the next), so that no solve pays it later: 25-50 s per size on a 2-core CPU the
-        first time, a few seconds once torch's compile cache on disk holds it. Changing the
-        model (:meth:`update`, ``load_state_dict``, ``.to()``, a setting) recompiles at the next
-        small solve; call this again to pay that at once. If compilation fails (no C++
+        first time, a few seconds once torch's compile cache on disk holds it. The model's
+        tensors are the graph's inputs: :meth:`update` and ``load_state_dict`` need no new
+        graph; ``.to()`` another dtype or device, or a changed setting, compiles one at the
+        next small solve (call this again to pay that at once). If compilation fails (no C++
         compiler, a backend without support), a ``RuntimeWarning`` says so and the model
-        solves eagerly. ``max_batch=0`` turns the compiled solve off.
+        solves eagerly. ``max_batch=0`` turns the compiled solve off. It is a property of this
+        object, not saved with the model.
 
         Models with context inputs solve eagerly (each context value is a model of its own).
 
@@ -1030,12 +1091,13 @@ class _LearnedIK(nn.Module):
             )
         self._compiled = _CompiledSolve(max_batch, iterations) if max_batch else None
         lower, upper = self._bounds()
-        middle = (lower + upper) / 2
-        target = self.forward_frames(middle)
-        size = 1
-        while self._compiled is not None and size <= max_batch:  # None once compiling fails
-            self.solve(target.expand(size, 4, 4), initial=middle)
-            size *= 2
+        target = self.forward_frames((lower + upper) / 2)
+        for size in self._compiled.sizes if self._compiled else []:
+            # A cold solve compiles the graph warm starts use too (the damping is an input);
+            # the largest size is reached by padding max_batch targets.
+            self.solve(target.expand(min(size, max_batch), 4, 4).contiguous())
+            if self._compiled is None:  # compiling failed (warned)
+                break
         return self
 
     def _floors(self, targets: Tensor, consts: _Constants) -> tuple[Tensor, Tensor]:

@@ -281,6 +281,9 @@ def lm_step(
     running = status == int(Status.RUNNING)
     JtJ = torch.bmm(J.mT, J)  # (b, m, m)
     h, info = _free_step(JtJ, g, blocked, damping)
+    # Not positive definite (to rounding): no step, and the damping grows.
+    factored = info == 0
+    h = torch.where(factored[:, None], h, 0.0)
     x_free = x + h
     x_trial = torch.minimum(torch.maximum(x_free, lo), hi)
     # The box cut the step: its forecast is not the model's.
@@ -296,9 +299,9 @@ def lm_step(
     # Below the cost's resolution, the model's own forecast for a step taken at a damping
     # that has not grown since the last accepted step (or the start) says no step can gain.
     resolution = 4 * eps * cost + rounding * r.norm(dim=-1)
-    exhausted = (nu == 2.0) & ~projected & (predicted <= resolution)
+    exhausted = factored & (nu == 2.0) & ~projected & (predicted <= resolution)
     good = (rho > 1e-4) | (cost_trial <= tolerance)
-    accept = running & (info == 0) & torch.isfinite(cost_trial) & good
+    accept = running & factored & torch.isfinite(cost_trial) & good
 
     # Nielsen's rule, but a step the model predicts well (rho near 1) cuts the damping
     # tenfold: near a solution the steps become Gauss-Newton's at once.
