@@ -5,6 +5,7 @@ graph; a clean fallback when compiling fails."""
 from __future__ import annotations
 
 import copy
+import functools
 import warnings
 
 import pytest
@@ -36,11 +37,13 @@ def near(joints: torch.Tensor, seed: int, step: float = 0.01) -> torch.Tensor:
     return joints + step * (2 * torch.randint(0, 2, joints.shape, generator=g) - 1)
 
 
-def assert_same(compiled: IKResult, eager: IKResult, iterations: bool = True) -> None:
+def assert_same(
+    compiled: IKResult, eager: IKResult, iterations: bool = True, atol: float = 1e-12
+) -> None:
     """The same answers to rounding, the same flags, and the same iteration counts; or (not
     ``iterations``) at least as many: a target the compiled first start leaves unsettled is
     solved again eagerly, and its count includes the compiled start's."""
-    torch.testing.assert_close(compiled.joints, eager.joints, rtol=0, atol=1e-12)
+    torch.testing.assert_close(compiled.joints, eager.joints, rtol=0, atol=atol)
     torch.testing.assert_close(compiled.residual, eager.residual, rtol=0, atol=1e-14)
     torch.testing.assert_close(compiled.position_mm, eager.position_mm, rtol=0, atol=1e-10)
     torch.testing.assert_close(compiled.tolerance, eager.tolerance, rtol=1e-12, atol=0)
@@ -76,13 +79,8 @@ def graphs(monkeypatch: pytest.MonkeyPatch) -> list[torch.fx.GraphModule]:
         compiled.append(gm)
         return gm.forward
 
-    def trace(
-        model: torch_psom.ik._LearnedIK, solve: torch_psom.ik._CompiledSolve, device: object
-    ) -> object:
-        block = model._block(solve.iterations)
-        return torch.compile(block, backend=record, fullgraph=True, dynamic=False)
-
-    monkeypatch.setattr(torch_psom.ik, "_compile", trace)
+    compile_block = functools.partial(torch_psom.ik._compile, backend=record)
+    monkeypatch.setattr(torch_psom.ik, "_compile", compile_block)
     return compiled
 
 
@@ -132,21 +130,22 @@ def test_a_small_batch_is_padded_and_its_hard_targets_solved_eagerly(puma, puma_
     assert len(graphs) == 3
 
 
-def test_a_seven_joint_arm_compiles_its_cold_solves(graphs) -> None:
+def test_a_seven_joint_arm_compiles_its_cold_and_warm_solves(graphs) -> None:
     from torch_psom import robots
 
     arm = robots.load("iiwa14")
     grid = plan.paired_grid(arm.joint_ranges, 3, cuts=(2, 4))
     end, mid = VirtualSplit(arm, cuts=(2, 4)).measure(grid)
     model = CompositeIK.fit(grid, end, mid, cuts=(2, 4), starts=128).compile_solver()
-    assert len(graphs) == 1 and model._compiled is not None
+    # A warm start of a redundant arm seeks the solution nearest it: a posture solve's graph.
+    assert len(graphs) == 2 and model._compiled is not None
     joints, targets = draw_targets(arm, 4, seed=28)
-    for target in targets:
+    for target, start in zip(targets, near(joints, seed=31), strict=True):
         assert_same(model.solve(target), eager(model, target), iterations=False)
-    # A warm start of a redundant arm seeks the solution nearest it: a posture solve, eager.
-    warm = model.solve(targets[0], initial=joints[0])
-    assert_same(warm, eager(model, targets[0], initial=joints[0]))
-    assert len(graphs) == 1
+        # Along the self-motion rounding moves the answer more: 4e-12 rad seen.
+        warm = model.solve(target, initial=start)
+        assert_same(warm, eager(model, target, initial=start), atol=1e-10)
+    assert len(graphs) == 2
 
 
 def test_the_graph_checks_the_targets_as_the_eager_solve_does(puma, puma_64, graphs) -> None:
@@ -235,3 +234,16 @@ def test_the_compiled_solve_follows_the_models_device(puma, puma_64, graphs, dev
         assert compiled.joints.device == target.device
         assert_same(compiled, eager(model, target, initial=start))
     assert len(graphs) == 1 and model._compiled is not None
+
+
+def test_a_posture_solve_compiles_a_graph_of_its_own(puma, puma_64, graphs) -> None:
+    model = copy.deepcopy(puma_64).compile_solver(max_batch=2)
+    assert len(graphs) == 2  # sizes 1 and 2, no posture
+    joints, targets = draw_targets(puma, 2, seed=32)
+    home = torch.zeros(6, dtype=torch.float64)
+    for weight in (1e-3, 1e-2):
+        for batch, posture in ((targets, home), (targets[0], joints[0])):
+            compiled = model.solve(batch, posture=posture, posture_weight=weight)
+            solved = eager(model, batch, posture=posture, posture_weight=weight)
+            assert_same(compiled, solved, iterations=False)  # 8 iterations do not reach home
+    assert len(graphs) == 4 and model._compiled is not None  # one per size; the weight an input

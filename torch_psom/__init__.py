@@ -12,7 +12,7 @@ from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
 from torch_psom.basis import lagrange, nodes
-from torch_psom.ik import ClassicIK, CompositeIK, IKResult
+from torch_psom.ik import ClassicIK, CompositeIK, IKResult, IKStatus
 from torch_psom.pose import (
     frame_to_vector,
     orientation_error_deg,
@@ -54,6 +54,7 @@ __all__ = [
     "CompositeIK",
     "FlexibleRobot",
     "IKResult",
+    "IKStatus",
     "LMResult",
     "LMState",
     "Robot",

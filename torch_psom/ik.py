@@ -64,7 +64,9 @@ from torch_psom.pose import (
 )
 from torch_psom.psom import PSOM
 from torch_psom.solve import (
+    Iterate,
     LMResult,
+    ResidualFn,
     Rules,
     Status,
     default_tolerances,
@@ -319,12 +321,17 @@ class _CompiledSolve:
         return [1 << i for i in range((self.max_batch - 1).bit_length() + 1)]
 
     def solve(
-        self, model: _LearnedIK, targets: Tensor, initial: Tensor | None
+        self,
+        model: _LearnedIK,
+        targets: Tensor,
+        initial: Tensor | None,
+        posture: tuple[Tensor, float] | None,
     ) -> tuple[Tensor, ...] | None:
         """The fields of :class:`IKResult` for ``targets (b, 4, 4)`` (checked in the graph)
-        from ``initial (b, n)`` or the closest pairs: the first start compiled, then the eager
-        multistart for the targets it leaves unsettled; None if the compiled graph failed (the
-        model then solves eagerly)."""
+        from ``initial (b, n)`` or the closest pairs, toward ``posture = (joints (b, n),
+        weight)`` if given: the first start compiled, then the eager multistart for the
+        targets it leaves unsettled; None if the compiled graph failed (the model then solves
+        eagerly)."""
         b = targets.shape[0]
         reachable = None
         if initial is None:  # the start search stays eager: its chunked top-k does not compile
@@ -335,18 +342,22 @@ class _CompiledSolve:
         else:
             x0, damping = initial, _WARM_DAMPING
         pad = (1 << (b - 1).bit_length()) - b  # to the next power of two
-        # Contiguous, so that the graph's guards on strides hold for any caller's layout.
-        x0 = torch.cat([x0, x0[:1].expand(pad, -1)]) if pad else x0.contiguous()
-        padded = torch.cat([targets, targets[:1].expand(pad, 4, 4)]) if pad else targets
+
+        def padded(t: Tensor) -> Tensor:
+            """Contiguous, so that the graph's guards on strides hold for any caller's layout."""
+            return torch.cat([t, t[:1].expand(pad, *t.shape[1:])]) if pad else t.contiguous()
+
+        leaning = () if posture is None else (padded(posture[0]), targets.new_tensor(posture[1]))
         try:
             if targets.device not in self._graphs:
                 self._graphs[targets.device] = _compile(model, self, targets.device)
             out = self._graphs[targets.device](
-                x0,
-                padded.contiguous(),
+                padded(x0),
+                padded(targets),
                 targets.new_tensor(damping),
                 model._constants(),
                 targets.new_tensor(model.reach_defect()),
+                *leaning,
             )
         except Exception as error:  # no compiler toolchain, a backend without support, ...
             text = str(error).strip()
@@ -385,7 +396,7 @@ class _CompiledSolve:
                 targets[rest],
                 None,
                 None if initial is None else initial[rest],
-                None,
+                None if posture is None else (posture[0][rest], posture[1]),
                 None if first is None else LMResult(*(t[rest] for t in dataclasses.astuple(first))),
             )
             spent = eager[-2] + (iterations[rest] if first is None else 0)
@@ -395,21 +406,23 @@ class _CompiledSolve:
 
 
 def _compile(
-    model: _LearnedIK, compiled: _CompiledSolve, device: torch.device
+    model: _LearnedIK,
+    compiled: _CompiledSolve,
+    device: torch.device,
+    backend: str | Callable[..., Any] = "inductor",
 ) -> Callable[..., tuple[Tensor, ...]]:
     """``torch.compile`` of ``model``'s solve block for ``device``, with its own recompile
-    budget where torch has one (2.13): a graph per batch size and dtype, whatever else this
-    process compiles."""
-    budget: dict[str, Any] = {}
+    budget where torch has one (2.13): a graph per batch size, with and without a posture,
+    and dtype, whatever else this process compiles."""
+    options: dict[str, Any] = {}
+    if backend == "inductor":
+        options["options"] = {"cpp_wrapper": device.type == "cpu"}
     if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
-        budget = {"isolate_recompiles": True, "recompile_limit": 4 * len(compiled.sizes)}
+        options.update(isolate_recompiles=True, recompile_limit=4 * len(compiled.sizes))
     return torch.compile(
-        model._block(compiled.iterations),
-        fullgraph=True,
-        dynamic=False,
-        options={"cpp_wrapper": device.type == "cpu"},
-        **budget,
-    )
+        model._block(compiled.iterations), fullgraph=True, dynamic=False, backend=backend,
+        **options,
+    )  # fmt: skip
 
 
 class _LearnedIK(nn.Module):
@@ -637,8 +650,7 @@ class _LearnedIK(nn.Module):
         """Joint values that reach each target frame.
 
         After :meth:`compile_solver`, a batch of up to its ``max_batch`` targets without
-        ``posture`` or ``trace`` (and, for an arm of more than 6 joints, without ``initial``)
-        starts in the compiled graph; the answers are the eager solve's.
+        ``trace`` starts in the compiled graph; the answers are the eager solve's.
 
         Args:
             targets: ``(..., 4, 4)`` desired end-effector frames (one ``(4, 4)`` frame is a
@@ -710,17 +722,12 @@ class _LearnedIK(nn.Module):
         prefer = joints.get("posture", joints.get("initial") if self.dof > 6 else None)
         begin = joints.get("initial", joints.get("posture"))  # a posture is a start too
         log = SolveLog() if writer is not None and trace else None
+        weighted = None if prefer is None else (prefer, float(posture_weight))
         fields, compiled = None, self._compiled
-        if (
-            compiled is not None
-            and len(flat) <= compiled.max_batch
-            and prefer is None
-            and log is None
-        ):
-            fields = compiled.solve(self, flat, begin)  # None if compiling failed
+        if compiled is not None and len(flat) <= compiled.max_batch and log is None:
+            fields = compiled.solve(self, flat, begin, weighted)  # None if compiling failed
         if fields is None:
             check_frames("targets", flat)
-            weighted = None if prefer is None else (prefer, float(posture_weight))
             fields = self._solve_batch(flat, values, log, begin, weighted)
         out = IKResult(*fields)
         if writer is not None:
@@ -853,7 +860,7 @@ class _LearnedIK(nn.Module):
         """Solve ``targets: (b, 4, 4)`` from ``initial (b, n)`` or the closest pairs, toward
         ``posture = (joints (b, n), weight)`` if given, by multistart Levenberg-Marquardt; the
         fields of :class:`IKResult`. ``first``: the first start's result, already run (by the
-        compiled solve; not with ``posture``)."""
+        compiled solve; with ``posture``, its two solves')."""
         problem = self._problem(targets)
         consts, defect = self._constants(), self.reach_defect()
         b, n = targets.shape[0], self.dof
@@ -947,7 +954,7 @@ class _LearnedIK(nn.Module):
         if hopeful.numel() > 0:
             if first is not None:
                 first = LMResult(*(t[hopeful] for t in dataclasses.astuple(first)))
-            if posture is not None:  # the first start toward the posture, then without it
+            elif posture is not None:  # the first start toward the posture, then without it
                 toward = self._toward(pose, hopeful, *posture)
                 x0 = starts(torch.arange(hopeful.numel(), device=targets.device), 1)[0][:, 0]
                 leaning = levenberg_marquardt(
@@ -1021,28 +1028,47 @@ class _LearnedIK(nn.Module):
     def _block(self, iterations: int) -> Callable[..., tuple[Tensor, ...]]:
         """The compiled solve's graph (:class:`_CompiledSolve`): ``(x0 (b, n), targets (b, 4,
         4), initial damping (), the model's constants (:meth:`_constants`), reach defect ())
-        -> (x, the verdict's IKResult fields, iterations, settled, valid, cost, grad_norm,
-        solver status)``, each ``(b, ...)``; ``valid``: the target is a frame
-        :func:`check_frames` accepts. The model's tensors are inputs, so an updated model runs
-        in the same graph."""
+        [, preferred joints (b, n), posture weight ()]) -> (x, the verdict's IKResult fields,
+        iterations, settled, valid, cost, grad_norm, solver status)``, each ``(b, ...)``;
+        ``valid``: the target is a frame :func:`check_frames` accepts. With a posture the first
+        start is the eager solve's two (toward it, then without it): a graph of its own. The
+        model's tensors are inputs, so an updated model runs in the same graph."""
 
         def block(
-            x0: Tensor, targets: Tensor, damping: Tensor, consts: _Constants, defect: Tensor
+            x0: Tensor,
+            targets: Tensor,
+            damping: Tensor,
+            consts: _Constants,
+            defect: Tensor,
+            preferred: Tensor | None = None,
+            weight: Tensor | None = None,
         ) -> tuple[Tensor, ...]:
             rules = Rules(**default_tolerances(x0.dtype))
             count = min(iterations, self.max_iterations)
             b = x0.shape[0]
             floor, rounding = self._floors(targets, consts)
+            lower, upper = consts.lower.expand(b, -1), consts.upper.expand(b, -1)
+            index = torch.arange(b, device=x0.device)
 
             def residual(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
                 return self._pose_residual(x, targets, consts)
 
-            lower, upper = consts.lower.expand(b, -1), consts.upper.expand(b, -1)
-            state, limits = lm_start(residual, x0, lower, upper, floor, 0.0, damping, rules)
-            index = torch.arange(b, device=x0.device)
-            for _ in range(count):
-                state = lm_step(residual, state, limits, index, rules)
-            status = finished(state.status) if count == self.max_iterations else state.status
+            def run(fn: ResidualFn, start: Tensor) -> Iterate:
+                state, limits = lm_start(fn, start, lower, upper, floor, 0.0, damping, rules)
+                for _ in range(count):
+                    state = lm_step(fn, state, limits, index, rules)
+                ended = count == self.max_iterations  # as the eager loop ends it
+                return state._replace(status=finished(state.status) if ended else state.status)
+
+            spent, ready = torch.zeros_like(index), torch.ones_like(index, dtype=torch.bool)
+            if preferred is not None and weight is not None:  # as eager solves: toward the
+                # posture, then without it
+                leaning = run(self._toward(residual, index, preferred, weight), x0)
+                x0, spent = leaning.x, leaning.iterations
+                ready = leaning.status != int(Status.RUNNING)
+            state = run(residual, x0)
+            # Still running (in either solve): the eager solve starts again.
+            status = torch.where(ready, state.status, int(Status.RUNNING))
             unreachable = torch.zeros_like(state.cost, dtype=torch.bool)
             verdict = self._verdict(state.x, targets, status, unreachable, defect, rounding, consts)
             # Settled as the eager solve would leave it: stopped, and reached as its restart
@@ -1051,7 +1077,7 @@ class _LearnedIK(nn.Module):
             settled = (status != int(Status.RUNNING)) & verdict.settled
             valid = ~frame_faults(targets).any
             first = (state.cost, state.grad_norm, status)  # for the eager solve's further starts
-            return (state.x, *verdict[:-1], state.iterations, settled, valid, *first)
+            return (state.x, *verdict[:-1], state.iterations + spent, settled, valid, *first)
 
         return block
 
@@ -1062,10 +1088,14 @@ class _LearnedIK(nn.Module):
         host sync (warm-started from ``initial`` a PUMA solve needs 4-5 iterations, from the
         closest pair 5-9); the targets not reached by then go on to the eager multistart (from
         that start's result where it has stopped, from the beginning where it still runs), so
-        the joints and flags are the eager solve's (to rounding, 1e-14 rad) whatever the count.
-        A cold solve's start search stays eager. Solves with ``posture`` or ``trace`` (and so
-        the warm starts of an arm of more than 6 joints, which seek the solution nearest
-        ``initial``) and larger batches are eager.
+        the joints and flags are the eager solve's whatever the count (the joints to rounding:
+        1e-14 rad on the PUMA, up to 1e-10 where rounding moves a solution more, along a
+        redundant arm's self-motion or at the nonzero-residual minimum of a noisy fit).
+        A cold solve's start search stays eager. With a ``posture`` (and for the warm starts of
+        an arm of more than 6 joints, which seek the solution nearest ``initial``) the first
+        start is the eager solve's two solves, toward the posture and then without it: a graph
+        of its own, compiled by this call for such arms and at the first posture solve for
+        others. Traced solves and larger batches are eager.
 
         Compiles now, for batch sizes 1, 2, 4, ... up to ``max_batch`` (other sizes are padded
         to the next), so that no solve pays it later: 25-50 s per size on a 2-core CPU the
@@ -1091,13 +1121,16 @@ class _LearnedIK(nn.Module):
             )
         self._compiled = _CompiledSolve(max_batch, iterations) if max_batch else None
         lower, upper = self._bounds()
-        target = self.forward_frames((lower + upper) / 2)
+        middle = (lower + upper) / 2
+        target = self.forward_frames(middle)
+        # A cold solve compiles the graph warm starts use too (the damping is an input); an
+        # arm of more than 6 joints also the posture graph its warm starts use.
+        starts = [None, middle] if self.dof > 6 else [None]
         for size in self._compiled.sizes if self._compiled else []:
-            # A cold solve compiles the graph warm starts use too (the damping is an input);
-            # the largest size is reached by padding max_batch targets.
-            self.solve(target.expand(min(size, max_batch), 4, 4).contiguous())
-            if self._compiled is None:  # compiling failed (warned)
-                break
+            for initial in starts:  # the largest size is reached by padding max_batch
+                self.solve(target.expand(min(size, max_batch), 4, 4).contiguous(), initial=initial)
+                if self._compiled is None:  # compiling failed (warned)
+                    return self
         return self
 
     def _floors(self, targets: Tensor, consts: _Constants) -> tuple[Tensor, Tensor]:
@@ -1112,7 +1145,7 @@ class _LearnedIK(nn.Module):
         pose: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]],
         rows: Tensor,
         preferred: Tensor,
-        weight: float,
+        weight: float | Tensor,
     ) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]:
         """The pose residual of the targets ``rows`` with the regulariser
         ``sqrt(weight) (x - preferred[rows])`` appended, and its Jacobian."""
