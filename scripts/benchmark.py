@@ -43,6 +43,7 @@ from torch_psom.plan import paired_grid
 from torch_psom.pose import orientation_error_deg, position_error_mm
 from torch_psom.robot import Robot
 from torch_psom.robots import load
+from torch_psom.virtual import VirtualSplit
 
 # pytorch-kinematics' PseudoInverseIK (10 random restarts, inside the joint limits) as a user
 # would call it: with its defaults (tolerances 1 mm and 0.01 rad, 50 iterations, all restarts
@@ -290,6 +291,34 @@ def speed_table(repeats: int) -> None:
         print("GPU: unmeasured (no CUDA device here)")
 
 
+def redundant_arm_latency() -> None:
+    """Batch-1 warm starts of a 7-joint arm (the KUKA iiwa 14, cuts (2, 4), 27 movements,
+    ``starts=128``), eager and compiled: each seeks the solution nearest its start, a posture
+    solve (two solves per start), as a controller tracking a path calls it."""
+    arm = load("iiwa14")
+    joints = paired_grid(arm.joint_ranges, 3, cuts=(2, 4))
+    end, mid = VirtualSplit(arm, cuts=(2, 4)).measure(joints)
+    model = CompositeIK.fit(joints, end, mid, cuts=(2, 4), starts=128)
+    truth, targets = draw_targets(arm, 40, seed=4)
+    g = torch.Generator().manual_seed(5)
+    near = truth + 0.01 * (2 * torch.randint(0, 2, truth.shape, generator=g) - 1)
+
+    def warm(t: torch.Tensor, j: torch.Tensor) -> object:
+        return model.solve(t, initial=j)
+
+    eager_ms = 1e3 * _one_by_one(warm, targets, near)
+    start = time.perf_counter()
+    model.compile_solver()
+    compile_s = time.perf_counter() - start
+    compiled_ms = 1e3 * _one_by_one(warm, targets, near)
+    found = [model.solve(t[None], initial=j[None]) for t, j in zip(targets, near, strict=True)]
+    error = position_error_mm(targets, arm.fk(torch.cat([r.joints for r in found])))
+    converged = torch.cat([r.converged for r in found]).double().mean()
+    print(f"iiwa 14 (7 joints), batch 1 warm from 0.01 rad: eager {eager_ms:.2f} ms, compiled "
+          f"{compiled_ms:.2f} ms ({eager_ms / compiled_ms:.1f}x; compile_solver {compile_s:.1f} s),"
+          f" converged {100 * converged:.1f} %, max error {error.max():.1e} mm")  # fmt: skip
+
+
 def unreachable_cost(repeats: int) -> None:
     """Issue 10's check: a batch of 1000 targets of which 10 % are moved out of reach (radially
     away from the base by 0.5, 1 or 2 m) against the 900 reachable ones alone: the time ratio
@@ -444,6 +473,7 @@ def main() -> None:
     print(f"$ {' '.join(sys.argv)}")
     if args.speed:
         speed_table(args.repeats)
+        redundant_arm_latency()
         return
     for device in map(torch.device, names):
         print(f"torch {torch.__version__}, device {device}, {torch.get_num_threads()} threads")
@@ -453,6 +483,7 @@ def main() -> None:
         print()
         if device.type == "cpu":
             speed_table(args.repeats)
+            redundant_arm_latency()
             print()
             unreachable_cost(args.repeats)
             print()

@@ -1099,7 +1099,8 @@ class _LearnedIK(nn.Module):
 
         Compiles now, for batch sizes 1, 2, 4, ... up to ``max_batch`` (other sizes are padded
         to the next), so that no solve pays it later: 25-50 s per size on a 2-core CPU the
-        first time, a few seconds once torch's compile cache on disk holds it. The model's
+        first time (about 4 min for a 7-joint arm, with its posture graph), a few seconds once
+        torch's compile cache on disk holds it. The model's
         tensors are the graph's inputs: :meth:`update` and ``load_state_dict`` need no new
         graph; ``.to()`` another dtype or device, or a changed setting, compiles one at the
         next small solve (call this again to pay that at once). If compilation fails (no C++
