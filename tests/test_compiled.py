@@ -92,11 +92,16 @@ def test_compiled_solves_match_eager_ones_warm_and_cold(puma, puma_64) -> None:
     starts = near(joints, seed=22)
     eager_warm = [model.solve(t, initial=x) for t, x in zip(targets, starts, strict=True)]
     eager_cold = [model.solve(t) for t in targets]
-    assert model.compile_solver() is model and model._compiled is not None
+    eager_posture = [
+        model.solve(t, initial=x, posture=x) for t, x in zip(targets, starts, strict=True)
+    ]
+    assert model.compile_solver(posture=True) is model and model._compiled is not None
     for t, x, e in zip(targets, starts, eager_warm, strict=True):
         assert_same(model.solve(t, initial=x), e)
     for t, e in zip(targets, eager_cold, strict=True):
         assert_same(model.solve(t), e, iterations=False)
+    for t, x, e in zip(targets, starts, eager_posture, strict=True):
+        assert_same(model.solve(t, initial=x, posture=x), e)
     # An update changes the tensors the graph reads, not the graph.
     moves = plan.paired_grid(puma.joint_ranges, 4, 3)
     end, mid = VirtualSplit(puma.perturbed(seed=2), 3).measure(moves)
@@ -145,7 +150,7 @@ def test_a_seven_joint_arm_compiles_its_cold_and_warm_solves(graphs) -> None:
         # Along the self-motion rounding moves the answer more: 4e-12 rad seen.
         warm = model.solve(target, initial=start)
         assert_same(warm, eager(model, target, initial=start), atol=1e-10)
-    assert len(graphs) == 2
+    assert len(graphs) == 2 and model._compiled is not None
 
 
 def test_the_graph_checks_the_targets_as_the_eager_solve_does(puma, puma_64, graphs) -> None:
@@ -214,6 +219,8 @@ def test_compile_solver_checks_its_arguments(puma, puma_64) -> None:
         model.compile_solver(max_batch=1.5)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="iterations: expected an int >= 1"):
         model.compile_solver(iterations=0)
+    with pytest.raises(TypeError, match="posture: expected a bool or None"):
+        model.compile_solver(posture=1)  # type: ignore[arg-type]
     assert model.compile_solver(max_batch=0)._compiled is None
     grid = plan.paired_grid(puma.joint_ranges, 3, 3)
     end, mid = VirtualSplit(puma, 3).measure(grid)
@@ -242,8 +249,23 @@ def test_a_posture_solve_compiles_a_graph_of_its_own(puma, puma_64, graphs) -> N
     joints, targets = draw_targets(puma, 2, seed=32)
     home = torch.zeros(6, dtype=torch.float64)
     for weight in (1e-3, 1e-2):
-        for batch, posture in ((targets, home), (targets[0], joints[0])):
+        for batch, posture, settles in ((targets, home, False), (targets[0], joints[0], True)):
             compiled = model.solve(batch, posture=posture, posture_weight=weight)
             solved = eager(model, batch, posture=posture, posture_weight=weight)
-            assert_same(compiled, solved, iterations=False)  # 8 iterations do not reach home
+            assert_same(compiled, solved, iterations=settles)  # 8 iterations do not reach home
     assert len(graphs) == 4 and model._compiled is not None  # one per size; the weight an input
+
+
+def test_first_starts_that_stop_unsettled_go_on_to_the_eager_further_starts(puma, graphs) -> None:
+    """With the block as long as the iteration limit every first start ends in it: the targets
+    it leaves unreached get the eager solve's further starts from its result, as eagerly."""
+    model = learn("composite", puma, 4, max_iterations=10).compile_solver(
+        max_batch=8, iterations=10, posture=True
+    )
+    joints, targets = draw_targets(puma, 8, seed=33)
+    far = joints + 2.0  # some of these first starts end in a false minimum or at the limit
+    for options in ({"initial": far}, {"posture": far}, {"initial": far, "posture": joints}, {}):
+        compiled = model.solve(targets, **options)
+        assert_same(compiled, eager(model, targets, **options))
+        assert bool(compiled.restarted.any()) or not options
+    assert model._compiled is not None and len(graphs) == 8  # sizes 1-8; with a posture

@@ -303,17 +303,18 @@ class _Verdict(NamedTuple):
 
 
 class _CompiledSolve:
-    """Small batches through one graph compiled by ``torch.compile`` (see
+    """Small batches through graphs compiled by ``torch.compile`` (see
     :meth:`_LearnedIK.compile_solver`): the target checks, the first start's ``iterations``
-    solver iterations at a fixed count (an iteration leaves a stopped target as it is) and the
-    verdict, then one host sync; batches are padded to a power of two so that few graphs serve
-    every size."""
+    solver iterations at a fixed count (an iteration leaves a stopped target as it is; with a
+    posture, of each of its two solves) and the verdict, then one host sync; batches are padded
+    to a power of two so that few graphs serve every size."""
 
     def __init__(self, max_batch: int, iterations: int) -> None:
         self.max_batch = max_batch
         self.iterations = iterations
-        # Compiled on first use, one per device (CPU kernels go through a C++ wrapper).
-        self._graphs: dict[torch.device, Callable[..., tuple[Tensor, ...]]] = {}
+        # Compiled on first use, one per device (CPU kernels go through a C++ wrapper) and
+        # with and without a posture, each with its own recompile budget.
+        self._graphs: dict[tuple[torch.device, bool], Callable[..., tuple[Tensor, ...]]] = {}
 
     @property
     def sizes(self) -> list[int]:
@@ -347,11 +348,16 @@ class _CompiledSolve:
             """Contiguous, so that the graph's guards on strides hold for any caller's layout."""
             return torch.cat([t, t[:1].expand(pad, *t.shape[1:])]) if pad else t.contiguous()
 
-        leaning = () if posture is None else (padded(posture[0]), targets.new_tensor(posture[1]))
+        leaning: tuple[Tensor, ...] = ()
+        if posture is not None:  # a copy: a posture is often the start too, and an input
+            # aliasing another compiles a graph of its own; the weight's root rounded as the
+            # eager solve's
+            leaning = (padded(posture[0]).clone(), targets.new_tensor(math.sqrt(posture[1])))
+        key = (targets.device, posture is not None)
         try:
-            if targets.device not in self._graphs:
-                self._graphs[targets.device] = _compile(model, self, targets.device)
-            out = self._graphs[targets.device](
+            if key not in self._graphs:
+                self._graphs[key] = _compile(model, self, targets.device)
+            out = self._graphs[key](
                 padded(x0),
                 padded(targets),
                 targets.new_tensor(damping),
@@ -955,7 +961,7 @@ class _LearnedIK(nn.Module):
             if first is not None:
                 first = LMResult(*(t[hopeful] for t in dataclasses.astuple(first)))
             elif posture is not None:  # the first start toward the posture, then without it
-                toward = self._toward(pose, hopeful, *posture)
+                toward = self._toward(pose, hopeful, posture[0], math.sqrt(posture[1]))
                 x0 = starts(torch.arange(hopeful.numel(), device=targets.device), 1)[0][:, 0]
                 leaning = levenberg_marquardt(
                     toward, x0, lower, upper, cost_tolerance=floor[hopeful], callback=callback,
@@ -1027,9 +1033,10 @@ class _LearnedIK(nn.Module):
 
     def _block(self, iterations: int) -> Callable[..., tuple[Tensor, ...]]:
         """The compiled solve's graph (:class:`_CompiledSolve`): ``(x0 (b, n), targets (b, 4,
-        4), initial damping (), the model's constants (:meth:`_constants`), reach defect ())
-        [, preferred joints (b, n), posture weight ()]) -> (x, the verdict's IKResult fields,
-        iterations, settled, valid, cost, grad_norm, solver status)``, each ``(b, ...)``;
+        4), initial damping (), the model's constants (:meth:`_constants`), reach defect ()
+        [, preferred joints (b, n), root of the posture weight ()]) -> (x, the verdict's
+        IKResult fields, iterations, settled, valid, cost, grad_norm, solver status)``, each
+        ``(b, ...)``;
         ``valid``: the target is a frame :func:`check_frames` accepts. With a posture the first
         start is the eager solve's two (toward it, then without it): a graph of its own. The
         model's tensors are inputs, so an updated model runs in the same graph."""
@@ -1041,7 +1048,7 @@ class _LearnedIK(nn.Module):
             consts: _Constants,
             defect: Tensor,
             preferred: Tensor | None = None,
-            weight: Tensor | None = None,
+            root_weight: Tensor | None = None,
         ) -> tuple[Tensor, ...]:
             rules = Rules(**default_tolerances(x0.dtype))
             count = min(iterations, self.max_iterations)
@@ -1061,14 +1068,16 @@ class _LearnedIK(nn.Module):
                 return state._replace(status=finished(state.status) if ended else state.status)
 
             spent, ready = torch.zeros_like(index), torch.ones_like(index, dtype=torch.bool)
-            if preferred is not None and weight is not None:  # as eager solves: toward the
-                # posture, then without it
-                leaning = run(self._toward(residual, index, preferred, weight), x0)
+            if preferred is not None:  # as eager solves: toward the posture, then without it
+                assert root_weight is not None
+                leaning = run(self._toward(residual, index, preferred, root_weight), x0)
                 x0, spent = leaning.x, leaning.iterations
                 ready = leaning.status != int(Status.RUNNING)
             state = run(residual, x0)
-            # Still running (in either solve): the eager solve starts again.
+            # Still running (in either solve): the eager solve starts again; where the leaning
+            # solve runs, the solve after it is one the eager solve never does.
             status = torch.where(ready, state.status, int(Status.RUNNING))
+            spent = spent + torch.where(ready, state.iterations, 0)
             unreachable = torch.zeros_like(state.cost, dtype=torch.bool)
             verdict = self._verdict(state.x, targets, status, unreachable, defect, rounding, consts)
             # Settled as the eager solve would leave it: stopped, and reached as its restart
@@ -1077,11 +1086,16 @@ class _LearnedIK(nn.Module):
             settled = (status != int(Status.RUNNING)) & verdict.settled
             valid = ~frame_faults(targets).any
             first = (state.cost, state.grad_norm, status)  # for the eager solve's further starts
-            return (state.x, *verdict[:-1], state.iterations + spent, settled, valid, *first)
+            return (state.x, *verdict[:-1], spent, settled, valid, *first)
 
         return block
 
-    def compile_solver(self, max_batch: int = 1, iterations: int = _COMPILED_ITERATIONS) -> Self:
+    def compile_solver(
+        self,
+        max_batch: int = 1,
+        iterations: int = _COMPILED_ITERATIONS,
+        posture: bool | None = None,
+    ) -> Self:
         """Solve batches of up to ``max_batch`` targets through one graph compiled by
         ``torch.compile``: a controller's latency path. Per solve the target checks, the first
         start's ``iterations`` solver iterations and the verdict run in compiled code, with one
@@ -1094,8 +1108,8 @@ class _LearnedIK(nn.Module):
         A cold solve's start search stays eager. With a ``posture`` (and for the warm starts of
         an arm of more than 6 joints, which seek the solution nearest ``initial``) the first
         start is the eager solve's two solves, toward the posture and then without it: a graph
-        of its own, compiled by this call for such arms and at the first posture solve for
-        others. Traced solves and larger batches are eager.
+        of its own, compiled by this call if ``posture`` (None: for arms of more than 6
+        joints), else at the first posture solve. Traced solves and larger batches are eager.
 
         Compiles now, for batch sizes 1, 2, 4, ... up to ``max_batch`` (other sizes are padded
         to the next), so that no solve pays it later: 25-50 s per size on a 2-core CPU the
@@ -1115,6 +1129,8 @@ class _LearnedIK(nn.Module):
         """
         check_positive_int("max_batch", max_batch, minimum=0)
         check_positive_int("iterations", iterations)
+        if posture is not None and not isinstance(posture, bool):
+            raise TypeError(f"posture: expected a bool or None, got {type(posture).__name__}")
         if self.contexts and max_batch:
             raise ValueError(
                 "compile_solver: a model with context inputs solves eagerly (each context "
@@ -1124,12 +1140,13 @@ class _LearnedIK(nn.Module):
         lower, upper = self._bounds()
         middle = (lower + upper) / 2
         target = self.forward_frames(middle)
-        # A cold solve compiles the graph warm starts use too (the damping is an input); an
-        # arm of more than 6 joints also the posture graph its warm starts use.
-        starts = [None, middle] if self.dof > 6 else [None]
+        # A cold solve compiles the graph warm starts use too (the damping is an input), and
+        # a posture solve the posture graph.
+        postures = [None, middle] if (self.dof > 6 if posture is None else posture) else [None]
         for size in self._compiled.sizes if self._compiled else []:
-            for initial in starts:  # the largest size is reached by padding max_batch
-                self.solve(target.expand(min(size, max_batch), 4, 4).contiguous(), initial=initial)
+            for preferred in postures:  # the largest size is reached by padding max_batch
+                batch = target.expand(min(size, max_batch), 4, 4).contiguous()
+                self.solve(batch, posture=preferred)
                 if self._compiled is None:  # compiling failed (warned)
                     return self
         return self
@@ -1146,11 +1163,11 @@ class _LearnedIK(nn.Module):
         pose: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]],
         rows: Tensor,
         preferred: Tensor,
-        weight: float | Tensor,
+        root_w: float | Tensor,
     ) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]:
         """The pose residual of the targets ``rows`` with the regulariser
-        ``sqrt(weight) (x - preferred[rows])`` appended, and its Jacobian."""
-        root_w = weight**0.5
+        ``root_w (x - preferred[rows])`` appended (``root_w``: the root of the posture weight),
+        and its Jacobian."""
 
         def residual(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
             r, J = pose(x, rows[index])

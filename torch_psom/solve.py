@@ -441,7 +441,7 @@ def levenberg_marquardt(
 
 def finished(status: Tensor) -> Tensor:
     """``status (b,)`` with the problems still running marked ``MAX_ITERATIONS``."""
-    return status.masked_fill(status == Status.RUNNING, int(Status.MAX_ITERATIONS))
+    return status.masked_fill(status == int(Status.RUNNING), int(Status.MAX_ITERATIONS))
 
 
 def _write(out: LMResult, index: Tensor, state: Iterate) -> None:
