@@ -307,16 +307,24 @@ def redundant_arm_latency() -> None:
         return model.solve(t, initial=j)
 
     eager_ms = 1e3 * _one_by_one(warm, targets, near)
+    eager = model.solve(targets, initial=near)
     start = time.perf_counter()
     model.compile_solver()
     compile_s = time.perf_counter() - start
     compiled_ms = 1e3 * _one_by_one(warm, targets, near)
     found = [model.solve(t[None], initial=j[None]) for t, j in zip(targets, near, strict=True)]
-    error = position_error_mm(targets, arm.fk(torch.cat([r.joints for r in found])))
-    converged = torch.cat([r.converged for r in found]).double().mean()
+    joints = torch.cat([r.joints for r in found])
+    error = position_error_mm(targets, arm.fk(joints))
+    converged = torch.cat([r.converged for r in found])
+    flags = all(
+        torch.equal(torch.cat([getattr(r, f) for r in found]), getattr(eager, f))
+        for f in ("converged", "status", "restarted")
+    )
     print(f"iiwa 14 (7 joints), batch 1 warm from 0.01 rad: eager {eager_ms:.2f} ms, compiled "
           f"{compiled_ms:.2f} ms ({eager_ms / compiled_ms:.1f}x; compile_solver {compile_s:.1f} s),"
-          f" converged {100 * converged:.1f} %, max error {error.max():.1e} mm")  # fmt: skip
+          f" converged {100 * converged.double().mean():.1f} %, max error {error.max():.1e} mm;"
+          f" compiled one by one against the eager batch: joints within "
+          f"{(joints - eager.joints).abs().max():.1e} rad, same flags: {flags}")  # fmt: skip
 
 
 def unreachable_cost(repeats: int) -> None:
@@ -461,7 +469,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--memory", nargs=2, metavar=("METHOD", "Q"), help=argparse.SUPPRESS)
     parser.add_argument("--skip-baselines", action="store_true")
-    parser.add_argument("--speed", action="store_true", help="issue 13's speed table only")
+    parser.add_argument(
+        "--speed", action="store_true", help="the batch-1 latency tables only (PUMA and iiwa)"
+    )
     args = parser.parse_args()
     torch.manual_seed(0)
     if args.memory:

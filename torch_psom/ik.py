@@ -1103,8 +1103,9 @@ class _LearnedIK(nn.Module):
         closest pair 5-9); the targets not reached by then go on to the eager multistart (from
         that start's result where it has stopped, from the beginning where it still runs), so
         the joints and flags are the eager solve's whatever the count (the joints to rounding:
-        1e-14 rad on the PUMA, up to 1e-10 where rounding moves a solution more, along a
-        redundant arm's self-motion or at the nonzero-residual minimum of a noisy fit).
+        1e-14 rad on the PUMA; where rounding moves a solution more, up to 1e-10 rad at the
+        nonzero-residual minimum of a noisy fit and 1e-9 rad along a 7-joint arm's
+        self-motion, the end pose within 1e-11 mm).
         A cold solve's start search stays eager. With a ``posture`` (and for the warm starts of
         an arm of more than 6 joints, which seek the solution nearest ``initial``) the first
         start is the eager solve's two solves, toward the posture and then without it: a graph
@@ -1113,7 +1114,7 @@ class _LearnedIK(nn.Module):
 
         Compiles now, for batch sizes 1, 2, 4, ... up to ``max_batch`` (other sizes are padded
         to the next), so that no solve pays it later: 25-50 s per size on a 2-core CPU the
-        first time (about 4 min for a 7-joint arm, with its posture graph), a few seconds once
+        first time (4-5 min for a 7-joint arm, with its posture graph), a few seconds once
         torch's compile cache on disk holds it. The model's
         tensors are the graph's inputs: :meth:`update` and ``load_state_dict`` need no new
         graph; ``.to()`` another dtype or device, or a changed setting, compiles one at the
