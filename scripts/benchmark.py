@@ -38,7 +38,7 @@ from torch import nn
 from torch_psom import PSOM, ClassicIK, CompositeIK, frame_to_vector, nodes
 from torch_psom.experiments import Method, draw_targets, learn, peak_memory_mb, pseudo_inverse_ik
 from torch_psom.grid import grid_points
-from torch_psom.ik import IKStatus
+from torch_psom.ik import IKResult, IKStatus
 from torch_psom.plan import paired_grid
 from torch_psom.pose import orientation_error_deg, position_error_mm
 from torch_psom.robot import Robot
@@ -185,6 +185,18 @@ def _one_by_one(solve: Callable[..., object], *columns: torch.Tensor) -> float:
     return statistics.median(times)
 
 
+def _agreement(found: list[IKResult], batch: IKResult) -> tuple[float, bool]:
+    """How far solves one by one (``found``, batch 1 each) are from one batch solve of the same
+    targets: the largest joint difference (rad) and whether converged, status and restarted
+    are all the same."""
+    difference = (torch.cat([r.joints for r in found]) - batch.joints).abs().max().item()
+    flags = all(
+        torch.equal(torch.cat([getattr(r, f) for r in found]), getattr(batch, f))
+        for f in ("converged", "status", "restarted")
+    )
+    return difference, flags
+
+
 def _warm_pk(
     robot: Robot, options: dict[str, object], target: torch.Tensor, start: torch.Tensor
 ) -> torch.Tensor:
@@ -240,14 +252,9 @@ def speed_table(repeats: int) -> None:
         print(f"ours, {name}: converged {100 * result.converged.double().mean():.2f} %, "
               f"max error {error.max():.2e} mm")  # fmt: skip
     for name, found, result in zip(("cold", "warm"), compiled, eager[1:], strict=True):
-        joints_found = torch.cat([r.joints for r in found])
-        flags = all(
-            torch.equal(torch.cat([getattr(r, f) for r in found]), getattr(result, f))
-            for f in ("converged", "status", "restarted")
-        )
+        difference, flags = _agreement(found, result)
         print(f"ours compiled, {name}, one by one: max joint difference from the eager batch "
-              f"{(joints_found - result.joints).abs().max():.1e} rad, "
-              f"same converged/status/restarted flags: {flags}")  # fmt: skip
+              f"{difference:.1e} rad, same converged/status/restarted flags: {flags}")  # fmt: skip
     theirs = {}
     for name, options in PK_CONFIGS.items():
         everything = partial(pseudo_inverse_ik, robot, targets, **options)
@@ -313,18 +320,14 @@ def redundant_arm_latency() -> None:
     compile_s = time.perf_counter() - start
     compiled_ms = 1e3 * _one_by_one(warm, targets, near)
     found = [model.solve(t[None], initial=j[None]) for t, j in zip(targets, near, strict=True)]
-    joints = torch.cat([r.joints for r in found])
-    error = position_error_mm(targets, arm.fk(joints))
+    error = position_error_mm(targets, arm.fk(torch.cat([r.joints for r in found])))
     converged = torch.cat([r.converged for r in found])
-    flags = all(
-        torch.equal(torch.cat([getattr(r, f) for r in found]), getattr(eager, f))
-        for f in ("converged", "status", "restarted")
-    )
+    difference, flags = _agreement(found, eager)
     print(f"iiwa 14 (7 joints), batch 1 warm from 0.01 rad: eager {eager_ms:.2f} ms, compiled "
           f"{compiled_ms:.2f} ms ({eager_ms / compiled_ms:.1f}x; compile_solver {compile_s:.1f} s),"
           f" converged {100 * converged.double().mean():.1f} %, max error {error.max():.1e} mm;"
-          f" compiled one by one against the eager batch: joints within "
-          f"{(joints - eager.joints).abs().max():.1e} rad, same flags: {flags}")  # fmt: skip
+          f" compiled one by one against the eager batch: joints within {difference:.1e} rad,"
+          f" same flags: {flags}")  # fmt: skip
 
 
 def unreachable_cost(repeats: int) -> None:
