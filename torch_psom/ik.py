@@ -21,13 +21,13 @@ far the model is from the real arm is what :meth:`~_LearnedIK.validate` measures
 
 from __future__ import annotations
 
-import dataclasses
 import inspect
 import itertools
 import math
 import os
 import warnings
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from enum import IntEnum
 from pathlib import Path
 from typing import Any, NamedTuple, TypedDict
@@ -128,7 +128,7 @@ class IKStatus(IntEnum):
     # needs joints outside them, or (rarely) lies in a basin no start reached
 
 
-@dataclasses.dataclass
+@dataclass
 class IKResult:
     """Solutions for targets of leading shape ``(...)``.
 
@@ -163,7 +163,7 @@ class IKResult:
     restarted: Tensor
 
 
-@dataclasses.dataclass
+@dataclass
 class Stats:
     """Summary of errors ``(N,)``: mean, standard deviation, median, 95th percentile, max."""
 
@@ -211,7 +211,7 @@ class Errors:
         return Stats.of(self.orientation_deg)
 
 
-@dataclasses.dataclass
+@dataclass
 class Validation(Errors):
     """The learned forward map against measured movements (:meth:`_LearnedIK.validate`).
 
@@ -263,7 +263,7 @@ class Settings(TypedDict, total=False):
     residual_tolerance: float | None
 
 
-@dataclasses.dataclass
+@dataclass
 class _Problem:
     """The start search of one chunk of targets.
 
@@ -403,7 +403,7 @@ class _CompiledSolve:
                 None,
                 None if initial is None else initial[rest],
                 None if posture is None else (posture[0][rest], posture[1]),
-                None if first is None else LMResult(*(t[rest] for t in dataclasses.astuple(first))),
+                None if first is None else first.rows(rest),
             )
             spent = eager[-2] + (iterations[rest] if first is None else 0)
             fields = [f.index_put((rest,), e) for f, e in zip(fields, eager, strict=True)]
@@ -418,8 +418,8 @@ def _compile(
     backend: str | Callable[..., Any] = "inductor",
 ) -> Callable[..., tuple[Tensor, ...]]:
     """``torch.compile`` of ``model``'s solve block for ``device``, with its own recompile
-    budget where torch has one (2.13): a graph per batch size, with and without a posture,
-    and dtype, whatever else this process compiles."""
+    budget where torch has one (2.13): a graph per batch size and dtype (with a posture or
+    without: each its own ``_compile``), whatever else this process compiles."""
     options: dict[str, Any] = {}
     if backend == "inductor":
         options["options"] = {"cpp_wrapper": device.type == "cpu"}
@@ -959,7 +959,7 @@ class _LearnedIK(nn.Module):
         restarted = torch.zeros(b, dtype=torch.bool, device=targets.device)
         if hopeful.numel() > 0:
             if first is not None:
-                first = LMResult(*(t[hopeful] for t in dataclasses.astuple(first)))
+                first = first.rows(hopeful)
             elif posture is not None:  # the first start toward the posture, then without it
                 toward = self._toward(pose, hopeful, posture[0], math.sqrt(posture[1]))
                 x0 = starts(torch.arange(hopeful.numel(), device=targets.device), 1)[0][:, 0]

@@ -94,6 +94,13 @@ class LMResult:
         is at a stationary point of its cost, not necessarily at cost zero."""
         return (self.status >= Status.COST) & (self.status <= Status.STEP)
 
+    def rows(self, index: Tensor) -> LMResult:
+        """The results of the problems ``index (r,)`` (copies)."""
+        return LMResult(
+            self.x[index], self.cost[index], self.grad_norm[index], self.iterations[index],
+            self.status[index],
+        )  # fmt: skip
+
 
 Callback = Callable[[LMState, int], None]
 
