@@ -1291,8 +1291,7 @@ class _LearnedIK(nn.Module):
         psoms = self.psoms
         ref = psoms[0].weights
         search = torch.float32 if ref.dtype == torch.float64 else ref.dtype
-        scale = torch.ones(POSE_DIM, dtype=ref.dtype, device=ref.device)
-        scale[:3] = self.position_weight**0.5
+        scale = self._root_p()  # positions scaled as in the cost
         left_parts = len(psoms) - 1 if self._right else len(psoms)
         left = _composed_vectors(
             psoms[:left_parts], [p.anchor_points() for p in psoms[:left_parts]]
