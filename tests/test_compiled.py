@@ -84,6 +84,7 @@ def graphs(monkeypatch: pytest.MonkeyPatch) -> list[torch.fx.GraphModule]:
     return compiled
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not has_cpp_compiler(), reason="no C++ compiler for inductor")
 def test_compiled_solves_match_eager_ones_warm_and_cold(puma, puma_64) -> None:
     """The real thing: inductor's C++ kernel at batch 1, one target at a time."""
@@ -111,6 +112,7 @@ def test_compiled_solves_match_eager_ones_warm_and_cold(puma, puma_64) -> None:
     assert model._compiled is not None  # nothing failed on the way
 
 
+@pytest.mark.slow
 def test_a_small_batch_is_padded_and_its_hard_targets_solved_eagerly(puma, puma_64, graphs) -> None:
     model = copy.deepcopy(puma_64).compile_solver(max_batch=3)
     assert len(graphs) == 3  # batch sizes 1, 2 and 4
@@ -128,13 +130,14 @@ def test_a_small_batch_is_padded_and_its_hard_targets_solved_eagerly(puma, puma_
     ):
         assert_same(model.solve(batch, initial=initial), eager(model, batch, initial=initial),
                     iterations=False)  # fmt: skip
-    assert model.solve(far).status[0] == IKStatus.UNREACHABLE
+    assert model.solve(far).status[0] == IKStatus.BEYOND_COVER
     assert len(graphs) == 3 and model._compiled is not None  # no size or layout compiled again
     # Larger batches than max_batch are solved eagerly.
     assert_same(model.solve(targets.repeat(2, 1, 1)), eager(model, targets.repeat(2, 1, 1)))
     assert len(graphs) == 3
 
 
+@pytest.mark.slow
 def test_a_seven_joint_arm_compiles_its_cold_and_warm_solves(graphs) -> None:
     from torch_psom import robots
 
@@ -243,6 +246,7 @@ def test_the_compiled_solve_follows_the_models_device(puma, puma_64, graphs, dev
     assert len(graphs) == 1 and model._compiled is not None
 
 
+@pytest.mark.slow
 def test_a_posture_solve_compiles_a_graph_of_its_own(puma, puma_64, graphs) -> None:
     model = copy.deepcopy(puma_64).compile_solver(max_batch=2)
     assert len(graphs) == 2  # sizes 1 and 2, no posture
@@ -256,6 +260,7 @@ def test_a_posture_solve_compiles_a_graph_of_its_own(puma, puma_64, graphs) -> N
     assert len(graphs) == 4 and model._compiled is not None  # one per size; the weight an input
 
 
+@pytest.mark.slow
 def test_first_starts_that_stop_unsettled_go_on_to_the_eager_further_starts(puma, graphs) -> None:
     """With the block as long as the iteration limit every first start ends in it: the targets
     it leaves unreached get the eager solve's further starts from its result, as eagerly."""

@@ -214,13 +214,15 @@ def test_an_update_follows_an_arm_that_drifted_all_or_nothing(puma, puma_30) -> 
     followed = copy.deepcopy(puma_30).update(joints, F, forget=0.0)
     assert float(model_error_mm(followed, worn).max()) < 1e-9
     report = followed.fit_reports[0]
-    assert report.movements == 40 and report.converged
+    assert report.movements == 40 and report.converged and report.updates == 1
     # Fewer movements than the chain's unknowns with nothing of the old kept: refused, unchanged.
     model = copy.deepcopy(puma_30)
-    before = [p.weights.clone() for p in model.psoms] + [model.chain.twists.clone()]
+    chain = model.chain
+    state = [chain.twists, chain.home, chain.information]
+    before = [t.clone() for t in [p.weights for p in model.psoms] + state]
     with pytest.raises(ValueError, match="do not determine the chain"):
         model.update(joints[:3], F[:3], forget=0.0)
-    after = [p.weights for p in model.psoms] + [model.chain.twists]
+    after = [p.weights for p in model.psoms] + [chain.twists, chain.home, chain.information]
     assert all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
     assert model.fit_reports[0].movements == 30
     # forget=1: the old movements weigh as the new ones; the arm is neither one nor the other.

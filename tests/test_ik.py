@@ -125,7 +125,7 @@ def test_unreachable_targets_are_flagged_cheaply_with_their_closest_solution(pum
     far[:, :3, 3] += torch.tensor([2.0, 0.0, 0.0], dtype=far.dtype)  # 2 m outside
     result = puma_27.solve(torch.cat([frames, far]))
     assert result.converged.tolist() == [True] * 3 + [False] * 3
-    assert result.status.tolist() == [IKStatus.CONVERGED] * 3 + [IKStatus.UNREACHABLE] * 3
+    assert result.status.tolist() == [IKStatus.CONVERGED] * 3 + [IKStatus.BEYOND_COVER] * 3
     assert bool((result.iterations[3:] <= 10).all()) and not bool(result.restarted.any())
     assert bool((result.residual[3:] > 1.0).all()) and bool(result.residual[:3].max() < 1e-9)
     # The model's end frame at the closest solution is still metres from the target.
@@ -316,7 +316,7 @@ def test_solve_logs_per_solve_series_at_its_global_step(puma, puma_512) -> None:
     puma_512.solve(frames, writer, fk=puma.fk, tag="ik", global_step=3)
     puma_512.solve(frames[:50], writer, fk=puma.fk, tag="ik", global_step=4)
     assert writer.scalars["ik/converged_fraction"] == [(3, 1.0), (4, 1.0)]
-    assert [s for s, _ in writer.scalars["ik/status/unreachable_fraction"]] == [3, 4]
+    assert [s for s, _ in writer.scalars["ik/status/beyond_cover_fraction"]] == [3, 4]
     steps = {s for series in writer.scalars.values() for s, _ in series}
     assert steps == {3, 4}  # two solves, two steps, nothing overlapping
     (step, errors), _ = writer.histograms["ik/position_error_mm"]
@@ -355,16 +355,15 @@ def test_solve_writes_tensorboard_event_files(puma, puma_512, tmp_path: Path) ->
     assert "solve/orientation_error_deg" in events.Tags()["histograms"]
 
 
-def test_cuda_solutions_match_the_cpu(puma, puma_512, device: torch.device) -> None:
+def test_cuda_solutions_match_the_cpu(puma, puma_512, cuda: torch.device) -> None:
     _, frames = draw_targets(puma, 100, seed=12)
     cpu = puma_512.solve(frames)
-    moved = learn("composite", puma, 8, basis="lagrange").to(device)
-    result = moved.solve(frames.to(device))
-    assert result.joints.device.type == device.type
+    moved = learn("composite", puma, 8, basis="lagrange").to(cuda)
+    result = moved.solve(frames.to(cuda))
+    assert result.joints.device.type == cuda.type
     torch.testing.assert_close(result.joints.cpu(), cpu.joints, rtol=0, atol=1e-9)
     assert torch.equal(result.converged.cpu(), cpu.converged)
     with pytest.raises(ValueError, match=r"targets: expected dtype torch.float64 on"):
-        moved.solve(frames.float().to(device))
-    if device.type == "cuda":  # mixed devices: CPU targets for a CUDA model
-        with pytest.raises(ValueError, match=r"targets: expected .* on cuda.*got .* on cpu"):
-            moved.solve(frames)
+        moved.solve(frames.float().to(cuda))
+    with pytest.raises(ValueError, match=r"targets: expected .* on cuda.*got .* on cpu"):
+        moved.solve(frames)  # mixed devices: CPU targets for a CUDA model

@@ -113,10 +113,10 @@ def test_a_crash_mid_save_keeps_the_previous_model(
     assert_same_solutions(model, CompositeIK.load(path), targets)
 
 
-def test_load_onto_a_device(model, targets, tmp_path: Path, device: torch.device) -> None:
-    loaded = CompositeIK.load(model.save(tmp_path / "arm.pt"), map_location=device)
-    assert loaded.psom_a.weights.device.type == device.type
-    result = loaded.solve(targets.to(device))
+def test_load_onto_a_cuda_device(model, targets, tmp_path: Path, cuda: torch.device) -> None:
+    loaded = CompositeIK.load(model.save(tmp_path / "arm.pt"), map_location=cuda)
+    assert loaded.psom_a.weights.device.type == cuda.type
+    result = loaded.solve(targets.to(cuda))
     torch.testing.assert_close(result.joints.cpu(), model.solve(targets).joints, rtol=0, atol=1e-9)
 
 

@@ -3,7 +3,9 @@ and what arrived. Internals trust their inputs."""
 
 from __future__ import annotations
 
+import inspect
 import itertools
+import warnings
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -215,3 +217,12 @@ def check_cuts(k: int | None, cuts: Sequence[int] | None, n: int) -> tuple[int, 
             f"cuts: expected strictly increasing links in 1..{n - 1} for {n} joints, got {chosen}"
         )
     return chosen
+
+
+def warn(message: str, category: type[Warning] = UserWarning) -> None:
+    """``warnings.warn`` at the user's call: the first frame outside this package, however deep
+    the library's own calls run (so the warning names the user's line, and filters on it)."""
+    frame, level = inspect.currentframe(), 1
+    while frame is not None and str(frame.f_globals.get("__name__", "")).startswith("torch_psom"):
+        frame, level = frame.f_back, level + 1
+    warnings.warn(message, category, stacklevel=level)

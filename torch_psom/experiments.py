@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import sys
 import time
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +20,8 @@ from typing import Any, Literal, TypeVar
 import pytorch_kinematics as pk
 import torch
 from torch import Tensor
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_leaves
 
 from torch_psom.basis import Layout
 from torch_psom.ik import ClassicIK, CompositeIK, Errors, IKResult, Stats
@@ -288,7 +291,9 @@ def resident_mb() -> float:
 
 def peak_memory_mb(fn: Callable[[], Result], device: torch.device) -> tuple[Result, float]:
     """``fn()`` and the peak memory it adds, in MB: the CUDA allocator's peak on a GPU, or on the
-    CPU the resident peak (Linux's VmHWM, reset just before) above the resident size before."""
+    CPU the resident peak (Linux's VmHWM, reset just before) above the resident size before:
+    what the process is seen to take, the C allocator's retention included (it moves by
+    hundreds of MB between identical calls; :func:`peak_tensor_mb` is the working set)."""
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
         allocated = torch.cuda.memory_allocated()
@@ -299,6 +304,58 @@ def peak_memory_mb(fn: Callable[[], Result], device: torch.device) -> tuple[Resu
     resident = resident_mb()
     out = fn()
     return out, _status_mb("VmHWM") - resident
+
+
+class _TensorBytes(TorchDispatchMode):
+    """Counts the bytes of the storages the operations it sees create while their tensors
+    live (storages that existed before, and views of them, are not counted)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.holders: dict[int, int] = {}  # storage pointer -> tensors of it alive
+        self.outside: set[int] = set()
+        self.live = self.peak = 0
+
+    def __torch_dispatch__(
+        self, func: Any, types: Any, args: tuple[Any, ...] = (), kwargs: Any = None
+    ) -> Any:
+        for t in tree_leaves((args, kwargs)):
+            if isinstance(t, Tensor) and self._key(t) not in self.holders:
+                self.outside.add(self._key(t))
+        out = func(*args, **(kwargs or {}))
+        for t in tree_leaves(out):
+            if isinstance(t, Tensor) and self._key(t) not in self.outside:
+                self._hold(t)
+        return out
+
+    @staticmethod
+    def _key(t: Tensor) -> int:
+        return t.untyped_storage().data_ptr()
+
+    def _hold(self, t: Tensor) -> None:
+        key, size = self._key(t), t.untyped_storage().nbytes()
+        if key not in self.holders:
+            self.holders[key] = 0
+            self.live += size
+            self.peak = max(self.peak, self.live)
+        self.holders[key] += 1
+        weakref.finalize(t, self._release, key, size)
+
+    def _release(self, key: int, size: int) -> None:
+        self.holders[key] -= 1
+        if not self.holders[key]:
+            del self.holders[key]
+            self.live -= size
+
+
+def peak_tensor_mb(fn: Callable[[], Result]) -> tuple[Result, float]:
+    """``fn()`` and the peak of the tensor memory it allocates, in MB, on any device: the
+    bytes of the tensors its operations create that are alive at once (its working set; no
+    allocator's caching or retention, so the same on every run)."""
+    counter = _TensorBytes()
+    with counter:
+        out = fn()
+    return out, counter.peak / 2**20
 
 
 def _status_mb(key: str) -> float:

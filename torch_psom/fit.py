@@ -18,14 +18,14 @@ from __future__ import annotations
 
 import itertools
 import math
-import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any, cast
+from typing import Any, NamedTuple, cast
 
 import torch
 from torch import Tensor
 
+from torch_psom._checks import warn
 from torch_psom.basis import Basis, FourierBasis, LagrangeBasis, PolynomialBasis, nodes
 from torch_psom.grid import Grid, find_grid, grid_mean
 from torch_psom.psom import PSOM
@@ -43,8 +43,33 @@ MAX_CONTEXT_NODES = 8
 PREFER = 1.1
 NANOMETRE = 1e-9
 # A basis the movements determine no better than this (smallest over largest pivot of the
-# factor) is refused: some joint or region lacks data.
+# factor) is refused: some joint or region lacks data. In float32 no better than 1000 eps.
 RANK_TOLERANCE = 1e-10
+
+
+def rank_tolerance(dtype: torch.dtype) -> float:
+    """The smallest pivot ratio of a factor whose design determines its basis, in ``dtype``:
+    ``RANK_TOLERANCE`` (float64), at least ``1000 eps`` (1.2e-4 in float32, whose rounding
+    leaves pivots of ``eps`` in a rank-deficient design)."""
+    return max(RANK_TOLERANCE, 1000 * torch.finfo(dtype).eps)
+
+
+def leverage_limit(dtype: torch.dtype) -> float:
+    """The leverage at and above which a sample is interpolated (its leave-one-out residual
+    undefined), in ``dtype``: ``1 - 1e-8``, at least ``100 eps`` below 1."""
+    return 1 - max(1e-8, 100 * torch.finfo(dtype).eps)
+
+
+# A sample whose studentized residual is more than this many times the median sample's
+# disagrees with the rest far beyond the noise (Gaussian noise leaves at most about 2.2 at
+# 512 samples; a smooth error of the basis about 3 to 6); residual components below ROW_FLOOR
+# (metres, unit rotation entries: a micrometre, 0.2 arcseconds) are below any pose sensor's
+# resolution, no sample's fault.
+FAR_ROW = 8.0
+ROW_FLOOR = 1e-6
+# A log's bad rows are few: where more than this share of it stands out, the rows do not
+# disagree with the rest, the model does not hold them all (a basis too small for the arm).
+FEW_ROWS = 0.1
 # Elements of the largest block one QR step takes.
 _QR_ELEMENTS = 2**22
 
@@ -120,6 +145,11 @@ class FitReport:
             should not (empty where nothing).
         unknowns, equations: the chain's parameters (beyond its gauge) and the numbers its
             movements gave; 0 for a linear fit, whose are its functions and movements.
+        updates: how many updates were folded in since the fit (``movements`` and
+            ``residual_rms`` follow them; the candidates' errors are the fit's).
+        outliers: the movements (rows of the log, or of the last update's) that disagreed
+            with the rest far beyond the noise, left out unless the fit was told to keep them.
+        outlier_residuals: their leave-one-out position residuals when found (mm).
     """
 
     label: str
@@ -134,6 +164,9 @@ class FitReport:
     judgement: str = ""
     unknowns: int = 0
     equations: int = 0
+    updates: int = 0
+    outliers: list[int] = field(default_factory=list)
+    outlier_residuals: list[float] = field(default_factory=list)
 
     @property
     def chosen(self) -> Candidate:
@@ -174,11 +207,15 @@ class Fitted:
         report: :class:`FitReport`.
         factor: ``(P + d, P + d)`` the triangular factor of ``[Phi Y]``, or ``(0, 0)`` when
             ``P > MAX_FACTOR`` (no online updates).
+        residuals: ``(M, d)`` what the fit leaves at each sample.
+        leverage: ``(M,)`` each sample's leverage (1: the fit interpolates it).
     """
 
     psom: PSOM
     report: FitReport
     factor: Tensor
+    residuals: Tensor
+    leverage: Tensor
 
 
 def fit_psom(
@@ -263,7 +300,7 @@ def fit_psom(
     else:
         raise ValueError(f"basis: expected 'fourier', 'lagrange' or None, got {basis!r}")
 
-    tried: list[tuple[Candidate, tuple[PSOM, Tensor, float] | None]] = []
+    tried: list[tuple[Candidate, tuple[PSOM, Tensor, float, Tensor, Tensor] | None]] = []
     errors: list[ValueError] = []
     for family, degrees, given in options:
         if family == "fourier":
@@ -284,7 +321,7 @@ def fit_psom(
         closed_form = family == "lagrange" and given is None and grid is not None and grid.exact
         try:
             _check_feasible(s, bases, axes, what, label, closed_form)
-            weights, factor, loo = _fit(
+            weights, factor, within, leverage = _fit(
                 s, y, bases, grid if closed_form else None, ridge, what, label, axes
             )
         except ValueError as error:
@@ -294,10 +331,10 @@ def fit_psom(
             errors.append(error)
             tried.append((candidate, None))
             continue
-        _score(candidate, loo, metric)
+        _score(candidate, _loo(within, leverage), metric)
         psom = PSOM(bases, weights.reshape(*[b.size for b in bases], -1))
         left = (y - psom(s)).square().mul(metric).sum(-1).mean().sqrt()
-        tried.append((candidate, (psom, factor, float(left))))
+        tried.append((candidate, (psom, factor, float(left), within, leverage)))
 
     usable = [(c, fitted) for c, fitted in tried if fitted is not None]
     if not usable:
@@ -314,13 +351,128 @@ def fit_psom(
             "or measure more movements"
         )
     # The simplest basis whose error is within reach of the best (any, where none has one).
-    chosen, (psom, factor, residual_rms) = next(
+    chosen, (psom, factor, residual_rms, within, leverage) = next(
         (c, fitted) for c, fitted in usable
         if best == math.inf or c.loo_rms <= PREFER * best + NANOMETRE
     )  # fmt: skip
     _warn_of_gaps(s, axes, what)
     report = FitReport(chosen.label, float(M), ridge, residual_rms, [c for c, _ in tried])
-    return Fitted(psom, report, factor)
+    return Fitted(psom, report, factor, within, leverage)
+
+
+class FarRow(NamedTuple):
+    """The sample of a fit that disagrees with the rest farthest beyond ``FAR_ROW``: its score
+    (:func:`farthest_row`), its row, and its leave-one-out position residual in mm."""
+
+    score: float
+    row: int
+    mm: float
+
+
+def farthest_row(
+    residuals: Tensor, leverage: Tensor, position: slice = slice(0, 3), metres: float = 1.0
+) -> FarRow | None:
+    """The sample of a fit that disagrees with the rest farthest beyond the noise, if any:
+    its studentized residual ``e_ij / sqrt(1 - h_i)`` per component over the component's
+    robust scale (1.4826 times the median absolute value, at least ``ROW_FLOOR`` and ``1000
+    eps`` of the dtype), its norm over the median sample's (at least 1: a residual of that
+    floor) above ``FAR_ROW``. Samples the fit interpolates (leverage 1) are not judged.
+
+    Args:
+        residuals: ``(M, d)`` what the fit leaves at each sample.
+        leverage: ``(M,)`` each sample's leverage.
+        position: the components of ``residuals`` that are a position.
+        metres: metres per unit of those components (their weight's inverse square root).
+    """
+    judged = leverage < leverage_limit(residuals.dtype)
+    if int(judged.sum()) < 3:
+        return None
+    z = residuals / (1 - leverage).clamp_min(0).sqrt()[:, None]
+    floor = max(ROW_FLOOR, 1000 * torch.finfo(residuals.dtype).eps)  # float32: 1.2e-4
+    scale = (1.4826 * z[judged].abs().median(0).values).clamp_min(floor)
+    t = torch.where(judged, (z / scale).norm(dim=-1), 0.0)
+    # Over the median sample's, or over a residual of ROW_FLOOR where the fit is exact.
+    score = t / t[judged].median().clamp_min(1.0)
+    worst = int(score.argmax())
+    if float(score[worst]) <= FAR_ROW:
+        return None
+    h = float(leverage[worst])
+    mm = float(residuals[worst, position].norm()) * metres / max(1 - h, 1e-12) * 1000
+    return FarRow(float(score[worst]), worst, mm)
+
+
+def leave_out_far_rows(
+    count: int,
+    farthest: Callable[[Tensor], FarRow | None],
+    refit: Callable[[Tensor], object],
+    mode: str,
+    device: torch.device,
+) -> tuple[Tensor, list[tuple[int, float]]]:
+    """The rows of a log of ``count`` a fit keeps, and those it names: the rows that disagree
+    with the rest far beyond the noise (a joint misread, a frame the tracker lost), found one
+    at a time, the farthest first, the fit redone without each.
+
+    A log's bad rows are few: where more than ``FEW_ROWS`` of it (at least one row) stands out,
+    the model does not hold the log (its basis is too small for the arm) and rows are not to
+    blame; every row is kept and a warning says so.
+
+    Args:
+        count: the rows of the log.
+        farthest: the row of the current fit on ``rows (r,)`` farthest beyond the noise (its
+            position in ``rows``; :func:`farthest_row`), or None.
+        refit: fits again on ``rows (r,)``.
+        mode: ``"drop"`` leaves them out (the fit is on the rest), ``"keep"`` names them and
+            fits on every row, ``"ignore"`` does not look.
+        device: the log's.
+
+    Returns:
+        the rows kept ``(r,)`` and the rows named, ``(index, leave-one-out position residual
+        in mm)`` each; the last ``refit`` (if any) was on the rows kept.
+    """
+    check_outliers(mode)
+    everyone = torch.arange(count, device=device)
+    rows, named = everyone, list[tuple[int, float]]()
+    most = max(1, int(FEW_ROWS * count))
+    while mode != "ignore" and (found := farthest(rows)) is not None:
+        if len(named) == most:
+            refit(everyone)
+            warn(
+                f"fit: more than {len(named)} of the {count} movements disagree with the rest "
+                f"far beyond the median residual (the farthest: {_listed_rows(named[:3])}, ...): "
+                "the model does "
+                "not hold them (a larger basis may: degree=, or factors over more joints), "
+                "not a few bad rows; every movement kept"
+            )
+            return everyone, []
+        named.append((int(rows[found.row]), found.mm))
+        rows = torch.cat([rows[: found.row], rows[found.row + 1 :]])
+        refit(rows)
+    if named:
+        if mode == "keep":
+            rows = everyone
+            refit(rows)
+        action = (
+            "named, kept (outliers='keep')"
+            if mode == "keep"
+            else "left out and the rest refitted (outliers='keep' keeps them)"
+        )
+        warn(
+            f"fit: movement(s) {_listed_rows(named)} disagree with the rest far beyond the "
+            f"noise (each residual over {FAR_ROW:g} times the median movement's): {action}"
+        )
+    return rows, named
+
+
+def check_outliers(mode: object) -> str:
+    """``mode``, what a fit does with rows far beyond the noise: ``"drop"``, ``"keep"`` or
+    ``"ignore"`` (else a ``ValueError`` naming ``outliers``)."""
+    if mode not in ("drop", "keep", "ignore"):
+        raise ValueError(f"outliers: expected 'drop', 'keep' or 'ignore', got {mode!r}")
+    return str(mode)
+
+
+def _listed_rows(named: Sequence[tuple[int, float]]) -> str:
+    return ", ".join(f"{i} ({mm:.3g} mm)" for i, mm in named)
 
 
 def basis_of(
@@ -364,10 +516,35 @@ def basis_of(
     raise ValueError(f"basis: expected 'fourier', 'lagrange' or None, got {basis!r}")
 
 
-def refit(factor: Tensor, functions: int, ridge: float) -> Tensor:
-    """The reference vectors ``(P, d)`` from a factor (after :func:`fold`)."""
+def refit(factor: Tensor, functions: int, ridge: float, what: str, lacking: str) -> Tensor:
+    """The reference vectors ``(P, d)`` from a factor (after :func:`fold`), checked as a fit's
+    are: an :class:`Undetermined` naming ``what`` (``"robot A's basis"``) and what is
+    ``lacking`` where the information the factor holds does not determine them."""
     R, z = _ridged(factor, functions, ridge)
+    _check_rank(R, what, lambda: lacking)
     return torch.linalg.solve_triangular(R, z, upper=True)
+
+
+def residual_rms(factor: Tensor, weights: Tensor, metric: Tensor, movements: float) -> float:
+    """RMS over ``movements`` of the weighted residual ``sqrt(sum_j p_j r_j^2)`` that the
+    reference vectors ``weights (P, d)`` leave on the samples a factor ``(P + d, P + d)``
+    holds: ``||F [W; -I]||`` per output, the factor standing for its rows."""
+    d = weights.shape[1]
+    stacked = torch.cat([weights, -torch.eye(d, dtype=weights.dtype, device=weights.device)])
+    left = (factor @ stacked).square().sum(0)  # (d,): each output's sum of squares
+    return float((left * metric).sum().div(max(movements, 1.0)).sqrt())
+
+
+def _check_rank(R: Tensor, what: str, lacking: Callable[[], str]) -> None:
+    """Raise :class:`Undetermined` where the triangular ``R (P, P)`` of a design is rank
+    deficient in its dtype (:func:`rank_tolerance`); ``lacking()`` says what is missing."""
+    pivots = R.diagonal().abs()
+    ratio = float(pivots.min() / pivots.max()) if float(pivots.max()) > 0 else 0.0
+    if not ratio > rank_tolerance(R.dtype):
+        raise Undetermined(
+            f"joints: the movements do not determine {what} ({R.shape[0]} functions): rank "
+            f"deficient (pivot ratio {ratio:.2g}); {lacking()}"
+        )
 
 
 def fold(factor: Tensor, design: Tensor, values: Tensor, forget: float) -> Tensor:
@@ -535,13 +712,11 @@ def _warn_of_gaps(s: Tensor, axes: Sequence[Axis], what: str) -> None:
         span = axis.high - axis.low
         even = span / max(s[:, i].unique().numel() - 1, 1)
         if high - low > max(0.25 * span, 2.5 * even):
-            warnings.warn(
+            warn(
                 f"{what}: {axis.name} has no movement in [{low:.4g}, {high:.4g}] "
                 f"({100 * (high - low) / span:.0f} % of its learned range [{axis.low:.4g}, "
                 f"{axis.high:.4g}]): the model extrapolates there; add movements or validate "
-                "there",
-                UserWarning,
-                stacklevel=5,  # the user's call of fit
+                "there"
             )
 
 
@@ -565,9 +740,9 @@ def _fit(
     what: str,
     label: str,
     axes: Sequence[Axis],
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Weights ``(P, d)``, the factor (or ``(0, 0)``) and the leave-one-out residuals
-    ``(M, d)`` (``inf`` rows where a sample's leverage is 1)."""
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Weights ``(P, d)``, the factor (or ``(0, 0)``), the residuals ``(M, d)`` and the
+    samples' leverages ``(M,)``."""
     P, d = math.prod([b.size for b in bases]), y.shape[1]
     if grid is not None and ridge == 0.0:  # the grid's means: exact interpolation of an exact grid
         counts = grid.counts()
@@ -582,29 +757,25 @@ def _fit(
             factor[:P, :P] = torch.diag(root)
             factor[:P, P:] = root[:, None] * means
             factor[P:, P:] = _upper(within)
-        return means, factor, _loo(within, leverage)
+        return means, factor, within, leverage
     template = PSOM(bases, y.new_zeros(*[b.size for b in bases], 1))
     design = template.design(s)  # (M, P)
     factor = triangular_factor(design, y)
     R, z = _ridged(factor, P, ridge)
-    pivots = R.diagonal().abs()
-    if float(pivots.min()) <= RANK_TOLERANCE * float(pivots.max()):
-        raise Undetermined(
-            f"joints: the movements do not determine {what}'s basis {label} ({P} functions): "
-            f"rank deficient (pivot ratio {float(pivots.min() / pivots.max()):.2g}); some joint "
-            f"or region lacks movements: {_coverage(s, axes)}"
-        )
+    _check_rank(R, f"{what}'s basis {label}",
+                lambda: f"some joint or region lacks movements: {_coverage(s, axes)}")  # fmt: skip
     weights = torch.linalg.solve_triangular(R, z, upper=True)
     # Leverages h_i = ||R^-T phi_i||^2 of every sample.
     leverage = torch.linalg.solve_triangular(R.mT, design.mT, upper=False).square().sum(0)
     within = y - design @ weights
-    return weights, factor if P <= MAX_FACTOR else y.new_zeros(0, 0), _loo(within, leverage)
+    return weights, factor if P <= MAX_FACTOR else y.new_zeros(0, 0), within, leverage
 
 
 def _loo(residual: Tensor, leverage: Tensor) -> Tensor:
     """Leave-one-out residuals ``(M, d)``: ``e_i / (1 - h_i)``, ``inf`` where ``h_i`` is 1."""
     out = residual / (1 - leverage)[:, None]
-    return torch.where((leverage >= 1 - 1e-8)[:, None], torch.full_like(out, math.inf), out)
+    undefined = leverage >= leverage_limit(residual.dtype)
+    return torch.where(undefined[:, None], torch.full_like(out, math.inf), out)
 
 
 def _score(candidate: Candidate, loo: Tensor, metric: Tensor) -> None:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
-import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ from torch_psom._checks import (
     check_joint_types,
     check_like,
     check_tensor,
+    warn,
 )
 from torch_psom.pose import rotation_matrix
 
@@ -163,12 +163,10 @@ class Robot:
             if kind == "revolute" and span > 360.0 + 1e-9
         ]
         if wide:
-            warnings.warn(
+            warn(
                 f"{name}: joint_ranges wider than one turn for {', '.join(wide)}; the pose "
                 "repeats every 360 deg, so learn and solve over at most one turn "
-                "(Robot.with_joint_ranges)",
-                UserWarning,
-                stacklevel=3,
+                "(Robot.with_joint_ranges)"
             )
 
     # ------------------------------------------------------------------ construction

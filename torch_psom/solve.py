@@ -544,7 +544,8 @@ def multistart(
         cost_tolerance: ``(B,)`` per-problem cost floor.
         callback: called on the first round's iterations.
         explore: keyword arguments of :func:`levenberg_marquardt` for the further starts only
-            (e.g. a ``reduction_tolerance`` that gives up a start making slow progress).
+            (e.g. a ``reduction_tolerance`` that gives up a start making slow progress); a
+            ``(B,)`` tensor among them is per problem, as ``cost_tolerance`` is.
         first: the result of the first start, if it was solved already (its start is then
             the first of ``starts_fn``'s, which is not asked for).
         choose: ``(problems (r,), x (r, c, m), cost (r, c)) -> (r,)`` which of the result so
@@ -597,7 +598,7 @@ def multistart(
             _rows(lower, problem),
             _rows(upper, problem),
             cost_tolerance=cost_tolerance[problem],
-            **{**options, **(explore or {})},
+            **{**options, **{k: _per_problem(v, B, problem) for k, v in (explore or {}).items()}},
         )
         # Back to (r, c): skipped starts cost infinity and stay where they are.
         new_x = extra.reshape(r * c, m).clone()
@@ -624,6 +625,11 @@ def multistart(
         result.iterations[retry] += spent.reshape(r, c).sum(1)
         used = upto
     return result, restarted
+
+
+def _per_problem(value: Any, B: int, problem: Tensor) -> Any:
+    """An option for the restarts ``problem (s,)``: a ``(B,)`` tensor gathered, else as it is."""
+    return value[problem] if isinstance(value, Tensor) and value.shape == (B,) else value
 
 
 def _rows(bound: Tensor | None, problem: Tensor) -> Tensor | None:

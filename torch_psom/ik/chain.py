@@ -12,7 +12,7 @@ updates with.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
 
 import torch
@@ -109,12 +109,10 @@ class Factors:
         size = P * 12
         return JtJ.reshape(b, size, size), Jty.reshape(b, size)
 
-    def residual(self, x: Tensor, F: Tensor) -> tuple[Tensor, Tensor]:
-        """The fit's residual at coefficients ``x (b, P)``, compressed to the triangular factor
-        of ``[J r]`` (the same cost, gradient and normal equations in ``P + 1`` rows):
-        ``(b, P + 1)`` and its Jacobian ``(b, P + 1, P)``."""
+    def chunks(self, x: Tensor, F: Tensor) -> Iterator[tuple[Tensor, Tensor]]:
+        """The fit's Jacobian and residual at coefficients ``x (b, P)``, movements ``ROWS``
+        at a time: ``(b, 12 m, P)`` and ``(b, 12 m)``."""
         W = self.split(x)
-        factor = None
         for start in range(0, F.shape[0], ROWS):
             rows = slice(start, start + ROWS)
             Ms = self.matrices(W, rows)
@@ -123,10 +121,18 @@ class Factors:
                 [self.blocks(j, before[j], after[j], rows) for j in range(len(Ms))], -1
             ).flatten(1, 2)  # (b, 12 m, P)
             full = before[-1] @ Ms[-1]
-            r = ((full - F[rows])[..., :3, :] * self.weights).flatten(-3)  # (b, 12 m)
-            factor = triangular_factor(J, r[..., None], factor)
-        assert factor is not None
-        return factor[..., -1], factor[..., :-1]
+            yield J, ((full - F[rows])[..., :3, :] * self.weights).flatten(-3)  # (b, 12 m)
+
+
+def compress(chunks: Iterable[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
+    """A residual given in chunks of Jacobian ``(b, k, P)`` and residual ``(b, k)``, compressed
+    to the triangular factor of ``[J r]``: the same cost, gradient and normal equations in
+    ``P + 1`` rows, however many the chunks hold: ``(b, P + 1)`` and ``(b, P + 1, P)``."""
+    factor = None
+    for J, r in chunks:
+        factor = triangular_factor(J, r[..., None], factor)
+    assert factor is not None
+    return factor[..., -1], factor[..., :-1]
 
 
 def rigid_frames(x: Tensor, joints: Tensor, centre: Tensor, home: Tensor) -> Tensor:
@@ -284,26 +290,48 @@ class LatentChain(nn.Module):
         assert out is not None
         return out
 
+    def chunks(
+        self, x: Tensor, joints: Tensor, context: Tensor | None, F: Tensor
+    ) -> Iterator[tuple[Tensor, Tensor]]:
+        """The weighted residual of ``F (M, 4, 4)`` and its Jacobian at parameters ``x (b,
+        P)``, movements ``ROWS`` at a time: ``(b, 12 m, P)`` and ``(b, 12 m)`` (row-major: a
+        movement's 12 entries together)."""
+        weights = column_weights(self.position_weight, x)
+        if self.kind == "factors":
+            yield from Factors(self._designs(joints, context), weights).chunks(x, F)
+            return
+        for start in range(0, joints.shape[0], ROWS):
+            rows = slice(start, start + ROWS)
+
+            def rows_residual(v: Tensor, rows: slice = rows) -> Tensor:
+                T = rigid_frames(v, joints[rows], self.centre, self.home)
+                return ((T - F[rows])[:, :3, :] * weights).flatten()
+
+            pairs = [torch.func.jacfwd(lambda v: (rows_residual(v),) * 2, has_aux=True)(xb)
+                     for xb in x]  # fmt: skip
+            yield torch.stack([J for J, _ in pairs]), torch.stack([r for _, r in pairs])
+
     def residual(
         self, x: Tensor, joints: Tensor, context: Tensor | None, F: Tensor
     ) -> tuple[Tensor, Tensor]:
-        """The weighted residual of ``F (M, 4, 4)`` at parameters ``x (b, P)``, compressed
-        (see :meth:`Factors.residual`): ``(b, P + 1)``, ``(b, P + 1, P)``."""
-        weights = column_weights(self.position_weight, x)
-        if self.kind == "factors":
-            return Factors(self._designs(joints, context), weights).residual(x, F)
-        outs = []
-        for xb in x:
-            factor = None
-            for start in range(0, joints.shape[0], ROWS):
-                rows = slice(start, start + ROWS)
+        """The weighted residual of ``F (M, 4, 4)`` at parameters ``x (b, P)``, compressed to
+        the triangular factor of ``[J r]`` (the same cost, gradient and normal equations in
+        ``P + 1`` rows, however long the log): ``(b, P + 1)`` and its Jacobian ``(b, P + 1,
+        P)``."""
+        return compress(self.chunks(x, joints, context, F))
 
-                def rows_residual(v: Tensor, rows: slice = rows) -> Tensor:
-                    T = rigid_frames(v, joints[rows], self.centre, self.home)
-                    return ((T - F[rows])[:, :3, :] * weights).flatten()
-
-                J, r = torch.func.jacfwd(lambda v: (rows_residual(v),) * 2, has_aux=True)(xb)
-                factor = triangular_factor(J, r[:, None], factor)
-            outs.append(factor)
-        factor = torch.stack(outs)  # type: ignore[arg-type]
-        return factor[..., -1], factor[..., :-1]
+    def movements(
+        self, x: Tensor, joints: Tensor, context: Tensor | None, F: Tensor, information: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Each movement's weighted residual ``(M, 12)`` at parameters ``x (P,)`` and its
+        leverage ``(M,)`` under ``information`` (the triangular factor ``(P + 1, P + 1)`` of
+        the fit's ``[J r]``): the mean over its 12 entries of ``J_i (J^T J)^-1 J_i^T``."""
+        P = x.shape[0]
+        R = information[:P, :P]
+        residuals, leverages = [], []
+        for J, r in self.chunks(x[None], joints, context, F):
+            # ||J_i R^-1||^2 by rows: solve R^T Y = J_i^T.
+            Y = torch.linalg.solve_triangular(R.mT, J[0].mT, upper=False)  # (P, 12 m)
+            leverages.append(Y.square().sum(0).unflatten(0, (-1, 12)).mean(-1))
+            residuals.append(r[0].unflatten(0, (-1, 12)))
+        return torch.cat(residuals), torch.cat(leverages)

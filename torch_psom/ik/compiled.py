@@ -14,14 +14,13 @@ from __future__ import annotations
 
 import inspect
 import math
-import warnings
 from collections.abc import Callable
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from torch_psom._checks import check_frames, frame_faults
+from torch_psom._checks import check_frames, frame_faults, warn
 from torch_psom.ik.criteria import COVER_SAFETY, Criteria, floors, verdict
 from torch_psom.ik.driver import COLD_DAMPING, WARM_DAMPING, Posture, Setup, solve_chunk, toward
 from torch_psom.ik.relation import Relation
@@ -76,9 +75,9 @@ def block(iterations: int, max_iterations: int, given: float | None) -> Graph:
         # solve runs, the solve after it is one the eager solve never does.
         status = torch.where(ready, state.status, int(Status.RUNNING))
         spent = spent + torch.where(ready, state.iterations, 0)
-        unreachable = torch.zeros_like(state.cost, dtype=torch.bool)
+        beyond = torch.zeros_like(state.cost, dtype=torch.bool)
         judged = verdict(
-            relation, Criteria(defect, given), state.x, targets, status, unreachable, rounding
+            relation, Criteria(defect, given), state.x, targets, status, beyond, rounding
         )
         # Settled as the eager solve would leave it: stopped, and reached as its restart
         # decision judges (so it would get no further start), with a margin for rounding: a
@@ -157,32 +156,31 @@ class CompiledSolve:
             # eager solve's
             leaning = (padded(posture[0]).clone(), targets.new_tensor(math.sqrt(posture[1])))
         key = (targets.device, posture is not None, setup.max_iterations, setup.criteria.given)
+        inputs = (
+            padded(x0), padded(targets), targets.new_tensor(damping), setup.relation,
+            targets.new_tensor(setup.criteria.defect), *leaning,
+        )  # fmt: skip
         try:
             if key not in self._graphs:
                 self._graphs[key] = compile_graph(
                     setup, self.iterations, len(self.sizes), targets.device
                 )
-            out = self._graphs[key](
-                padded(x0),
-                padded(targets),
-                targets.new_tensor(damping),
-                setup.relation,
-                targets.new_tensor(setup.criteria.defect),
-                *leaning,
-            )
-        except Exception as error:  # no compiler toolchain, a backend without support, ...
+            out = self._graphs[key](*inputs)
+        except Exception as error:
+            # The compiler's failure (no toolchain, a backend without support, ...) only if the
+            # same block runs uncompiled: anything else is raised as it is, never hidden.
+            block(self.iterations, setup.max_iterations, setup.criteria.given)(*inputs)
             text = str(error).strip()
-            warnings.warn(
+            warn(
                 f"compile_solver: the compiled solve failed ({type(error).__name__}: "
                 f"{text.splitlines()[0] if text else ''}); this model solves eagerly from now on",
                 RuntimeWarning,
-                stacklevel=3,
             )
             return None
         out = tuple(t[:b] for t in out)  # the padding dropped
         x, converged, why, position_mm, orientation_deg, residual, tolerance = out[:7]
         iterations, settled, valid, cost, grad_norm, status = out[7:]
-        if reachable is not None:  # proven out of reach: the eager solve's short solve
+        if reachable is not None:  # beyond the cover: the eager solve's short solve
             settled = settled & reachable
         all_valid, all_settled = torch.stack([valid.all(), settled.all()]).tolist()  # one sync
         if not all_valid:
@@ -195,7 +193,7 @@ class CompiledSolve:
         if all_settled:
             return result
         # The others as the eager solve does them: where the first start has stopped, its
-        # further starts; else (still running, or proven out of reach) the whole eager solve,
+        # further starts; else (still running, or beyond the cover) the whole eager solve,
         # whose iterations then add to the compiled start's.
         stopped = status != int(Status.RUNNING)
         if reachable is not None:

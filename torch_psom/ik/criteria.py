@@ -24,8 +24,9 @@ from torch_psom.pose import frame_errors, pose_vectors
 from torch_psom.psom import PSOM
 from torch_psom.solve import Status, rounding_floor
 
-# A target is out of reach when its closest pair of stored poses is farther apart than this
-# many times the distance within which the stored poses cover the model's reach.
+# A target is judged out of reach (beyond the cover) when its closest pair of stored poses is
+# farther apart than this many times the distance within which the stored poses were seen to
+# cover the model's reach: a safety on a sampled measure, not a bound.
 COVER_SAFETY = 1.25
 # A further start stops once a step lowers its cost by less than this fraction: converging to
 # a solution gains far more per step, while near a minimum of nonzero cost (a false minimum, a
@@ -44,8 +45,10 @@ SETTLE_MARGIN = 1e-6
 # The slack of the restart decision and of the reported verdict (see Criteria.tolerance).
 RESTART_SLACK = 2.0
 REPORT_SLACK = 4.0
-# Cell centres per axis at which a PSOM's defect and cover are measured, at most.
+# Cell centres per axis at which a PSOM's defect and cover are measured, at most, and the
+# distances the cover holds at once (32 MB).
 _CENTRES = 16
+_COVER_ELEMENTS = 2**22
 
 
 class Criteria(NamedTuple):
@@ -135,12 +138,12 @@ def verdict(
     x: Tensor,
     targets: Tensor,
     status: Tensor,
-    unreachable: Tensor,
+    beyond: Tensor,
     rounding: Tensor,
 ) -> Verdict:
     """How the solve of ``targets (b, 4, 4)`` ended at ``x (b, n)``, from the solver's
-    ``status (b,)`` (a :class:`~torch_psom.solve.Status`), the targets proven ``unreachable
-    (b,)`` and the residual of each target's cost floor ``rounding (b,)``. Pure tensor code (it
+    ``status (b,)`` (a :class:`~torch_psom.solve.Status`), the targets ``beyond (b,)`` the
+    cover and the residual of each target's cost floor ``rounding (b,)``. Pure tensor code (it
     is part of compiled solves)."""
     left, right, J, end = relation.poses(x, targets, True)
     r = relation.root_p * (left - right)
@@ -158,7 +161,7 @@ def verdict(
         int(IKStatus.STALLED),
     )
     why = torch.where(pressing, int(IKStatus.OUT_OF_RANGE), why)
-    why = torch.where(unreachable, int(IKStatus.UNREACHABLE), why)
+    why = torch.where(beyond, int(IKStatus.BEYOND_COVER), why)
     why = torch.where(converged, int(IKStatus.CONVERGED), why)
     position_mm, orientation_deg = frame_errors(relation.frame(left, end), targets)
     return Verdict(converged, why, position_mm, orientation_deg, residual, tolerance, settled)
@@ -193,9 +196,12 @@ def orthonormality_defect(psom: PSOM) -> float:
 
 
 def cover(relation: Relation) -> float:
-    """How close the stored poses (anchors) come to every pose of the model's reach, on each
+    """How close the stored poses (anchors) come to the poses of the model's reach, on each
     side of the relation, summed: the largest distance from the model's pose at the centre of
-    an anchor cell to the nearest anchor's, in the solve's metric."""
+    an anchor cell (at most 16 per axis) to the nearest anchor's, in the solve's metric. A
+    measure at sample points, not a bound: between them a pose can lie farther (the status it
+    supports, ``BEYOND_COVER``, takes 1.25 times it, and is tested never to flag a reachable
+    target on coarse, noisy and wide models)."""
     psoms = [part.psom for part in relation.parts]
     sides = [psoms[: relation.left_parts], psoms[relation.left_parts :]]
     total = 0.0
@@ -203,6 +209,7 @@ def cover(relation: Relation) -> float:
         centres = [cell_centres(p) for p in side]
         anchors = composed_vectors(side, [p.anchor_points() for p in side]) * relation.root_p
         samples = composed_vectors(side, centres) * relation.root_p
-        distance = torch.cdist(samples, anchors).amin(-1)  # (S,)
-        total += float(distance.max())
+        chunk = max(1, _COVER_ELEMENTS // anchors.shape[0])  # (chunk, A) distances at a time
+        nearest = torch.cat([torch.cdist(part, anchors).amin(-1) for part in samples.split(chunk)])
+        total += float(nearest.max())
     return total

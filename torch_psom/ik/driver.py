@@ -1,6 +1,6 @@
 """The solve driver: batches in bounded chunks, the first start and the further starts of each
 target (multistart Levenberg-Marquardt), the posture phases, and the short solve of targets
-proven out of reach.
+beyond the stored poses' cover.
 
 A chunk's first start is the closest pair of stored poses (or the caller's ``initial``); a
 target it leaves unreached gets further starts spread over distinct stored poses, each given
@@ -48,9 +48,9 @@ from torch_psom.solve import (
 # Targets solved together. Memory grows with the chunk, not the batch (about 7 kB per target
 # for CompositeIK at 512 movements and 18 kB for ClassicIK at 4096), so at most ~300 MB.
 SOLVE_CHUNK = 2**14
-# Solver iterations given to a target the start search proves out of reach: enough to return
-# the closest solution near the closest pair of stored poses.
-UNREACHABLE_ITERATIONS = 10
+# Solver iterations given to a target beyond the stored poses' cover: enough to return the
+# closest solution near the closest pair of stored poses.
+BEYOND_COVER_ITERATIONS = 10
 # The solver's first damping (relative to diag(J^T J)) from the closest pairs, and from a
 # warm start, which is near its solution.
 COLD_DAMPING = 1e-3
@@ -74,12 +74,14 @@ class Setup:
     @classmethod
     def of(cls, relation: Relation, reports: Sequence[FitReport], settings: Settings) -> Setup:
         """The setup of ``relation`` whose PSOMs were fitted as ``reports`` say (empty: built
-        by hand)."""
+        by hand), with ``settings`` whose starts are resolved (an int)."""
         defect = reach_defect([part.psom for part in relation.parts], reports)
+        starts = settings["starts"]
+        assert starts is not None
         return cls(
             relation,
             Criteria(defect, settings["residual_tolerance"]),
-            settings["starts"],
+            starts,
             settings["max_iterations"],
         )
 
@@ -160,21 +162,22 @@ def solve_chunk(
         **default_tolerances(targets.dtype),
     }
     defect = float(criteria.defect)
-    # Slow progress gives up a further start, far above what interpolation explains.
-    explore = {
-        "reduction_tolerance": SLOW,
-        "reduction_floor": 0.5 * (FAR * (defect + ROUNDING * float(rounding.max()))) ** 2,
-        "initial_damping": COLD_DAMPING,
-    }
 
-    # Out of reach: the closest pair of stored poses is farther apart than the stored poses
-    # cover the reach of the model. Those get a short solve to their closest solution.
-    unreachable = torch.zeros(b, dtype=torch.bool, device=targets.device)
+    # Beyond the cover: the closest pair of stored poses is farther apart than the stored
+    # poses cover the reach of the model. Those get a short solve to their closest solution.
+    beyond = torch.zeros(b, dtype=torch.bool, device=targets.device)
     reach = COVER_SAFETY * setup.cover
     if initial is None:
-        unreachable = search.closest(everyone) > reach
-    hopeless = torch.nonzero(unreachable).squeeze(1)
-    hopeful = torch.nonzero(~unreachable).squeeze(1)
+        beyond = search.closest(everyone) > reach
+    hopeless = torch.nonzero(beyond).squeeze(1)
+    hopeful = torch.nonzero(~beyond).squeeze(1)
+    # Slow progress gives up a further start, far above what interpolation explains for each
+    # target (its own rounding: its flags cannot depend on its batch-mates).
+    explore = {
+        "reduction_tolerance": SLOW,
+        "reduction_floor": 0.5 * (FAR * (defect + ROUNDING * rounding[hopeful])).square(),
+        "initial_damping": COLD_DAMPING,
+    }
 
     def on(rows: Tensor) -> ResidualFn:
         """The pose residual of the targets ``rows`` of the chunk, batch-indexed."""
@@ -189,22 +192,22 @@ def solve_chunk(
         cannot be the start nearest a solution."""
         if initial is None:
             points, distance = search.starts(hopeful[rows], count)
-            return points, distance <= reach**2
+            return points, distance <= reach
         warm = initial[rows, None]
         if count == 1:
             return warm, torch.ones_like(warm[..., 0], dtype=torch.bool)
         points, distance = search.starts(rows, count - 1)
         worth = torch.cat([torch.ones_like(distance[:, :1], dtype=torch.bool),
-                           distance <= reach**2], 1)  # fmt: skip
+                           distance <= reach], 1)  # fmt: skip
         return torch.cat([warm, points], 1), worth
 
     def solved(result: LMResult) -> Tensor:
         done = reached(result.x, hopeful, RESTART_SLACK)
-        if initial is not None:  # no search was needed so far: prove the hopeless now
+        if initial is not None:  # no search was needed so far: judge the hopeless now
             lost = torch.nonzero(~done).squeeze(1)
             if lost.numel() > 0:
                 far = search.closest(hopeful[lost]) > reach
-                unreachable[hopeful[lost[far]]] = True
+                beyond[hopeful[lost[far]]] = True
                 done[lost[far]] = True
         return done
 
@@ -256,10 +259,10 @@ def solve_chunk(
         short = levenberg_marquardt(
             on(hopeless), search.starts(hopeless, 1)[0][:, 0], lower, upper,
             cost_tolerance=floor[hopeless],
-            **{**options, "max_iterations": UNREACHABLE_ITERATIONS},
+            **{**options, "max_iterations": BEYOND_COVER_ITERATIONS},
         )  # fmt: skip
         x[hopeless], status[hopeless] = short.x, short.status
         iterations[hopeless] = short.iterations
 
-    judged = verdict(relation, criteria, x, targets, status, unreachable, rounding)
+    judged = verdict(relation, criteria, x, targets, status, beyond, rounding)
     return IKResult(x, *judged[:-1], iterations, restarted)

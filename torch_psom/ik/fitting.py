@@ -19,7 +19,20 @@ from torch_psom._checks import (
     check_like,
     check_tensor,
 )
-from torch_psom.fit import Axis, FitReport, fit_psom, fold, refit
+from torch_psom.fit import (
+    Axis,
+    FarRow,
+    FitReport,
+    Fitted,
+    Undetermined,
+    check_outliers,
+    farthest_row,
+    fit_psom,
+    fold,
+    leave_out_far_rows,
+    refit,
+    residual_rms,
+)
 from torch_psom.ik.relation import part_inputs
 from torch_psom.ik.settings import Settings, check_settings
 from torch_psom.pose import frame_to_vector, pose_weights
@@ -41,6 +54,7 @@ class FitOptions(TypedDict, total=False):
     local: int | None
     ridge: float
     tolerance: float
+    outliers: str
 
 
 class FitAndSettings(FitOptions, Settings, total=False):
@@ -53,6 +67,7 @@ def split_options(options: Mapping[str, Any]) -> tuple[FitOptions, dict[str, Any
     settings are checked)."""
     fit_keys = set(FitOptions.__annotations__)
     fit = FitOptions(**{k: v for k, v in options.items() if k in fit_keys})  # type: ignore[typeddict-item]
+    check_outliers(fit.get("outliers", "drop"))
     return fit, {k: v for k, v in options.items() if k not in fit_keys}
 
 
@@ -168,13 +183,16 @@ def fit_parts(
     context: Tensor | None,
 ) -> tuple[list[PSOM], list[FitReport], list[Tensor]]:
     """Fit one PSOM per virtual robot: joints ``columns[j]`` (and ``context (M, p)``) -> pose
-    vectors of ``outputs[j] (M, 4, 4)``, over the learned ``ranges (n, 2)``."""
-    n = joints.shape[1]
+    vectors of ``outputs[j] (M, 4, 4)``, over the learned ``ranges (n, 2)``.
+
+    Movements that disagree with the rest far beyond the noise in any part (a joint misread, a
+    frame the tracker lost) are left out (:func:`~torch_psom.fit.leave_out_far_rows`;
+    ``options["outliers"]``: ``"drop"``, the default, ``"keep"`` or ``"ignore"``); the reports
+    and a warning name them (index, residual)."""
+    n, M = joints.shape[1], joints.shape[0]
     metric = pose_weights(position_weight, dtype=joints.dtype, device=joints.device)
-    psoms, reports, factors = [], [], []
-    for c, out, name in zip(columns, outputs, part_names(len(columns)), strict=True):
-        axes = part_axes(ranges, types, c, context)
-        for axis in axes:
+    for c in columns:
+        for axis in part_axes(ranges, types, c, context):
             too_wide = axis.kind == "revolute" and axis.high - axis.low > 2 * math.pi + 1e-9
             if too_wide and options.get("basis") == "lagrange":
                 raise ValueError(
@@ -182,24 +200,42 @@ def fit_parts(
                     "more than one turn: a Lagrange basis over it would learn the same poses "
                     "again and again; learn at most one turn, or use basis='fourier' (periodic)"
                 )
-        fitted = fit_psom(
-            part_inputs(joints, c, context),
-            frame_to_vector(out),
-            axes,
-            what=name,
-            metric=metric,
-            basis=options.get("basis"),
-            degree=slice_option("degree", options.get("degree"), c, n),
-            context_degree=options.get("context_degree"),
-            nodes_=slice_option("nodes", options.get("nodes"), c, n),
-            local=options.get("local"),
-            ridge=float(options.get("ridge", 0.0)),
-            tolerance=float(options.get("tolerance", 1e-6)),
-        )
-        psoms.append(fitted.psom)
-        reports.append(fitted.report)
-        factors.append(fitted.factor)
-    return psoms, reports, factors
+
+    def fitted(rows: Tensor) -> list[Fitted]:
+        context_rows = None if context is None else context[rows]
+        return [
+            fit_psom(
+                part_inputs(joints[rows], c, context_rows),
+                frame_to_vector(out[rows]),
+                part_axes(ranges, types, c, context),
+                what=name,
+                metric=metric,
+                basis=options.get("basis"),
+                degree=slice_option("degree", options.get("degree"), c, n),
+                context_degree=options.get("context_degree"),
+                nodes_=slice_option("nodes", options.get("nodes"), c, n),
+                local=options.get("local"),
+                ridge=float(options.get("ridge", 0.0)),
+                tolerance=float(options.get("tolerance", 1e-6)),
+            )
+            for c, out, name in zip(columns, outputs, part_names(len(columns)), strict=True)
+        ]
+
+    parts = fitted(torch.arange(M, device=joints.device))
+
+    def fit_again(rows: Tensor) -> None:
+        parts[:] = fitted(rows)
+
+    def farthest(rows: Tensor) -> FarRow | None:
+        found = [farthest_row(f.residuals, f.leverage) for f in parts]
+        return max((f for f in found if f is not None), default=None)
+
+    mode = options.get("outliers", "drop")
+    _, named = leave_out_far_rows(M, farthest, fit_again, mode, joints.device)
+    for f in parts:
+        f.report.outliers = [i for i, _ in named]
+        f.report.outlier_residuals = [mm for _, mm in named]
+    return [f.psom for f in parts], [f.report for f in parts], [f.factor for f in parts]
 
 
 def fit_model(
@@ -239,11 +275,75 @@ def fold_part(
 ) -> tuple[Tensor, Tensor]:
     """The factor and reference vectors of ``psom`` with movements folded in: its inputs
     ``(M, m)`` and measured outputs ``(M, 4, 4)``, the old information scaled by ``forget``
-    first. ``what`` names the PSOM in messages."""
+    first. ``what`` names the PSOM in messages. Nothing is changed.
+
+    Raises:
+        ValueError: the PSOM keeps no factor; an :class:`~torch_psom.fit.Undetermined` where
+            the folded information does not determine the basis (fewer movements than
+            functions with ``forget=0``, say)."""
     if factor.numel() == 0:
         raise ValueError(
             f"update: {what} keeps no least-squares factor (it has {psom.size} basis functions, "
             "or was not built by fit): refit on all movements instead"
         )
     folded = fold(factor, psom.design(inputs), frame_to_vector(measured), forget)
-    return folded, refit(folded, psom.size, ridge).reshape(psom.weights.shape)
+    count = f"the {inputs.shape[0]} movements folded in"
+    lacking = (
+        f"with forget=0 {count} alone must determine it" if forget == 0
+        else f"{count} and the old information (scaled by forget={forget:g}) lack it"
+    )  # fmt: skip
+    weights = refit(folded, psom.size, ridge, f"{what}'s basis", lacking)
+    if not bool(torch.isfinite(weights).all()):
+        raise Undetermined(f"update: {what}'s folded information gives no finite reference vectors")
+    return folded, weights.reshape(psom.weights.shape)
+
+
+def fold_parts(
+    psoms: Sequence[PSOM],
+    factors: Sequence[Tensor],
+    inputs: Sequence[Tensor],
+    outputs: Sequence[Tensor],
+    forget: float,
+    ridges: Sequence[float],
+) -> tuple[list[tuple[Tensor, Tensor]], Tensor, list[tuple[int, float]]]:
+    """Every PSOM's fold (:func:`fold_part`) of movements whose inputs are ``inputs[j] (M,
+    m_j)`` and outputs ``outputs[j] (M, 4, 4)``, the new movements that disagree with the rest
+    far beyond the noise against the folded fit left out
+    (:func:`~torch_psom.fit.leave_out_far_rows`). Nothing is changed. Returns the folds
+    ``(factor, weights)``, the movements kept and those left out (index, residual in mm)."""
+    M = inputs[0].shape[0]
+    folds: list[tuple[Tensor, Tensor]] = []
+
+    def fold_again(rows: Tensor) -> None:
+        folds[:] = [
+            fold_part(p, f, x[rows], y[rows], forget, ridge, f"PSOM {j + 1}")
+            for j, (p, f, x, y, ridge) in enumerate(
+                zip(psoms, factors, inputs, outputs, ridges, strict=True)
+            )
+        ]
+
+    def farthest(rows: Tensor) -> FarRow | None:
+        found = []
+        for p, (factor, weights), x, y in zip(psoms, folds, inputs, outputs, strict=True):
+            design = p.design(x[rows])
+            R = factor[: p.size, : p.size]
+            leverage = torch.linalg.solve_triangular(R.mT, design.mT, upper=False).square().sum(0)
+            residual = frame_to_vector(y[rows]) - design @ weights.reshape(p.size, -1)
+            found.append(farthest_row(residual, leverage))
+        return max((f for f in found if f is not None), default=None)
+
+    fold_again(torch.arange(M, device=inputs[0].device))
+    rows, named = leave_out_far_rows(M, farthest, fold_again, "drop", inputs[0].device)
+    return folds, rows, named
+
+
+def folded_report(
+    report: FitReport, factor: Tensor, weights: Tensor, metric: Tensor, movements: float
+) -> None:
+    """Refresh ``report`` after an update: the movements it now holds (the old scaled by
+    ``forget``), the residual its factor says the new reference vectors leave, one more
+    update (its candidates' errors stay the fit's)."""
+    report.movements = movements
+    report.residual_rms = residual_rms(factor, weights.reshape(-1, weights.shape[-1]), metric,
+                                       movements)  # fmt: skip
+    report.updates += 1

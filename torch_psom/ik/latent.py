@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -35,12 +34,26 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import torch
 from torch import Tensor
 
-from torch_psom._checks import check_joint_types
+from torch_psom._checks import check_joint_types, warn
 from torch_psom.basis import nodes
 from torch_psom.coverage import coverage
-from torch_psom.fit import FitReport, basis_of, triangular_factor
+from torch_psom.fit import (
+    FarRow,
+    FitReport,
+    basis_of,
+    farthest_row,
+    leave_out_far_rows,
+    triangular_factor,
+)
 from torch_psom.grid import grid_points, paired_points
-from torch_psom.ik.chain import Factors, LatentChain, column_weights, homogeneous, products
+from torch_psom.ik.chain import (
+    Factors,
+    LatentChain,
+    column_weights,
+    compress,
+    homogeneous,
+    products,
+)
 from torch_psom.ik.fitting import (
     FitOptions,
     check_fit_context,
@@ -146,6 +159,8 @@ class ChainFit:
         judgement: what the log leaves poorly determined (empty where nothing).
         unknowns, equations: the chain's parameters beyond its gauge, and the numbers the
             movements give (12 per frame).
+        outliers, outlier_residuals: the movements that disagreed with the rest far beyond
+            the noise, and their residuals when found (mm).
     """
 
     kind: str
@@ -158,6 +173,8 @@ class ChainFit:
     judgement: str
     unknowns: int
     equations: int
+    outliers: list[int]
+    outlier_residuals: list[float]
 
 
 def _factor_psoms(
@@ -331,8 +348,10 @@ def fit_chain(
             JtJ, Jty = factors.normal_equations(j, W, F)
             W[j] = _solve_normal(JtJ, Jty, ridge).reshape(W[j].shape)
     x = torch.cat([w.flatten(1) for w in W], -1)
-    cost = factors.residual(x, F)[0].square().sum(-1)
-    result = _solve(lambda v, index: factors.residual(v, F), x[cost.argsort()[:POLISHED]], floor)
+    cost = compress(factors.chunks(x, F))[0].square().sum(-1)
+    result = _solve(
+        lambda v, index: compress(factors.chunks(v, F)), x[cost.argsort()[:POLISHED]], floor
+    )
     best = int(result.cost.argmin())
     iterations = SWEEPS * len(W) + int(result.iterations[best])
     status = int(result.status[best])
@@ -357,26 +376,77 @@ def fit_chain(
         twists, home = _to_rigid(psoms, centre)
         chain = LatentChain("rigid", groups, 0, position_weight, empty, twists=twists, home=home,
                             centre=centre)  # fmt: skip
-        polish = _solve(
-            lambda v, index: chain.residual(v, joints, None, F), chain.flat()[None], floor
-        )
-        iterations += int(polish.iterations[0])
-        status = int(polish.status[0])
-        chain.assign(polish.x[0])
-        unknowns, equations = 6 * n + 6, 6 * M
+        unknowns = 6 * n + 6
     else:
         chain = LatentChain("factors", groups, 0 if context is None else context.shape[1],
                             position_weight, empty, factors=psoms)  # fmt: skip
-        equations = 12 * M
-    x = chain.flat()
-    r, J = chain.residual(x[None], joints, context, F)
-    information = torch.cat([J[0], r[0, :, None]], -1)
-    judged = _judge(chain, x, information, M, joints, context, F, sample, sample_context, types)
-    chain.assign(x, information)
+
+    solved: list[LMResult] = []
+
+    def polish(rows: Tensor) -> Tensor:
+        """The chain polished on the movements ``rows``, in place: its parameters."""
+        chosen = _on(rows, joints, context, F)
+        solved.append(_solve(lambda v, index: chain.residual(v, *chosen), chain.flat()[None],
+                             _floor(chosen[2], weights)))  # fmt: skip
+        chain.assign(solved[-1].x[0])
+        return chain.flat()
+
+    def information(x: Tensor, rows: Tensor) -> Tensor:
+        r, J = chain.residual(x[None], *_on(rows, joints, context, F))
+        return torch.cat([J[0], r[0, :, None]], -1)
+
+    everyone = torch.arange(M, device=joints.device)
+    x = polish(everyone) if rigid else chain.flat()
+    x, rows, named = _far_movements(
+        chain, x, (joints, context, F), options.get("outliers", "drop"), polish, information
+    )
+    if solved:  # the polished chain's: its last solve is the fit it keeps
+        iterations += sum(int(r.iterations[0]) for r in solved)
+        status = int(solved[-1].status[0])
+    kept = _on(rows, joints, context, F)
+    held = information(x, rows)
+    count = rows.shape[0]
+    judged = _judge(chain, x, held, count, *kept, sample, sample_context, types)
+    chain.assign(x, held)
     return chain, ChainFit(
         chain.kind, *judged[:3], iterations, _converged(status), *judged[3:], unknowns,
-        equations,
+        (6 if rigid else 12) * count, [i for i, _ in named], [mm for _, mm in named],
     )  # fmt: skip
+
+
+def _on(
+    rows: Tensor, joints: Tensor, context: Tensor | None, F: Tensor
+) -> tuple[Tensor, Tensor | None, Tensor]:
+    """The movements ``rows`` of a log: joints, context (or None), end frames."""
+    return joints[rows], None if context is None else context[rows], F[rows]
+
+
+def _far_movements(
+    chain: LatentChain,
+    x: Tensor,
+    log: tuple[Tensor, Tensor | None, Tensor],
+    mode: str,
+    polish: Callable[[Tensor], Tensor],
+    information: Callable[[Tensor, Tensor], Tensor],
+) -> tuple[Tensor, Tensor, list[tuple[int, float]]]:
+    """The movements of ``log`` (joints, context, end frames) that disagree with the rest far
+    beyond the noise (:func:`~torch_psom.fit.leave_out_far_rows`): the chain's residuals at
+    its parameters, ``x (P,)`` at first, and leverages under ``information(x, rows)`` (the
+    factor of ``[J r]``), ``polish(rows)`` fitting the parameters again. Returns the
+    parameters, the rows kept and the movements named (index, residual in mm)."""
+    fitted = [x]
+
+    def again(rows: Tensor) -> None:
+        fitted[0] = polish(rows)
+
+    def farthest(rows: Tensor) -> FarRow | None:
+        chosen = _on(rows, *log)
+        residuals, leverage = chain.movements(fitted[0], *chosen, information(fitted[0], rows))
+        # Its translation entries (3, 7, 11 of the 12), weighted as the fit weighs metres.
+        return farthest_row(residuals, leverage, slice(3, None, 4), chain.position_weight**-0.5)
+
+    rows, named = leave_out_far_rows(log[0].shape[0], farthest, again, mode, log[0].device)
+    return fitted[0], rows, named
 
 
 def _floor(F: Tensor, weights: Tensor) -> Tensor:
@@ -423,13 +493,12 @@ def _judge(
     sample_context: Tensor | None,
     types: Sequence[str],
     hint: str = "",
-    stacklevel: int = 5,
 ) -> tuple[float, float, float, float, str]:
     """The chain at parameters ``x (P,)`` against its movements: the residual (weighted RMS,
     mm, deg), the amplification of the log whose ``information (P + 1, P + 1)`` (the
     triangular factor of ``[J r]``) holds ``count`` movements, and what it leaves poorly
-    determined; warned about (``hint`` added to a large residual's message, ``stacklevel`` to
-    reach the user's call) where it matters. Nothing is changed.
+    determined; warned about (``hint`` added to a large residual's message) where it matters.
+    Nothing is changed.
 
     Raises:
         ValueError: a direction of the chain the log does not determine, named."""
@@ -484,7 +553,7 @@ def _judge(
             f"against the horizon, which J3 + J2 undoes, a bent link?){hint}"
         )]))  # fmt: skip
     if judgement:
-        warnings.warn(f"fit from end frames: {judgement}", UserWarning, stacklevel=stacklevel)
+        warn(f"fit from end frames: {judgement}")
     return residual_rms, position_rms, orientation_rms, seen.amplification, judgement
 
 
@@ -554,6 +623,8 @@ def _reported(
         report.judgement = fitted.judgement
         report.unknowns = fitted.unknowns
         report.equations = fitted.equations
+        report.outliers = fitted.outliers
+        report.outlier_residuals = fitted.outlier_residuals
 
 
 def fit_end_frames(
@@ -584,8 +655,8 @@ def fit_end_frames(
     spans = None if values is None else torch.stack([values.amin(0), values.amax(0)], -1)
     rows, row_context, outputs = virtual_samples(chain, split, table, spans)
     columns = [slice(a, b) for a, b in itertools.pairwise((0, *split, n))]
-    psoms, reports, _ = fit_parts(
-        rows, outputs, columns, table, types, weight, FitOptions(), row_context
+    psoms, reports, _ = fit_parts(  # the chain's own outputs: no movement to judge
+        rows, outputs, columns, table, types, weight, FitOptions(outliers="ignore"), row_context
     )
     _reported(reports, chain, fitted, float(joints.shape[0]))
     return cls.from_psoms(
@@ -610,8 +681,8 @@ def update_end_frames(
     Raises:
         ValueError: what the old information (scaled by ``forget``) and the new movements
             leave undetermined (for ``forget=0``, the new movements alone), named."""
-    chain = model.chain
-    assert chain is not None
+    assert model.chain is not None
+    chain = model.chain  # evaluated at trial parameters only: it changes at the end
     x0 = chain.flat()
     P = x0.shape[0]
     old = chain.information
@@ -619,20 +690,33 @@ def update_end_frames(
     prior_J = root * old[:, :P]  # (P + 1, P): R over a zero row
     prior_r = root * old[:, P]  # z; rho
 
-    def residual(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
-        r, J = chain.residual(x, joints, context, F)
+    def residual(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
+        """The old information's and the movements ``rows``' residual, compressed."""
+        r, J = chain.residual(x, *_on(rows, joints, context, F))
         moved = prior_r + (x - x0) @ prior_J.mT  # (b, P + 1)
         rows_J = torch.cat([prior_J.expand(x.shape[0], -1, -1), J], 1)
         factor = triangular_factor(rows_J, torch.cat([moved, r], 1)[..., None])
         return factor[..., -1], factor[..., :-1]
 
     weights = column_weights(chain.position_weight, joints)
-    result = _solve(residual, x0[None], _floor(F, weights))
-    x = result.x[0]
-    r, J = residual(x[None], x0)
-    information = torch.cat([J[0], r[0, :, None]], -1)
+    solved: list[LMResult] = []
+
+    def refit(rows: Tensor) -> Tensor:
+        """The parameters fitted to the old information and the movements ``rows``."""
+        solved.append(_solve(lambda v, i: residual(v, rows), x0[None], _floor(F[rows], weights)))
+        return solved[-1].x[0]
+
+    def information(x: Tensor, rows: Tensor) -> Tensor:
+        r, J = residual(x[None], rows)
+        return torch.cat([J[0], r[0, :, None]], -1)
+
+    everyone = torch.arange(joints.shape[0], device=joints.device)
+    x, rows, named = _far_movements(
+        chain, refit(everyone), (joints, context, F), "drop", refit, information
+    )
+    combined = information(x, rows)
     reports = model.reports
-    count = forget * (reports[0].movements if reports else 0.0) + joints.shape[0]
+    count = forget * (reports[0].movements if reports else 0.0) + rows.shape[0]
     ranges = model.joint_ranges
     context_ranges = model.context_ranges if model.contexts else None
     sample, sample_context = _range_sample(ranges, context_ranges)
@@ -643,20 +727,23 @@ def update_end_frames(
         else ""
     )
     judged = _judge(
-        chain, x, information, count, joints, context, F, sample, sample_context,
-        model.joint_types, hint, stacklevel=4,
+        chain, x, combined, count, *_on(rows, joints, context, F), sample, sample_context,
+        model.joint_types, hint,
     )  # fmt: skip
-    chain.assign(x, information)
+    chain.assign(x, combined)
     cuts = [part.columns.stop for part in model.relation.parts[:-1]]
-    rows, row_context, outputs = virtual_samples(chain, cuts, ranges, context_ranges)
+    points, point_context, outputs = virtual_samples(chain, cuts, ranges, context_ranges)
     for psom, part, out in zip(model.psoms, model.relation.parts, outputs, strict=True):
-        design = psom.design(part_inputs(rows, part.columns, row_context))
-        weights = torch.linalg.lstsq(design, frame_to_vector(out)).solution
-        psom.assign(weights.reshape(psom.weights.shape))
-    unknowns = reports[0].unknowns if reports else P
-    equations = (6 if chain.kind == "rigid" else 12) * int(count)
+        design = psom.design(part_inputs(points, part.columns, point_context))
+        fitted_weights = torch.linalg.lstsq(design, frame_to_vector(out)).solution
+        psom.assign(fitted_weights.reshape(psom.weights.shape))
+    result = solved[-1]
     fitted = ChainFit(
         chain.kind, *judged[:3], int(result.iterations[0]), _converged(int(result.status[0])),
-        *judged[3:], unknowns, equations,
+        *judged[3:], reports[0].unknowns if reports else P,
+        (6 if chain.kind == "rigid" else 12) * int(count), [i for i, _ in named],
+        [mm for _, mm in named],
     )  # fmt: skip
     _reported(reports, chain, fitted, count)
+    for report in reports:
+        report.updates += 1

@@ -36,13 +36,13 @@ from torch_psom.ik.compiled import ITERATIONS, CompiledSolve
 from torch_psom.ik.context import ContextSetups, check_context
 from torch_psom.ik.criteria import Criteria, reach_defect
 from torch_psom.ik.driver import Setup, solve_batch
-from torch_psom.ik.fitting import fold_part
+from torch_psom.ik.fitting import fold_parts, folded_report
 from torch_psom.ik.latent import update_end_frames
 from torch_psom.ik.relation import Relation, build, part_inputs, virtual_outputs
 from torch_psom.ik.results import IKResult, Validation
-from torch_psom.ik.settings import Settings, check_settings
+from torch_psom.ik.settings import Settings, check_settings, default_starts
 from torch_psom.logs import SolveLog, write_solve
-from torch_psom.pose import frame_errors
+from torch_psom.pose import frame_errors, pose_weights
 from torch_psom.psom import PSOM
 
 
@@ -80,12 +80,21 @@ class LearnedIK(nn.Module):
         super().__init__()
         checked = check_settings(settings)
         self.position_weight = checked["position_weight"]
-        self.starts = checked["starts"]
+        self._given_starts = checked["starts"]
         self.max_iterations = checked["max_iterations"]
         self._given_tolerance = checked["residual_tolerance"]
         self.parts = nn.ModuleList(psoms)
         ref = psoms[0].weights
+        for name, given in (("reports", reports), ("factors", factors)):
+            if given is not None and len(given) != len(psoms):
+                raise ValueError(f"{name}: expected one per PSOM ({len(psoms)}), got {len(given)}")
         for j, f in enumerate(factors or [ref.new_zeros(0, 0)] * len(psoms)):
+            side = psoms[j].size + psoms[j].out_features
+            if f.numel() and tuple(f.shape) != (side, side):
+                raise ValueError(
+                    f"factors[{j}]: expected ({side}, {side}) (PSOM {j + 1}'s functions and "
+                    f"outputs) or (0, 0), got {tuple(f.shape)}"
+                )
             self.register_buffer(f"factor_{j}", f.detach().clone().to(ref))
         self.reports = list(reports) if reports is not None else []
         if isinstance(contexts, bool) or not isinstance(contexts, int) or contexts < 0:
@@ -146,7 +155,7 @@ class LearnedIK(nn.Module):
         """The solve settings, as the constructor takes them."""
         return Settings(
             position_weight=self.position_weight,
-            starts=self.starts,
+            starts=self._given_starts,
             max_iterations=self.max_iterations,
             residual_tolerance=self._given_tolerance,
         )
@@ -171,16 +180,33 @@ class LearnedIK(nn.Module):
             lambda: build(self.psoms, self.contexts, self.position_weight, self.right),
         )
 
+    @property
+    def starts(self) -> int:
+        """The starting pairs a target may use (the ``starts`` setting, or where it is None
+        :func:`~torch_psom.ik.settings.default_starts` of the learned ranges)."""
+        if self._given_starts is None:
+            return default_starts(self.joint_ranges, self.joint_types)
+        return self._given_starts
+
+    @starts.setter
+    def starts(self, value: int | None) -> None:
+        self._given_starts = None if value is None else check_positive_int("starts", value)
+
+    def _solve_settings(self) -> Settings:
+        """The settings a solve runs with: the starts resolved."""
+        return Settings(**{**self._settings(), "starts": self.starts})
+
     def _setup(self) -> Setup:
         """What a solve of a model without context inputs reads of it."""
         return self._cached(
-            "setup", lambda: Setup.of(self.relation, self.reports, self._settings())
+            "setup", lambda: Setup.of(self.relation, self.reports, self._solve_settings())
         )
 
     def _at(self, values: Tensor) -> Setup:
         """The solve setup at context ``values: (p,)``, kept for the values last asked."""
         setups: ContextSetups = self._cached(
-            "at", lambda: ContextSetups(self.psoms, self.reports, self._settings(), self.right)
+            "at",
+            lambda: ContextSetups(self.psoms, self.reports, self._solve_settings(), self.right),
         )
         return setups.at(values)
 
@@ -274,8 +300,8 @@ class LearnedIK(nn.Module):
 
         Returns:
             :class:`~torch_psom.ik.results.IKResult`. A target out of reach gets the closest
-            solution found, with ``converged=False`` and status ``UNREACHABLE``; it is never
-            an exception.
+            solution found, with ``converged=False`` (and status ``BEYOND_COVER`` where it is
+            far from every pair of stored poses); it is never an exception.
         """
         ref = self.psoms[0].weights
         check_tensor("targets", targets, ("...", 4, 4), finite=False)  # check_frames: finite
@@ -511,20 +537,23 @@ class LearnedIK(nn.Module):
         if self.chain is not None:
             update_end_frames(self, joints, F, values, float(forget))
             return self
-        outputs = self._part_outputs(F, F_I)
         columns = [part.columns for part in self.relation.parts]
-        for j, (psom, c, measured, factor) in enumerate(
-            zip(self.psoms, columns, outputs, self.factors, strict=True)
+        ridges = [r.ridge for r in self.reports] if self.reports else [0.0] * len(columns)
+        folds, kept, named = fold_parts(  # every part first: nothing changes if any fails
+            self.psoms, self.factors, [part_inputs(joints, c, values) for c in columns],
+            self._part_outputs(F, F_I), forget, ridges,
+        )  # fmt: skip
+        metric = pose_weights(self.position_weight, dtype=joints.dtype, device=joints.device)
+        for j, (psom, factor, (folded, weights)) in enumerate(
+            zip(self.psoms, self.factors, folds, strict=True)
         ):
-            ridge = self.reports[j].ridge if self.reports else 0.0
-            inputs = part_inputs(joints, c, values)
-            folded, weights = fold_part(
-                psom, factor, inputs, measured, forget, ridge, f"PSOM {j + 1}"
-            )
             factor.copy_(folded)
             psom.assign(weights)
             if self.reports:
-                self.reports[j].movements = forget * self.reports[j].movements + joints.shape[0]
+                movements = forget * self.reports[j].movements + kept.shape[0]
+                folded_report(self.reports[j], folded, weights, metric, movements)
+                self.reports[j].outliers = [i for i, _ in named]
+                self.reports[j].outlier_residuals = [mm for _, mm in named]
         return self
 
     # ------------------------------------------------------------------ state and files
@@ -540,7 +569,7 @@ class LearnedIK(nn.Module):
     def set_extra_state(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`get_extra_state` returned."""
         self.position_weight = float(state["position_weight"])
-        self.starts = int(state["starts"])
+        self._given_starts = None if state["starts"] is None else int(state["starts"])
         self.max_iterations = int(state["max_iterations"])
         self._given_tolerance = state["residual_tolerance"]
         self.joint_types = list(state.get("joint_types", self.joint_types))
@@ -552,11 +581,12 @@ class LearnedIK(nn.Module):
         self.reports = [FitReport.from_dict(r) for r in state.get("reports", [])]
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
-        # Factors are as large as their PSOM's basis allows: take the saved size.
-        for j in range(len(self.psoms)):
+        # Factors are as large as their PSOM's basis allows: take the saved size, in this
+        # model's dtype and on its device (the file's are the file's).
+        for j, factor in enumerate(self.factors):
             key = f"{prefix}factor_{j}"
             if key in state_dict:
-                setattr(self, f"factor_{j}", torch.empty_like(state_dict[key]))
+                setattr(self, f"factor_{j}", factor.new_empty(state_dict[key].shape))
         super()._load_from_state_dict(state_dict, prefix, *args)
 
     def save(self, path: str | os.PathLike[str]) -> Path:

@@ -19,7 +19,11 @@ class IKStatus(IntEnum):
     CONVERGED = 0  # the model reaches the target (residual within IKResult.tolerance)
     STALLED = 1  # a stationary point above the tolerance that no further start escaped
     ITERATION_LIMIT = 2  # the best start ran out of iterations above the tolerance
-    UNREACHABLE = 3  # out of the model's reach: proven by the start search's bound
+    # Farther from every pair of stored poses than 1.25 times the distance within which they
+    # come to the model's poses (measured at the centres of the anchor cells, not bounded):
+    # judged out of reach without further starts, not proven (see criteria.cover).
+    BEYOND_COVER = 3
+    UNREACHABLE = 3  # the name of BEYOND_COVER before it said what it is; kept for old code
     OUT_OF_RANGE = 4  # the closest solution found presses on the learned ranges: the target
     # needs joints outside them, or (rarely) lies in a basin no start reached
 

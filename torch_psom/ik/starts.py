@@ -21,8 +21,9 @@ from torch_psom.pose import POSE_DIM, frame_to_vector
 
 # Further starts are picked among this many times as many closest pairs (see diverse).
 SPREAD = 4
-# Targets whose further starts are picked at once (their (r, K, K) comparisons: 16 MB each).
-DIVERSE_ROWS = 1024
+# Elements of the (r, K, K) comparisons of the targets whose further starts are picked at once
+# (8 MB of booleans, whatever the starts).
+DIVERSE_ELEMENTS = 2**23
 
 
 class StoredPoses(NamedTuple):
@@ -122,8 +123,9 @@ def diverse(pairs: tuple[Tensor, Tensor, Tensor], k: int) -> tuple[Tensor, Tenso
     ia, ib, d2 = pairs
     K = ia.shape[1]
     earlier = torch.ones(K, K, dtype=torch.bool, device=ia.device).tril(-1)
+    rows = max(1, DIVERSE_ELEMENTS // (K * K))
     orders = []
-    for a, b in zip(ia.split(DIVERSE_ROWS), ib.split(DIVERSE_ROWS), strict=True):  # (r, K, K)
+    for a, b in zip(ia.split(rows), ib.split(rows), strict=True):  # (r, K, K) each
         repeats = ((a[:, :, None] == a[:, None, :]) | (b[:, :, None] == b[:, None, :])) & earlier
         orders.append(repeats.any(-1).to(torch.int8).argsort(dim=1, stable=True)[:, :k])
     order = torch.cat(orders)
