@@ -299,13 +299,14 @@ def speed_table(repeats: int) -> None:
 
 
 def redundant_arm_latency() -> None:
-    """Batch-1 warm starts of a 7-joint arm (the KUKA iiwa 14, cuts (2, 4), 27 movements,
-    ``starts=128``), eager and compiled: each seeks the solution nearest its start, a posture
-    solve (two solves per start), as a controller tracking a path calls it."""
+    """Batch-1 warm starts of a 7-joint arm (the KUKA iiwa 14, cuts (2, 4), 27 movements; 128
+    starts, the default over its limits), eager and compiled: each seeks the solution nearest
+    its start, a posture solve (two solves per start), as a controller tracking a path calls
+    it."""
     arm = load("iiwa14")
     joints = paired_grid(arm.joint_ranges, 3, cuts=(2, 4))
     end, mid = VirtualSplit(arm, cuts=(2, 4)).measure(joints)
-    model = CompositeIK.fit(joints, end, mid, cuts=(2, 4), starts=128)
+    model = CompositeIK.fit(joints, end, mid, cuts=(2, 4))
     truth, targets = draw_targets(arm, 40, seed=4)
     g = torch.Generator().manual_seed(5)
     near = truth + 0.01 * (2 * torch.randint(0, 2, truth.shape, generator=g) - 1)
@@ -333,14 +334,15 @@ def redundant_arm_latency() -> None:
 def unreachable_cost(repeats: int) -> None:
     """Issue 10's check: a batch of 1000 targets of which 10 % are moved out of reach (radially
     away from the base by 0.5, 1 or 2 m) against the 900 reachable ones alone: the time ratio
-    (at most 2x asked) and the fraction of the moved ones flagged unreachable."""
+    (at most 2x asked) and the fraction of the moved ones judged beyond the stored poses'
+    cover (a short solve, no restarts)."""
     robot = load("puma560")
     model = learn("composite", robot, 8)
     _, targets = draw_targets(robot, 1000, seed=3)
     reachable = targets[100:]
     alone = median_seconds(partial(model.solve, reachable), torch.device("cpu"), repeats)
     print(f"{'10 % out of reach by':22s} {'time / reachable alone':>23s} {'not converged':>14s} "
-          f"{'proven unreachable':>19s} {'converged, reachable':>21s}")  # fmt: skip
+          f"{'beyond the cover':>19s} {'converged, reachable':>21s}")  # fmt: skip
     for distance in (0.5, 1.0, 2.0):
         far = targets.clone()
         radial = far[:100, :3, 3] / far[:100, :3, 3].norm(dim=-1, keepdim=True)
@@ -348,10 +350,10 @@ def unreachable_cost(repeats: int) -> None:
         seconds = median_seconds(partial(model.solve, far), torch.device("cpu"), repeats)
         result = model.solve(far)
         flagged = (~result.converged[:100]).double().mean()
-        proven = (result.status[:100] == IKStatus.UNREACHABLE).double().mean()
+        beyond = (result.status[:100] == IKStatus.BEYOND_COVER).double().mean()
         kept = result.converged[100:].double().mean()
         print(f"{distance:20.1f} m {seconds / alone:23.2f} {100 * flagged:13.1f}% "
-              f"{100 * proven:18.1f}% {100 * kept:20.1f}%")  # fmt: skip
+              f"{100 * beyond:18.1f}% {100 * kept:20.1f}%")  # fmt: skip
 
 
 def _errors(arm: Robot, targets: torch.Tensor, joints: torch.Tensor) -> tuple[float, float, float]:

@@ -27,9 +27,9 @@ from torch_psom.experiments import TEST_COUNT, draw_targets, evaluate, write_rep
 from torch_psom.robot import Robot
 from torch_psom.virtual import VirtualSplit
 
+# Over a 7-DOF arm's URDF limits (+-120 to +-175 degrees) more false minima wait: the default
+# starts are 128 there (the table's starts column).
 FOURIER = {"basis": "fourier", "degree": 1}
-# Over a 7-DOF arm's URDF limits (+-120 to +-175 degrees) more false minima wait: more starts.
-WIDE = {**FOURIER, "starts": 128}
 # A working posture of the 7-DOF arms (joints 2, 4 and 6 away from their singular zeros).
 HOME = (0.0, 0.6, 0.0, -1.2, 0.0, 0.9, 0.0)
 
@@ -85,10 +85,10 @@ def main(argv: list[str] | None = None) -> None:
         ("PUMA 560", puma, 3, (2, 4), FOURIER, (0.001, 0.005)),
         ("deformed PUMA 560 (seed 1), default fit", puma.perturbed(seed=1), 8, (2, 4), {},
          (0.001, 0.005)),
-        ("KUKA LBR iiwa 14, URDF limits", iiwa, 3, (2, 4), WIDE, (0.001, 0.005)),
-        ("deformed iiwa 14 (seed 3), URDF limits", deformed_iiwa, 3, (2, 4), WIDE,
+        ("KUKA LBR iiwa 14, URDF limits", iiwa, 3, (2, 4), FOURIER, (0.001, 0.005)),
+        ("deformed iiwa 14 (seed 3), URDF limits", deformed_iiwa, 3, (2, 4), FOURIER,
          (0.001, 0.005)),
-        ("Franka Panda, URDF limits", panda, 3, (2, 4), WIDE, (0.001, 0.005)),
+        ("Franka Panda, URDF limits", panda, 3, (2, 4), FOURIER, (0.001, 0.005)),
     ]  # fmt: skip
     lines = [
         "| arm | cuts | movements | basis | starts | pos mean | pos max | ori mean | converged "

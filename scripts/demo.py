@@ -92,6 +92,7 @@ def main(argv: list[str] | None = None) -> None:
     steps.set_description_str(f"validating on {HELD_OUT} held-out movements")
     held_out = puma.random_joints(HELD_OUT, torch.Generator().manual_seed(1))
     validation = model.validate(held_out, *measure(held_out))
+    truth = model.validate(held_out, *split.measure(held_out))  # what only a simulation has
     steps.update()
 
     steps.set_description_str(f"solving {count} targets")
@@ -133,8 +134,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"fit: {1000 * fit_seconds / 2:.0f} ms per model; nodes per joint {q}, split at k={K}; "
           f"bases chosen: {', '.join(r.label for r in model.fit_reports)}")  # fmt: skip
     print(f"validate on held-out movements:\n{validation.summary()}")
-    print("  (against the noisy measurements: the sensors' own noise is about "
-          f"{NOISE_MM * 1.596:.2f} mm of it; the true error is the table's)")  # fmt: skip
+    print("  (those are against the noisy measurements; against the true frames of the same "
+          f"movements,\n   which only a simulation has: mean {truth.position.mean:.3g} mm, max "
+          f"{truth.position.max:.3g} mm, the model's own error)")  # fmt: skip
     print("the paper's settings: uniform nodes, 4-node LPSOM, one start, position in metres")
     worst = int(ours.position_mm.argmax())
     print(f"worst target: {ours.position_mm[worst]:.3g} mm, joints (deg) "
