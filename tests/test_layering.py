@@ -21,7 +21,7 @@ LEARNER = {
     "basis", "coverage", "fit", "grid", "io", "logs", "pairs", "psom",
     "ik", "ik.chain", "ik.compiled", "ik.context", "ik.criteria", "ik.driver", "ik.fitting",
     "ik.latent", "ik.learned", "ik.models", "ik.relation", "ik.results", "ik.saved",
-    "ik.settings", "ik.starts", "ik.stats",
+    "ik.settings", "ik.starts", "ik.stats", "ik.threads",
 }  # fmt: skip
 # Movement plans: torch and the learner's node layouts and grids only.
 PLAN = {"plan"}

@@ -202,8 +202,8 @@ def test_from_urdf_reads_what_xacro_writes_with_a_prismatic_joint(
     path = tmp_path / "slider.urdf"
     path.write_text(SLIDER_URDF)
     robot = Robot.from_urdf(path, "tip")
-    # The parser's message about the unknown tag comes once, not once per parse.
-    assert capfd.readouterr().err.count("gazebo_only") == 1
+    # Tags that are not kinematics (Gazebo's, transmissions') are not printed.
+    assert "gazebo_only" not in capfd.readouterr().err
     assert robot.joint_types == ["prismatic", "revolute"] and robot.dof == 2
     limits = torch.tensor([[-0.2, 0.3], [-1.5, 1.5]], dtype=torch.float64)
     torch.testing.assert_close(robot.joint_ranges, limits)

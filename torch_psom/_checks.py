@@ -103,20 +103,42 @@ def check_inside(
     what: str,
     where: str = "the learned range",
     then: str = ": refused, not extrapolated",
+    refuse: bool = True,
 ) -> None:
     """Refuse ``values: (M, k)`` outside ``ranges: (k, 2)`` (to ``RANGE_SLACK`` of each span),
     naming the first row and column outside (``what`` names a column: ``"joint"``), the range
-    (``where``) and how many rows are outside."""
+    (``where``) and how many rows are outside; or, with ``refuse=False``, warn so."""
     lower, upper = ranges.unbind(-1)
     slack = RANGE_SLACK * (upper - lower)
     outside = (values < lower - slack) | (values > upper + slack)
     if bool(outside.any()):
         row, j = (int(v) for v in torch.nonzero(outside)[0])
-        raise ValueError(
+        message = (
             f"{name}: row {row} has {what} {j + 1} = {float(values[row, j]):.10g}, outside "
             f"{where} [{float(lower[j]):.10g}, {float(upper[j]):.10g}] "
             f"({int(outside.any(-1).sum())} row(s) outside){then}"
         )
+        if refuse:
+            raise ValueError(message)
+        warn(message)
+
+
+def check_device_available(name: str, device: str | torch.device) -> torch.device:
+    """``device`` as a ``torch.device``, refused (``ValueError``) where this machine or this
+    torch build has no such device (CUDA asked of a CPU build or a machine without a GPU)."""
+    try:
+        chosen = torch.device(device)
+    except RuntimeError as error:
+        raise ValueError(f"{name}: expected a torch device, got {device!r}") from error
+    if chosen.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0 or (chosen.index is not None and chosen.index >= count):
+            raise ValueError(
+                f"{name}: {str(chosen)!r} asked, but this machine has {count} CUDA device(s) "
+                f"(torch {torch.__version__}, CUDA build: {torch.version.cuda is not None}); "
+                "stay on 'cpu' or install a CUDA build of torch"
+            )
+    return chosen
 
 
 JOINT_TYPES = ("revolute", "prismatic")

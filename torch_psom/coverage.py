@@ -28,6 +28,8 @@ from torch import Tensor
 _UNDETERMINED = 0.01
 # Eigenvalues of the range information below this fraction of its largest are a gauge.
 _GAUGE = 1e-10
+# A log whose errors can grow more than this many times beyond its movements is warned about.
+WARN_AMPLIFICATION = 10.0
 
 
 @dataclass

@@ -16,6 +16,7 @@ choose the basis and its degree, as scikit-learn's ``RidgeCV`` chooses its ``alp
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Callable, Sequence
@@ -27,6 +28,7 @@ from torch import Tensor
 
 from torch_psom._checks import warn
 from torch_psom.basis import Basis, FourierBasis, LagrangeBasis, PolynomialBasis, nodes
+from torch_psom.coverage import WARN_AMPLIFICATION, coverage
 from torch_psom.grid import Grid, find_grid, grid_mean
 from torch_psom.psom import PSOM
 
@@ -70,6 +72,10 @@ ROW_FLOOR = 1e-6
 # A log's bad rows are few: where more than this share of it stands out, the rows do not
 # disagree with the rest, the model does not hold them all (a basis too small for the arm).
 FEW_ROWS = 0.1
+# The most functions of a basis whose coverage a fit judges (an eigendecomposition of P x P), and
+# the points per axis its range information is measured at.
+COVERAGE_FUNCTIONS = 1024
+AXIS_SAMPLES = 64
 # Elements of the largest block one QR step takes.
 _QR_ELEMENTS = 2**22
 
@@ -253,7 +259,7 @@ def fit_psom(
         nodes_: Lagrange nodes: ``None`` for the grid's own, an int or one per axis for that
             many Chebyshev nodes over each range, or ``m`` node tensors.
         local: the LPSOM subgrid size for the Lagrange basis (``local`` or ``nodes_`` without
-            ``basis`` mean ``basis="lagrange"``).
+            ``basis`` mean ``basis="lagrange"``, ``degree`` alone ``basis="fourier"``).
         ridge: ``lambda = ridge * mean(diag(Phi^T Phi))``; 0 for plain least squares.
         tolerance: values closer than this are one grid node (finding the grid).
 
@@ -265,6 +271,8 @@ def fit_psom(
     M = s.shape[0]
     if basis is None and (local is not None or nodes_ is not None):
         basis = "lagrange"  # nodes and subgrids are the Lagrange basis's
+    elif basis is None and degree is not None:
+        basis = "fourier"  # a degree is the trigonometric (and polynomial) basis's
     names = [a.name for a in axes]
     grid, reason = find_grid(s, tolerance, names, f"{what}'s grid")
     # Each context axis's degree is chosen from the data, up to what its own values determine.
@@ -357,7 +365,47 @@ def fit_psom(
     )  # fmt: skip
     _warn_of_gaps(s, axes, what)
     report = FitReport(chosen.label, float(M), ridge, residual_rms, [c for c, _ in tried])
+    if grid is None:  # a grid spreads its movements over the ranges by construction
+        report.amplification = _judge_coverage(psom, factor, M, axes, what, chosen)
     return Fitted(psom, report, factor, within, leverage)
+
+
+def range_information(bases: Sequence[Basis], axes: Sequence[Axis], like: Tensor) -> Tensor:
+    """``(P, P)``: ``Phi^T Phi / S`` of points spread uniformly over the axes' ranges, the
+    Kronecker product of each axis's (the design is row-major over the axes), in the dtype and
+    on the device of ``like``."""
+    grams = []
+    for b, axis in zip(bases, axes, strict=True):
+        t = torch.arange(AXIS_SAMPLES, dtype=like.dtype, device=like.device)
+        points = axis.low + (axis.high - axis.low) * (t + 0.5) / AXIS_SAMPLES
+        design = PSOM([b], like.new_zeros(b.size, 1)).design(points[:, None])
+        grams.append(design.mT @ design / AXIS_SAMPLES)
+    return functools.reduce(torch.kron, grams)
+
+
+def _judge_coverage(
+    psom: PSOM, factor: Tensor, M: int, axes: Sequence[Axis], what: str, chosen: Candidate
+) -> float:
+    """How many times worse movements that form no grid determine ``psom``'s basis over the
+    learned ranges than at the movements (:func:`~torch_psom.coverage.coverage`; ``nan``
+    where the fit keeps no factor or the basis has more than ``COVERAGE_FUNCTIONS``), warned
+    about above ``WARN_AMPLIFICATION``: a log along curves or tasks, whose leave-one-out error
+    holds near its movements only."""
+    P = chosen.functions
+    if factor.numel() == 0 or P > COVERAGE_FUNCTIONS:
+        return math.nan
+    R = factor[:P, :P]
+    seen = coverage(R.mT @ R / M, range_information(psom.axes, axes, R))
+    if seen.amplification > WARN_AMPLIFICATION:
+        warn(
+            f"fit: the {M} movements determine {what}'s basis {chosen.label} "
+            f"{seen.amplification:.3g} times worse over its learned ranges than at the "
+            "movements (they lie along curves or tasks, not spread over the ranges): its "
+            f"leave-one-out error ({chosen.loo_position_mm:.3g} mm) holds near the movements, "
+            "not between them; validate over the ranges, add movements away from the log's "
+            "paths, or learn the arm as a chain of its joints (CompositeIK.fit(joints, F))"
+        )
+    return seen.amplification
 
 
 class FarRow(NamedTuple):
@@ -673,10 +721,17 @@ def _check_feasible(
         values = s[:, i]
         if isinstance(b, FourierBasis):  # the pose repeats every turn
             values = torch.remainder(values - axis.low, 2 * math.pi)
-        distinct = int((values.sort().values.diff() > 1e-9 * (1 + values.abs().max())).sum()) + 1
+        distinct = _distinct(values)
         needed = b.size if not isinstance(b, LagrangeBasis) or b.local is None else 2
         if distinct < needed:
-            turn = " modulo one turn" if isinstance(b, FourierBasis) else ""
+            turn = ""
+            if isinstance(b, FourierBasis):
+                turn = " modulo one turn"
+                if distinct < _distinct(s[:, i]):  # two of its values are one angle
+                    ends = s[:, i].amin(), s[:, i].amax()
+                    turn += (f" ({float(ends[0]):.4g} and {float(ends[1]):.4g} are one angle, a "
+                             "full turn apart: over a full turn plan q distinct angles, as "
+                             "plan.paired_grid does)")  # fmt: skip
             problems.append(f"{axis.name} takes {distinct} distinct value(s){turn}, its basis "
                             f"needs {needed}")  # fmt: skip
             continue
@@ -701,6 +756,11 @@ def _check_feasible(
                 )
     if problems:
         raise Undetermined(f"joints: {head}: " + "; ".join(problems))
+
+
+def _distinct(values: Tensor) -> int:
+    """How many distinct values ``(M,)`` holds, to ``1e-9`` of their size."""
+    return int((values.sort().values.diff() > 1e-9 * (1 + values.abs().max())).sum()) + 1
 
 
 def _warn_of_gaps(s: Tensor, axes: Sequence[Axis], what: str) -> None:
@@ -762,8 +822,12 @@ def _fit(
     design = template.design(s)  # (M, P)
     factor = triangular_factor(design, y)
     R, z = _ridged(factor, P, ridge)
-    _check_rank(R, f"{what}'s basis {label}",
-                lambda: f"some joint or region lacks movements: {_coverage(s, axes)}")  # fmt: skip
+    _check_rank(R, f"{what}'s basis {label}", lambda: (
+        f"some joint or region lacks movements ({_coverage(s, axes)}), or, where each joint "
+        "alone covers its range, the joints' combinations do: movements along a curve or a "
+        "few (a trajectory, a task) leave a tensor basis undetermined; it needs the joints "
+        "varied independently (random movements, a grid)"
+    ))  # fmt: skip
     weights = torch.linalg.solve_triangular(R, z, upper=True)
     # Leverages h_i = ||R^-T phi_i||^2 of every sample.
     leverage = torch.linalg.solve_triangular(R.mT, design.mT, upper=False).square().sum(0)

@@ -8,8 +8,10 @@ cuts, the largest virtual robot's grid sets the count: ``q^2`` for a 6-joint arm
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
+import torch
 from torch import Tensor
 
 from torch_psom._checks import check_cuts, check_joint_ranges, check_positive_int
@@ -27,9 +29,22 @@ def _axes(joint_ranges: Tensor, q: int | Sequence[int], layout: Layout) -> list[
         check_positive_int("q", size, minimum=2)
     low, high = ranges.cpu().double().unbind(-1)
     return [
-        nodes(float(lo), float(hi), size, layout, dtype=ranges.dtype, device=ranges.device)
+        _turn(float(lo), float(hi), size, ranges)
+        if hi - lo >= FULL_TURN
+        else nodes(float(lo), float(hi), size, layout, dtype=ranges.dtype, device=ranges.device)
         for lo, hi, size in zip(low, high, sizes, strict=True)
     ]
+
+
+def _turn(low: float, high: float, q: int, like: Tensor) -> Tensor:
+    """``q`` distinct angles of a range of a full turn or more, equally spaced: its ends are one
+    angle, so placing a node on both wastes one. ``(q,)``."""
+    return low + (high - low) * torch.arange(q, dtype=like.dtype, device=like.device) / q
+
+
+# A range this wide (radians, less rounding) is a full turn of a revolute joint: its ends are one
+# angle.
+FULL_TURN = 2 * math.pi - 1e-9
 
 
 def _grid(axes: list[Tensor]) -> Tensor:
@@ -47,7 +62,9 @@ def full_grid(joint_ranges: Tensor, q: int | Sequence[int], layout: Layout = "ch
             :func:`torch_psom.basis.nodes`. Chebyshev nodes keep the interpolation from
             amplifying sensor noise: on the PUMA at 512 movements, 0.1 mm of noise gives 0.31 mm
             mean error on Chebyshev nodes and 0.89 mm on uniform ones (noise-free: 0.00017 and
-            0.00020 mm; ``scripts/noise_study.py``).
+            0.00020 mm; ``scripts/noise_study.py``). A range of a full turn or more (a
+            revolute joint's -pi..pi) gets ``q`` equally spaced distinct angles instead: its
+            ends are one angle.
     """
     return _grid(_axes(joint_ranges, q, layout))
 
@@ -66,7 +83,7 @@ def paired_grid(
     Row ``i`` pairs node ``i mod |G_j|`` of each robot's grid ``G_j``, so the smaller grids'
     nodes repeat and every node of every grid appears: ``(max_j |G_j|, n)``, e.g.
     ``max(q^k, q^(n-k))`` for one cut. ``layout`` as for :func:`full_grid` (Chebyshev by
-    default).
+    default; over a full turn, ``q`` equally spaced distinct angles).
     """
     axes = _axes(joint_ranges, q, layout)
     return paired_points(axes, (0, *check_cuts(k, cuts, len(axes)), len(axes)))

@@ -19,11 +19,13 @@ from pathlib import Path
 import pytorch_kinematics as pk
 import torch
 from pytorch_kinematics.frame import Frame, Joint, Link
+from pytorch_kinematics.urdf_parser_py.xml_reflection import core as urdf_reflection
 from torch import Tensor
 
 from torch_psom._batch import flatten_batch, unflatten_batch
 from torch_psom._checks import (
     JOINT_TYPES,
+    check_device_available,
     check_frames,
     check_joint_ranges,
     check_joint_types,
@@ -72,6 +74,23 @@ def dh_transform(a: Tensor, alpha: Tensor, d: Tensor, theta: Tensor, convention:
         ]
     rows.append([zero, zero, zero, one])
     return torch.stack([torch.stack(row, -1) for row in rows], -2)
+
+
+@contextlib.contextmanager
+def _quiet_urdf_parser() -> Iterator[None]:
+    """pytorch-kinematics' URDF parser prints every tag it does not know (``<transmission>``'s
+    ``hardwareInterface``, Gazebo's): none of them is kinematics, so those are dropped; anything
+    else it reports becomes a warning."""
+
+    def report(message: str) -> None:
+        if not message.startswith(("Unknown tag", "Unknown attribute")):
+            warn(f"URDF: {message}")
+
+    printing, urdf_reflection.on_error = urdf_reflection.on_error, report
+    try:
+        yield
+    finally:
+        urdf_reflection.on_error = printing
 
 
 @dataclass(frozen=True, eq=False)
@@ -205,6 +224,7 @@ class Robot:
         table = torch.as_tensor(dh, dtype=torch.float64).cpu()  # the chain is built on the CPU
         check_tensor("dh", table, (None, 4))
         types = check_joint_types(joint_types, len(table))
+        check_device_available("device", device)
         eye = torch.eye(4, dtype=dtype)
         frames = {}
         for label, frame in (("base", base), ("tool", tool)):
@@ -275,7 +295,22 @@ class Robot:
         in float32).
         """
         data = Path(path).read_bytes()
-        chain = pk.build_serial_chain_from_urdf(data, end_link, root_link)
+        if Path(path).suffix == ".xacro" or b"xmlns:xacro" in data or b"<xacro:" in data:
+            urdf = Path(path).name.removesuffix(".xacro").removesuffix(".urdf") + ".urdf"
+            raise ValueError(
+                f"path: {path} is a xacro file (URDF macros), not a URDF: expand it first, e.g. "
+                f"pip install xacro, then xacro {Path(path).name} > {urdf} (with the macro's "
+                "arguments name:=value), and load the .urdf"
+            )
+        with _quiet_urdf_parser():
+            tree = pk.build_chain_from_urdf(data)
+        links = tree.get_frame_names(exclude_fixed=False)
+        for name, link in (("end_link", end_link), ("root_link", root_link)):
+            if link and link not in links:
+                raise ValueError(
+                    f"{name}: {path} has no link {link!r}; its links: {', '.join(links)}"
+                )
+        chain = pk.SerialChain(tree, end_link, root_link)
         return cls._from_parsed(chain, joint_ranges, Path(path).stem, dtype, device, data)
 
     @classmethod
@@ -318,6 +353,7 @@ class Robot:
         device: torch.device | str,
         urdf: bytes | None,
     ) -> Robot:
+        check_device_available("device", device)
         if urdf is not None:
             _rebuild_urdf_offsets(chain, urdf, dtype)
         root = chain._root.to(device="cpu", dtype=dtype)  # casts what was not rebuilt (MJCF)

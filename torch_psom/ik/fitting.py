@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, Any, TypedDict, TypeVar
+from typing import TYPE_CHECKING, Any, NamedTuple, TypedDict, TypeVar
 
 import torch
 from torch import Tensor
@@ -18,6 +18,7 @@ from torch_psom._checks import (
     check_joint_types,
     check_like,
     check_tensor,
+    warn,
 )
 from torch_psom.fit import (
     Axis,
@@ -35,6 +36,7 @@ from torch_psom.fit import (
 )
 from torch_psom.ik.relation import part_inputs
 from torch_psom.ik.settings import Settings, check_settings
+from torch_psom.ik.threads import running_on, threads_for
 from torch_psom.pose import frame_to_vector, pose_weights
 from torch_psom.psom import PSOM
 
@@ -235,7 +237,103 @@ def fit_parts(
     for f in parts:
         f.report.outliers = [i for i, _ in named]
         f.report.outlier_residuals = [mm for _, mm in named]
+    for f, c, name in zip(parts, columns, part_names(len(columns)), strict=True):
+        warn_of_unexplained(f.report, c, name, len(columns))
     return [f.psom for f in parts], [f.report for f in parts], [f.factor for f in parts]
+
+
+class Prepared(NamedTuple):
+    """What a fit takes from its arguments, checked: the joint types, the learned ranges
+    ``(n, 2)``, the basis options, the solve settings and the context inputs ``(M, p)``."""
+
+    types: list[str]
+    ranges: Tensor
+    options: FitOptions
+    settings: Settings
+    context: Tensor | None
+
+
+def prepare_fit(
+    joints: Tensor,
+    frames: Sequence[Tensor],
+    ranges: Tensor | Sequence[Sequence[float]] | None,
+    joint_types: Sequence[str] | None,
+    context: object,
+    options: Mapping[str, Any],
+) -> Prepared:
+    """Check a fit's arguments (joints ``(M, n)``, the frames it fits ``(M, 4, 4)`` each) and
+    warn of units that look wrong (:func:`warn_of_units`)."""
+    types = check_joint_types(joint_types, joints.shape[1])
+    warn_of_units(joints, types, frames)
+    table = learned_ranges(joints, ranges)
+    fit_options, given = split_options(options)
+    return Prepared(
+        types, table, fit_options, check_settings(given), check_fit_context(context, joints)
+    )
+
+
+# Positions this far from the base (metres) are no arm's: frames in millimetres, most likely.
+FAR_POSITION_M = 100.0
+
+
+def warn_of_units(joints: Tensor, types: Sequence[str], frames: Sequence[Tensor]) -> None:
+    """Warn where the movements look measured in other units than the fit takes (radians,
+    metres): a revolute joint spanning more than a turn (degrees?), a prismatic one or a
+    frame's position over ``FAR_POSITION_M`` (millimetres?)."""
+    spans = (joints.amax(0) - joints.amin(0)).tolist() if joints.shape[0] else [0.0] * len(types)
+    kinds = list(enumerate(zip(types, spans, strict=True)))
+    turns = [j for j, (t, v) in kinds if t == "revolute" and v > 2 * math.pi + 1e-6]
+    if turns:
+        widest = max(spans[j] for j in turns)
+        warn(
+            f"joints: {_joints_named(turns)} span(s) up to {widest:.4g} rad "
+            f"({math.degrees(widest):.0f} deg), more than a turn: joints are in radians "
+            "(were degrees given?); the pose repeats every turn"
+        )
+    long = [j for j, (t, v) in kinds if t == "prismatic" and v > FAR_POSITION_M]
+    if long:
+        warn(
+            f"joints: prismatic {_joints_named(long)} span(s) more than {FAR_POSITION_M:g} m: "
+            "prismatic joints are in metres (were millimetres given?)"
+        )
+    far = max((float(T[..., :3, 3].norm(dim=-1).amax()) for T in frames if T.numel()), default=0.0)
+    if far > FAR_POSITION_M:
+        warn(
+            f"frames: positions up to {far:.4g} m from their reference: frames are in metres "
+            "(were millimetres given?); the solve's targets must be in the same units"
+        )
+
+
+def _joints_named(joints: Sequence[int]) -> str:
+    return ", ".join(f"joint {j + 1}" for j in joints)
+
+
+# A leave-one-out error this large (mean position error in mm, mean error of the rotation
+# entries: 0.6 deg) is no pose sensor's noise: the part's output varies with more than its joints.
+UNEXPLAINED_MM = 10.0
+UNEXPLAINED_ROTATION = 0.01
+
+
+def warn_of_unexplained(report: FitReport, columns: slice, name: str, parts: int) -> None:
+    """Warn where a part's fit leaves more than ``UNEXPLAINED_MM`` (leave-one-out): its
+    measured output varies with more than its joints ``columns`` (of ``parts`` parts) explain:
+    ``F`` and ``F_I`` swapped, a frame on another link, two base placements mixed."""
+    chosen = report.chosen
+    if not (chosen.loo_position_mm > UNEXPLAINED_MM or chosen.loo_rotation > UNEXPLAINED_ROTATION):
+        return  # nan (undefined) included
+    joints = f"joints {columns.start + 1}..{columns.stop}"
+    hint = (
+        "is F_I the frame of a point on link k, moved by those joints alone (were F and F_I "
+        "swapped?), or is the basis too small for the arm?"
+        if parts > 1 and columns.start == 0
+        else "is the basis too small for the arm (more nodes, a higher degree), or do the "
+        "frames come from more than one arm or base placement?"
+    )
+    warn(
+        f"fit: {name}'s output varies with more than {joints} explain: its leave-one-out error "
+        f"is {chosen.loo_position_mm:.3g} mm and {chosen.loo_rotation:.3g} per rotation entry "
+        f"({report.label}), far beyond a pose sensor's noise; {hint}"
+    )
 
 
 def fit_model(
@@ -250,14 +348,14 @@ def fit_model(
 ) -> Model:
     """The model of class ``cls`` whose PSOMs map joints ``columns[j]`` (and the context) to
     ``outputs[j] (M, 4, 4)``, fitted with ``options`` (the basis and the settings)."""
-    types = check_joint_types(joint_types, joints.shape[1])
-    table = learned_ranges(joints, ranges)
-    fit_options, given = split_options(options)
-    settings = check_settings(given)
-    values = check_fit_context(context, joints)
-    psoms, reports, factors = fit_parts(
-        joints, outputs, columns, table, types, settings["position_weight"], fit_options, values
+    types, table, fit_options, settings, values = prepare_fit(
+        joints, outputs, ranges, joint_types, context, options
     )
+    with running_on(threads_for(joints.shape[0], settings["threads"])):
+        psoms, reports, factors = fit_parts(
+            joints, outputs, columns, table, types, settings["position_weight"], fit_options,
+            values,
+        )  # fmt: skip
     return cls.from_psoms(
         psoms, reports=reports, factors=factors, joint_types=types,
         contexts=0 if values is None else values.shape[1], **settings,

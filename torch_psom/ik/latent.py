@@ -34,9 +34,9 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import torch
 from torch import Tensor
 
-from torch_psom._checks import check_joint_types, warn
+from torch_psom._checks import warn
 from torch_psom.basis import nodes
-from torch_psom.coverage import coverage
+from torch_psom.coverage import WARN_AMPLIFICATION, coverage
 from torch_psom.fit import (
     FarRow,
     FitReport,
@@ -54,17 +54,9 @@ from torch_psom.ik.chain import (
     homogeneous,
     products,
 )
-from torch_psom.ik.fitting import (
-    FitOptions,
-    check_fit_context,
-    fit_parts,
-    learned_ranges,
-    part_axes,
-    slice_option,
-    split_options,
-)
+from torch_psom.ik.fitting import FitOptions, fit_parts, part_axes, prepare_fit, slice_option
 from torch_psom.ik.relation import part_inputs, virtual_outputs
-from torch_psom.ik.settings import check_settings
+from torch_psom.ik.threads import running_on, threads_for
 from torch_psom.pose import (
     frame_errors,
     frame_to_vector,
@@ -97,8 +89,6 @@ POLISHED = 3
 # step's gain is too slow to go on for (a minimum of nonzero cost).
 ITERATIONS = 200
 SLOW = 1e-4
-# A log whose errors grow more than this many times beyond its movements is warned about.
-WARN_AMPLIFICATION = 10.0
 # A chain that leaves more than this at its own movements (RMS) is not a rigid chain of these
 # joints: warned about.
 WARN_POSITION_MM = 0.5
@@ -643,21 +633,21 @@ def fit_end_frames(
     own outputs (:func:`virtual_samples`; :func:`~torch_psom.ik.fitting.fit_parts`, which
     chooses their basis: exact for a rigid chain)."""
     n = joints.shape[1]
-    types = check_joint_types(joint_types, n)
-    table = learned_ranges(joints, ranges)
-    fit_options, given = split_options(options)
-    settings = check_settings(given)
-    values = check_fit_context(context, joints)
+    types, table, fit_options, settings, values = prepare_fit(
+        joints, [F], ranges, joint_types, context, options
+    )
     groups = [slice(a, b) for a, b in itertools.pairwise([0, *(cuts or range(1, n)), n])]
     weight = settings["position_weight"]
-    chain, fitted = fit_chain(joints, F, groups, types, table, values, fit_options, weight)
     split = tuple(cuts) if cuts else (n // 2,)
     spans = None if values is None else torch.stack([values.amin(0), values.amax(0)], -1)
-    rows, row_context, outputs = virtual_samples(chain, split, table, spans)
     columns = [slice(a, b) for a, b in itertools.pairwise((0, *split, n))]
-    psoms, reports, _ = fit_parts(  # the chain's own outputs: no movement to judge
-        rows, outputs, columns, table, types, weight, FitOptions(outliers="ignore"), row_context
-    )
+    with running_on(threads_for(joints.shape[0], settings["threads"])):
+        chain, fitted = fit_chain(joints, F, groups, types, table, values, fit_options, weight)
+        rows, row_context, outputs = virtual_samples(chain, split, table, spans)
+        psoms, reports, _ = fit_parts(  # the chain's own outputs: no movement to judge
+            rows, outputs, columns, table, types, weight, FitOptions(outliers="ignore"),
+            row_context,
+        )  # fmt: skip
     _reported(reports, chain, fitted, float(joints.shape[0]))
     return cls.from_psoms(
         psoms, reports=reports, joint_types=types, chain=chain,

@@ -22,6 +22,7 @@ from typing_extensions import Self, Unpack
 from torch_psom import io
 from torch_psom._batch import flatten_batch, unflatten_batch
 from torch_psom._checks import (
+    check_device_available,
     check_frames,
     check_inside,
     check_joint_types,
@@ -41,6 +42,7 @@ from torch_psom.ik.latent import update_end_frames
 from torch_psom.ik.relation import Relation, build, part_inputs, virtual_outputs
 from torch_psom.ik.results import IKResult, Validation
 from torch_psom.ik.settings import Settings, check_settings, default_starts
+from torch_psom.ik.threads import running_on, threads_for
 from torch_psom.logs import SolveLog, write_solve
 from torch_psom.pose import frame_errors, pose_weights
 from torch_psom.psom import PSOM
@@ -83,6 +85,7 @@ class LearnedIK(nn.Module):
         self._given_starts = checked["starts"]
         self.max_iterations = checked["max_iterations"]
         self._given_tolerance = checked["residual_tolerance"]
+        self.threads = checked["threads"]
         self.parts = nn.ModuleList(psoms)
         ref = psoms[0].weights
         for name, given in (("reports", reports), ("factors", factors)):
@@ -124,6 +127,13 @@ class LearnedIK(nn.Module):
         ``options`` (each class takes its PSOMs its own way)."""
         raise NotImplementedError
 
+    def to(self, *args: Any, **kwargs: Any) -> Self:
+        """``nn.Module.to``; a device this machine lacks is a clear ``ValueError``."""
+        for value in (*args, kwargs.get("device")):
+            if isinstance(value, (str, torch.device)):
+                check_device_available("device", value)
+        return super().to(*args, **kwargs)
+
     # ------------------------------------------------------------------ what it holds
     @property
     def psoms(self) -> tuple[PSOM, ...]:
@@ -158,6 +168,7 @@ class LearnedIK(nn.Module):
             starts=self._given_starts,
             max_iterations=self.max_iterations,
             residual_tolerance=self._given_tolerance,
+            threads=self.threads,
         )
 
     def _cached(self, name: str, compute: Callable[[], Any]) -> Any:
@@ -315,6 +326,11 @@ class LearnedIK(nn.Module):
                 check_like(name, value, ref, "the model's buffers")
                 count = math.prod(batch)
                 joints[name] = value.expand(count, self.dof) if one else value.reshape(-1, self.dof)
+                check_inside(
+                    name, joints[name], self.joint_ranges, "joint",
+                    then=": the solve keeps to the learned ranges (radians? a turn off?)",
+                    refuse=False,
+                )  # fmt: skip
         if not (isinstance(posture_weight, (int, float)) and posture_weight > 0):
             raise ValueError(f"posture_weight: expected a positive number, got {posture_weight!r}")
         values = check_context(context, batch, self.context_ranges, ref)  # (N, p) or None
@@ -325,26 +341,38 @@ class LearnedIK(nn.Module):
         begin = joints.get("initial", joints.get("posture"))  # a posture is a start too
         log = SolveLog() if writer is not None and trace else None
         weighted = None if prefer is None else (prefer, float(posture_weight))
-        out = None
-        if self._compiled is not None and len(flat) <= self._compiled.max_batch and log is None:
-            out = self._compiled.solve(self._setup(), flat, begin, weighted)
-            if out is None:  # compiling failed (warned): eager from now on
-                self._compiled = None
-        if out is None:
-            check_frames("targets", flat)
-            if values is None:
-                groups = [(self._setup(), torch.arange(flat.shape[0], device=flat.device))]
-            else:  # one setup per context value, the context fixed
-                unique, which = torch.unique(values, dim=0, return_inverse=True)
-                groups = [(self._at(v), torch.nonzero(which == g).squeeze(1))
-                          for g, v in enumerate(unique)]  # fmt: skip
-            out = solve_batch(groups, flat, log, begin, weighted)
+        with running_on(threads_for(flat.shape[0], self.threads)):
+            out = self._solve_flat(flat, values, log, begin, weighted)
         if writer is not None:
             judged = None if fk is None else (flat, fk(out.joints))
             write_solve(writer, tag, out, global_step, judged)
             if log is not None:
                 log.write_trace(writer, tag)
         return out.reshaped(batch)
+
+    def _solve_flat(
+        self,
+        flat: Tensor,
+        values: Tensor | None,
+        log: SolveLog | None,
+        begin: Tensor | None,
+        weighted: tuple[Tensor, float] | None,
+    ) -> IKResult:
+        """Solve the checked targets ``flat (N, 4, 4)`` (context ``values (N, p)``): compiled
+        where a graph takes them, else eager, one setup per context value."""
+        if self._compiled is not None and len(flat) <= self._compiled.max_batch and log is None:
+            out = self._compiled.solve(self._setup(), flat, begin, weighted)
+            if out is not None:
+                return out
+            self._compiled = None  # compiling failed (warned): eager from now on
+        check_frames("targets", flat)
+        if values is None:
+            groups = [(self._setup(), torch.arange(flat.shape[0], device=flat.device))]
+        else:  # one setup per context value, the context fixed
+            unique, which = torch.unique(values, dim=0, return_inverse=True)
+            groups = [(self._at(v), torch.nonzero(which == g).squeeze(1))
+                      for g, v in enumerate(unique)]  # fmt: skip
+        return solve_batch(groups, flat, log, begin, weighted)
 
     def compile_solver(
         self,
@@ -572,6 +600,7 @@ class LearnedIK(nn.Module):
         self._given_starts = None if state["starts"] is None else int(state["starts"])
         self.max_iterations = int(state["max_iterations"])
         self._given_tolerance = state["residual_tolerance"]
+        self.threads = state.get("threads")
         self.joint_types = list(state.get("joint_types", self.joint_types))
         if int(state.get("contexts", 0)) != self.contexts:
             raise ValueError(

@@ -238,10 +238,11 @@ class CompositeIK(LearnedIK):
                 ``basis=None`` (default) chooses per virtual robot by leave-one-out error among
                 ``"fourier"`` degrees 1-3 and, on a grid, the Lagrange basis of its nodes, and
                 records the choice (:attr:`fit_reports`). ``basis="fourier"`` with ``degree=``
-                (an int or one per joint): trigonometric on revolute joints, polynomial on
-                prismatic ones; degree 1 is exact for a rigid arm. ``basis="lagrange"`` with
-                ``nodes=`` (``None``: the grid's own; an int or one per joint: Chebyshev nodes
-                over the ranges; or node tensors) and ``local=`` (the paper's LPSOM: 4).
+                (an int or one per joint; ``degree=`` alone means this basis):
+                trigonometric on revolute joints, polynomial on prismatic ones; degree 1 is
+                exact for a rigid arm. ``basis="lagrange"`` with ``nodes=`` (``None``: the
+                grid's own; an int or one per joint: Chebyshev nodes over the ranges; or node
+                tensors) and ``local=`` (the paper's LPSOM: 4); either alone means this basis.
                 ``ridge=`` regularises; ``tolerance=`` (radians) groups grid nodes. Without
                 ``F_I`` the options are the factors' (``fourier`` degree 1 by default; any other
                 basis, a ridge or context inputs keep the factors as fitted rather than rigid).

@@ -38,12 +38,16 @@ class Settings(TypedDict, total=False):
         residual_tolerance: a fixed residual below which a target counts as reached. Default
             None: per target, the residual the model's own non-rigidity explains (see
             :meth:`~torch_psom.ik.learned.LearnedIK.reached`).
+        threads: intra-op threads of a solve or a fit. Default None: one below 4096 targets
+            (movements), else torch's threads, at most the cores other programs leave idle
+            (:func:`~torch_psom.ik.threads.threads_for`).
     """
 
     position_weight: float
     starts: int | None
     max_iterations: int
     residual_tolerance: float | None
+    threads: int | None
 
 
 def check_settings(settings: Mapping[str, Any]) -> Settings:
@@ -71,6 +75,9 @@ def check_settings(settings: Mapping[str, Any]) -> Settings:
             "max_iterations", settings.get("max_iterations", MAX_ITERATIONS)
         ),
         residual_tolerance=None if tolerance is None else float(tolerance),
+        threads=None
+        if settings.get("threads") is None
+        else check_positive_int("threads", settings["threads"]),
     )
 
 

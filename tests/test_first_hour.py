@@ -1,0 +1,254 @@
+"""A new user's first hour: the mistakes that used to pass silently are named (units, F and
+F_I swapped, an option ignored, a warm start outside the ranges, a full turn's grid, a log
+along curves, a wrong link or a xacro file, a GPU this machine lacks)."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+import torch_psom.fit
+import torch_psom.ik.learned
+from torch_psom import ClassicIK, CompositeIK, Robot, plan
+from torch_psom.basis import nodes
+from torch_psom.experiments import draw_targets, learn
+from torch_psom.fit import Axis, range_information
+from torch_psom.grid import paired_points
+from torch_psom.ik import threads
+from torch_psom.psom import PSOM
+from torch_psom.virtual import VirtualSplit
+
+
+@pytest.fixture(scope="module")
+def log(puma):  # the 64-movement paired grid and its frames
+    joints = plan.paired_grid(puma.joint_ranges, 4, 3)
+    return (joints, *VirtualSplit(puma, 3).measure(joints))
+
+
+def fit_quietly(*args, **kwargs) -> CompositeIK:  # type: ignore[no-untyped-def]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        return CompositeIK.fit(*args, **kwargs)
+
+
+def test_a_clean_log_fits_without_a_word(log) -> None:
+    joints, F, F_I = log
+    fit_quietly(joints, F, F_I, 3)
+
+
+def test_joints_in_degrees_are_warned_about(log) -> None:
+    joints, F, F_I = log
+    with pytest.warns(UserWarning, match=r"joints: joint 1, .* more than a turn: .* degrees"):
+        CompositeIK.fit(torch.rad2deg(joints), F, F_I, 3)
+
+
+def test_frames_in_millimetres_are_warned_about(log) -> None:
+    joints, F, F_I = log
+    F, F_I = F.clone(), F_I.clone()
+    F[:, :3, 3] *= 1000
+    F_I[:, :3, 3] *= 1000
+    with pytest.warns(UserWarning, match=r"positions up to [\d.]+ m .* millimetres"):
+        CompositeIK.fit(joints, F, F_I, 3)
+    with pytest.warns(UserWarning, match=r"millimetres"):
+        CompositeIK.fit(joints, F, ranges=torch.stack([joints.amin(0), joints.amax(0)], -1))
+
+
+def test_end_and_mid_frames_swapped_are_warned_about(log) -> None:
+    joints, F, F_I = log
+    with pytest.warns(UserWarning, match=r"robot A's output varies .* F and F_I swapped"):
+        CompositeIK.fit(joints, F_I, F, 3)
+
+
+def test_a_degree_given_is_honoured(puma) -> None:
+    joints = plan.paired_grid(puma.joint_ranges, 6, 3)  # 216: degree 2 has 125 functions
+    F, F_I = VirtualSplit(puma, 3).measure(joints)
+    model = fit_quietly(joints, F, F_I, 3, degree=2)
+    assert [r.label for r in model.fit_reports] == ["fourier degree 2"] * 2
+    few = joints[:64]
+    with pytest.raises(ValueError, match="needs at least 125 movements, got 64"):
+        CompositeIK.fit(few, *VirtualSplit(puma, 3).measure(few), 3, degree=2)
+
+
+def test_a_warm_start_outside_the_learned_ranges_is_warned_about(puma, log) -> None:
+    joints, F, F_I = log
+    model = fit_quietly(joints, F, F_I, 3)
+    start, targets = draw_targets(puma, 5, seed=1)
+    far = start.clone()
+    far[2, 0] += 10.0
+    with pytest.warns(UserWarning, match=r"initial: row 2 has joint 1 = .* outside the learned"):
+        model.solve(targets, initial=far)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        model.solve(targets, initial=start)
+
+
+def test_a_full_turn_is_planned_with_distinct_angles_and_fits(puma) -> None:
+    turn = torch.tensor([[-math.pi, math.pi]] * 6, dtype=torch.float64)
+    joints = plan.paired_grid(turn, 3, 3)
+    for column in joints.T:
+        angles = torch.remainder(column - column.min(), 2 * math.pi).unique()
+        assert angles.numel() == 3  # -pi and pi would be one angle
+    arm = puma.with_joint_ranges(turn)
+    model = fit_quietly(joints, *VirtualSplit(arm, 3).measure(joints), 3, ranges=turn)
+    _, targets = draw_targets(arm, 200, seed=2)
+    result = model.solve(targets)
+    error = (arm.fk(result.joints)[:, :3, 3] - targets[:, :3, 3]).norm(dim=-1)
+    assert float(result.converged.double().mean()) >= 0.995
+    assert float(error[result.converged].max()) < 1e-9
+
+
+def test_a_grid_with_both_ends_of_a_turn_says_they_are_one_angle(puma) -> None:
+    axis = nodes(-math.pi, math.pi, 3, "uniform")  # -pi, 0, pi: the plan's nodes before
+    joints = paired_points([axis] * 6, (0, 3, 6))
+    arm = puma.with_joint_ranges(torch.tensor([[-math.pi, math.pi]] * 6, dtype=torch.float64))
+    F, F_I = VirtualSplit(arm, 3).measure(joints)
+    with pytest.raises(ValueError, match=r"-3.142 and 3.142 are one angle, a full turn apart"):
+        CompositeIK.fit(joints, F, F_I, 3)
+
+
+def sweeps(puma, count: int, samples: int) -> torch.Tensor:
+    """A trajectory log: straight sweeps between random joint vectors, ``count * samples``."""
+    ends = puma.random_joints(count + 1, torch.Generator().manual_seed(0))
+    t = torch.linspace(0, 1, samples, dtype=torch.float64)[:, None, None]
+    return (ends[:-1] + t * (ends[1:] - ends[:-1])).transpose(0, 1).reshape(-1, puma.dof)
+
+
+def test_a_trajectory_log_is_not_trusted_between_its_paths(puma) -> None:
+    """Leave-one-out on neighbouring samples of a curve says little of the model between the
+    curves; the amplification says how much worse it may be there (the model misses by 0.3 m
+    where its leave-one-out error is 25 mm)."""
+    joints = sweeps(puma, 30, 20)
+    F = puma.fk(joints)
+    with pytest.warns(UserWarning, match=r"67.3 times worse .* curves or tasks"):
+        model = ClassicIK.fit(joints, F, ranges=puma.joint_ranges, basis="lagrange", nodes=2)
+    assert model.fit_report is not None and model.fit_report.amplification > 10
+    _, targets = draw_targets(puma, 100)
+    result = model.solve(targets)
+    error = (puma.fk(result.joints)[:, :3, 3] - targets[:, :3, 3]).norm(dim=-1)
+    assert float(error.mean()) * 1000 > 10 * model.fit_report.chosen.loo_position_mm
+    line = sweeps(puma, 6, 100)  # six lines: 42 dimensions of the 64 multilinear functions
+    with pytest.raises(ValueError, match=r"rank deficient .* combinations .*\(a trajectory"):
+        ClassicIK.fit(line, puma.fk(line), ranges=puma.joint_ranges, basis="lagrange", nodes=2)
+
+
+def test_random_movements_are_judged_spread(puma) -> None:
+    joints = puma.random_joints(100, torch.Generator().manual_seed(0))
+    model = fit_quietly(joints, *VirtualSplit(puma, 3).measure(joints), 3)
+    assert all(1.0 <= r.amplification < 10 for r in model.fit_reports)
+
+
+def test_the_range_information_is_that_of_uniform_points() -> None:
+    """The Kronecker product of the axes' Gram matrices is the Gram matrix of the tensor
+    basis over points spread uniformly (row-major, as the design)."""
+    axes = [Axis("revolute", -1.0, 2.0, "joint 1"), Axis("prismatic", 0.0, 0.5, "joint 2")]
+    bases = torch_psom.fit.basis_of(axes, torch.zeros(1, 2, dtype=torch.float64), degree=1)[0]
+    psom = PSOM(bases, torch.zeros(3, 2, 1, dtype=torch.float64))
+    S = torch_psom.fit.AXIS_SAMPLES
+    t = (torch.arange(S, dtype=torch.float64) + 0.5) / S
+    points = torch.cartesian_prod(-1.0 + 3.0 * t, 0.5 * t)
+    design = psom.design(points)
+    assert torch.allclose(range_information(bases, axes, points), design.mT @ design / S**2)
+
+
+URDF = """<?xml version="1.0"?>
+<robot name="two">
+  <link name="base"/><link name="upper"/><link name="tip"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="upper"/>
+    <axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+  <joint name="j2" type="revolute"><parent link="upper"/><child link="tip"/>
+    <origin xyz="0.3 0 0"/><axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/>
+  </joint>
+  <transmission name="t1"><type>transmission_interface/SimpleTransmission</type>
+    <joint name="j1"><hardwareInterface>EffortJointInterface</hardwareInterface></joint>
+    <actuator name="m1"><hardwareInterface>EffortJointInterface</hardwareInterface></actuator>
+  </transmission>
+</robot>
+"""
+
+
+def test_a_urdf_loads_without_printing_its_unknown_tags(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "two.urdf"
+    path.write_text(URDF)
+    arm = Robot.from_urdf(path, "tip")
+    assert arm.dof == 2
+    captured = capfd.readouterr()
+    assert "Unknown tag" not in captured.err + captured.out
+
+
+def test_a_wrong_end_link_lists_the_links(tmp_path: Path) -> None:
+    path = tmp_path / "two.urdf"
+    path.write_text(URDF)
+    with pytest.raises(ValueError, match=r"end_link: .* no link 'tool0'; its links: base, upper"):
+        Robot.from_urdf(path, "tool0")
+
+
+def test_a_xacro_file_says_how_to_expand_it(tmp_path: Path) -> None:
+    path = tmp_path / "arm.urdf.xacro"
+    path.write_text(URDF.replace('<robot name="two">', '<robot xmlns:xacro="x" name="two">'))
+    with pytest.raises(ValueError, match=r"xacro file .* xacro arm.urdf.xacro > arm.urdf"):
+        Robot.from_urdf(path, "tip")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
+def test_moving_to_a_gpu_this_machine_lacks_is_a_clear_error(puma) -> None:
+    model = learn("composite", puma, 3)
+    with pytest.raises(ValueError, match=r"device: 'cuda' asked, .* 0 CUDA device"):
+        model.to("cuda")
+    with pytest.raises(ValueError, match=r"device: 'cuda:0' asked"):
+        Robot.from_dh(torch.zeros(2, 4, dtype=torch.float64), [[-1, 1]] * 2, device="cuda:0")
+    assert model.to(torch.float32).psoms[0].weights.dtype == torch.float32
+
+
+# ---------------------------------------------------------------------------- threads
+
+
+def test_small_work_runs_on_one_thread_and_large_on_the_idle_cores(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 8)
+    monkeypatch.setattr(threads, "cores", lambda: 8)
+    monkeypatch.setattr(threads, "busy_cores", lambda: 3)
+    assert threads.threads_for(1) == threads.threads_for(threads.THREADED_ROWS - 1) == 1
+    assert threads.threads_for(threads.THREADED_ROWS) == 5  # 3 cores taken by other programs
+    assert threads.threads_for(10, setting=4) == 4
+    monkeypatch.setattr(threads, "busy_cores", lambda: 12)
+    assert threads.threads_for(10**6) == 1
+
+
+def test_a_solve_runs_on_the_threads_chosen_and_restores_torchs(
+    puma, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    model = learn("composite", puma, 3)
+    _, targets = draw_targets(puma, 20)
+    seen = []
+    solve_batch = torch_psom.ik.learned.solve_batch
+
+    def recording(*args, **kwargs):  # type: ignore[no-untyped-def]
+        seen.append(torch.get_num_threads())
+        return solve_batch(*args, **kwargs)
+
+    monkeypatch.setattr(torch_psom.ik.learned, "solve_batch", recording)
+    before = torch.get_num_threads()
+    alone = model.solve(targets)
+    model.threads = 2
+    pinned = model.solve(targets)
+    assert seen == [1, 2] and torch.get_num_threads() == before
+    assert torch.equal(alone.joints, pinned.joints)  # threads change no answer here
+
+
+def test_busy_cores_sees_another_program_running() -> None:
+    spinning = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)
+        assert max(threads.busy_cores() for _ in range(20)) >= 1
+    finally:
+        spinning.kill()

@@ -1,0 +1,69 @@
+"""How many intra-op threads a solve or a fit runs on.
+
+A solve's operations are small (a batch of 6x6 systems, 12-number residuals): below a few
+thousand targets, a second thread gains nothing, and every parallel region waits for all its
+threads, which another program on the same cores delays. Measured on a 2-core machine (the
+PUMA, 512 movements): quiet, 1 to 1000 targets solve as fast on one thread as on two, 10^4
+targets 1.4 times faster on two; with another torch program running, one thread is 2.4 times
+faster at batch 1, 3.4 at 100, 3.2 at 1000 and 2.1 at 10^4. So work on fewer than
+``THREADED_ROWS`` rows runs on one thread, and larger work on torch's threads, as many as
+cores are idle (on Linux: the cores less the runnable threads of other programs, from
+``/proc``). The ``threads`` setting overrides both.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import torch
+
+# Work on fewer rows (targets, movements) than this runs on one thread.
+THREADED_ROWS = 4096
+
+
+def busy_cores() -> int:
+    """Threads of other programs that are runnable now (Linux; 0 where ``/proc`` says
+    nothing): the system's runnable threads less this process's."""
+    try:
+        total = int(Path("/proc/loadavg").read_text().split()[3].split("/")[0])
+        ours = sum(
+            stat.read_text().rsplit(")", 1)[1].split()[0] == "R"
+            for stat in Path("/proc/self/task").glob("*/stat")
+        )
+    except (OSError, ValueError, IndexError):
+        return 0
+    return max(0, total - ours)
+
+
+def cores() -> int:
+    """The cores this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def threads_for(rows: int, setting: int | None = None) -> int:
+    """The threads for work on ``rows`` rows: ``setting`` if given; one below
+    ``THREADED_ROWS``; else torch's threads, at most the idle cores (at least one)."""
+    if setting is not None:
+        return setting
+    if rows < THREADED_ROWS:
+        return 1
+    return max(1, min(torch.get_num_threads(), cores() - busy_cores()))
+
+
+@contextlib.contextmanager
+def running_on(count: int) -> Iterator[None]:
+    """Run the block on ``count`` intra-op threads, then restore torch's setting."""
+    before = torch.get_num_threads()
+    if count == before:
+        yield
+        return
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
