@@ -233,7 +233,7 @@ def speed_table(repeats: int) -> None:
     }
     eager = [model.solve(targets), model.solve(few), model.solve(few, initial=near)]
     start = time.perf_counter()
-    model.compile_solver()
+    model.compile_solver(keep_slower=True)
     print(f"compile_solver(): {time.perf_counter() - start:.1f} s")
     ours["cold, compiled"] = _one_by_one(model.solve, few)
     ours["warm, compiled"] = _one_by_one(warm, few, near)
@@ -290,7 +290,7 @@ def speed_table(repeats: int) -> None:
         on_gpu, cuda = targets.to("cuda"), torch.device("cuda")
         rate = 10_000 / median_seconds(partial(gpu.solve, on_gpu), cuda, repeats)
         eager_ms = 1e3 * _one_by_one(gpu.solve, on_gpu[:20])
-        gpu.compile_solver()
+        gpu.compile_solver(keep_slower=True)
         compiled_ms = 1e3 * _one_by_one(gpu.solve, on_gpu[:20])
         print(f"GPU ({torch.cuda.get_device_name()}): batch 10^4 {rate:.0f} solves/s, "
               f"batch 1 cold {eager_ms:.2f} ms eager, {compiled_ms:.2f} ms compiled")  # fmt: skip
@@ -317,7 +317,7 @@ def redundant_arm_latency() -> None:
     eager_ms = 1e3 * _one_by_one(warm, targets, near)
     eager = model.solve(targets, initial=near)
     start = time.perf_counter()
-    model.compile_solver()
+    model.compile_solver(keep_slower=True)
     compile_s = time.perf_counter() - start
     compiled_ms = 1e3 * _one_by_one(warm, targets, near)
     found = [model.solve(t[None], initial=j[None]) for t, j in zip(targets, near, strict=True)]
@@ -466,6 +466,44 @@ def psom_table(device: torch.device, repeats: int) -> None:
                   f"{done.iterations.double().mean():10.1f} {error:14.1e}")  # fmt: skip
 
 
+# Another torch program on the same cores: matrix products on torch's default threads.
+OTHER_PROGRAM = "import torch\na = torch.randn(800, 800)\nwhile True:\n    a = (a @ a).tanh()"
+
+
+def contention_table(repeats: int) -> None:
+    """Issue 22's check: the PUMA's fit (512 movements) and solves with the default threads
+    (one below 4096 targets, else the cores other programs leave idle) and with torch's
+    threads forced on, quiet and while another torch program runs on the same cores."""
+    cpu = torch.device("cpu")
+    robot = load("puma560")
+    joints = paired_grid(robot.joint_ranges, 8, 3)
+    F, F_I = VirtualSplit(robot, 3).measure(joints)
+    model = CompositeIK.fit(joints, F, F_I, 3)
+    _, targets = draw_targets(robot, 10_000, seed=1)
+    forced = torch.get_num_threads()
+    print(f"{'another torch program':22s} {'threads':>10s} {'fit (ms)':>9s} {'batch 1 (ms)':>13s} "
+          f"{'100 (/s)':>9s} {'1000 (/s)':>10s} {'10^4 (/s)':>10s}")  # fmt: skip
+    for busy in (False, True):
+        other = subprocess.Popen([sys.executable, "-c", OTHER_PROGRAM]) if busy else None
+        try:
+            time.sleep(2.0 if busy else 0.0)  # its start-up done
+            for label, setting in (("default", None), (f"{forced} forced", forced)):
+                model.threads = setting
+                fit = partial(CompositeIK.fit, joints, F, F_I, 3, threads=setting)
+                rates = [
+                    b / median_seconds(partial(model.solve, targets[:b]), cpu, repeats)
+                    for b in (100, 1000, 10_000)
+                ]
+                print(f"{'running' if busy else 'none':22s} {label:>10s} "
+                      f"{1e3 * median_seconds(fit, cpu, repeats):9.1f} "
+                      f"{1e3 * _one_by_one(model.solve, targets[:40]):13.2f} "
+                      + " ".join(f"{r:9.0f}" for r in rates))  # fmt: skip
+        finally:
+            if other is not None:
+                other.kill()
+                other.wait()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -489,6 +527,8 @@ def main() -> None:
     if args.speed:
         speed_table(args.repeats)
         redundant_arm_latency()
+        print()
+        contention_table(args.repeats)
         return
     for device in map(torch.device, names):
         print(f"torch {torch.__version__}, device {device}, {torch.get_num_threads()} threads")
@@ -499,6 +539,8 @@ def main() -> None:
         if device.type == "cpu":
             speed_table(args.repeats)
             redundant_arm_latency()
+            print()
+            contention_table(args.repeats)
             print()
             unreachable_cost(args.repeats)
             print()

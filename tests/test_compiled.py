@@ -96,7 +96,10 @@ def test_compiled_solves_match_eager_ones_warm_and_cold(puma, puma_64) -> None:
     eager_posture = [
         model.solve(t, initial=x, posture=x) for t, x in zip(targets, starts, strict=True)
     ]
-    assert model.compile_solver(posture=True) is model and model._compiled is not None
+    assert (
+        model.compile_solver(posture=True, keep_slower=True) is model
+        and model._compiled is not None
+    )
     for t, x, e in zip(targets, starts, eager_warm, strict=True):
         assert_same(model.solve(t, initial=x), e)
     for t, e in zip(targets, eager_cold, strict=True):
@@ -114,7 +117,7 @@ def test_compiled_solves_match_eager_ones_warm_and_cold(puma, puma_64) -> None:
 
 @pytest.mark.slow
 def test_a_small_batch_is_padded_and_its_hard_targets_solved_eagerly(puma, puma_64, graphs) -> None:
-    model = copy.deepcopy(puma_64).compile_solver(max_batch=3)
+    model = copy.deepcopy(puma_64).compile_solver(max_batch=3, keep_slower=True)
     assert len(graphs) == 3  # batch sizes 1, 2 and 4
     joints, targets = draw_targets(puma, 3, seed=23)
     far = targets.clone()
@@ -144,7 +147,9 @@ def test_a_seven_joint_arm_compiles_its_cold_and_warm_solves(graphs) -> None:
     arm = robots.load("iiwa14")
     grid = plan.paired_grid(arm.joint_ranges, 3, cuts=(2, 4))
     end, mid = VirtualSplit(arm, cuts=(2, 4)).measure(grid)
-    model = CompositeIK.fit(grid, end, mid, cuts=(2, 4), starts=128).compile_solver()
+    model = CompositeIK.fit(grid, end, mid, cuts=(2, 4), starts=128).compile_solver(
+        keep_slower=True
+    )
     # A warm start of a redundant arm seeks the solution nearest it: a posture solve's graph.
     assert len(graphs) == 2 and model._compiled is not None
     joints, targets = draw_targets(arm, 4, seed=28)
@@ -157,7 +162,7 @@ def test_a_seven_joint_arm_compiles_its_cold_and_warm_solves(graphs) -> None:
 
 
 def test_the_graph_checks_the_targets_as_the_eager_solve_does(puma, puma_64, graphs) -> None:
-    model = copy.deepcopy(puma_64).compile_solver()
+    model = copy.deepcopy(puma_64).compile_solver(keep_slower=True)
     assert len(graphs) == 1
     joints, targets = draw_targets(puma, 1, seed=25)
     nan = targets.clone()
@@ -190,7 +195,7 @@ def test_a_failing_compiler_warns_once_and_the_model_solves_eagerly(
     _, targets = draw_targets(puma, 2, seed=26)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        model.compile_solver(max_batch=4)
+        model.compile_solver(max_batch=4, keep_slower=True)
         results = [model.solve(targets), model.solve(targets[0])]
     assert [str(w.message) for w in caught] == [
         "compile_solver: the compiled solve failed (RuntimeError: Compiler: cc is not found); "
@@ -202,7 +207,7 @@ def test_a_failing_compiler_warns_once_and_the_model_solves_eagerly(
 
 
 def test_a_changed_model_is_compiled_again(puma, graphs) -> None:
-    model = learn("composite", puma, 3).compile_solver()
+    model = learn("composite", puma, 3).compile_solver(keep_slower=True)
     joints, targets = draw_targets(puma, 1, seed=27)
     deformed = puma.perturbed(seed=2)
     moves = plan.paired_grid(puma.joint_ranges, 3, 3)
@@ -236,7 +241,7 @@ def test_compile_solver_checks_its_arguments(puma, puma_64) -> None:
 
 
 def test_the_compiled_solve_follows_the_models_device(puma, puma_64, graphs, device) -> None:
-    model = copy.deepcopy(puma_64).to(device).compile_solver()
+    model = copy.deepcopy(puma_64).to(device).compile_solver(keep_slower=True)
     joints, targets = draw_targets(puma, 3, seed=29)
     joints, targets = joints.to(device), targets.to(device)
     for target, start in zip(targets, near(joints, seed=30), strict=True):
@@ -248,7 +253,7 @@ def test_the_compiled_solve_follows_the_models_device(puma, puma_64, graphs, dev
 
 @pytest.mark.slow
 def test_a_posture_solve_compiles_a_graph_of_its_own(puma, puma_64, graphs) -> None:
-    model = copy.deepcopy(puma_64).compile_solver(max_batch=2)
+    model = copy.deepcopy(puma_64).compile_solver(max_batch=2, keep_slower=True)
     assert len(graphs) == 2  # sizes 1 and 2, no posture
     joints, targets = draw_targets(puma, 2, seed=32)
     home = torch.zeros(6, dtype=torch.float64)
@@ -265,7 +270,7 @@ def test_first_starts_that_stop_unsettled_go_on_to_the_eager_further_starts(puma
     """With the block as long as the iteration limit every first start ends in it: the targets
     it leaves unreached get the eager solve's further starts from its result, as eagerly."""
     model = learn("composite", puma, 4, max_iterations=10).compile_solver(
-        max_batch=8, iterations=10, posture=True
+        keep_slower=True, max_batch=8, iterations=10, posture=True
     )
     joints, targets = draw_targets(puma, 8, seed=33)
     far = joints + 2.0  # some of these first starts end in a false minimum or at the limit

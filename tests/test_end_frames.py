@@ -256,7 +256,7 @@ def test_saved_validated_and_compiled_like_any_model(
 
     compile_graph = functools.partial(torch_psom.ik.compiled.compile_graph, backend=record)
     monkeypatch.setattr(torch_psom.ik.compiled, "compile_graph", compile_graph)
-    compiled = copy.deepcopy(puma_30).compile_solver()
+    compiled = copy.deepcopy(puma_30).compile_solver(keep_slower=True)
     warm = compiled.solve(targets[0], initial=draw_targets(puma, 30)[0][0])
     assert len(recorded) == 1 and bool(warm.converged)
 

@@ -16,12 +16,13 @@ import torch
 
 import torch_psom.fit
 import torch_psom.ik.learned
-from torch_psom import ClassicIK, CompositeIK, Robot, plan
+from torch_psom import ClassicIK, CompositeIK, Robot, plan, robots
 from torch_psom.basis import nodes
 from torch_psom.experiments import draw_targets, learn
 from torch_psom.fit import Axis, range_information
 from torch_psom.grid import paired_points
 from torch_psom.ik import threads
+from torch_psom.ik.compiled import CompiledSolve
 from torch_psom.psom import PSOM
 from torch_psom.virtual import VirtualSplit
 
@@ -252,3 +253,92 @@ def test_busy_cores_sees_another_program_running() -> None:
         assert max(threads.busy_cores() for _ in range(20)) >= 1
     finally:
         spinning.kill()
+
+
+# ---------------------------------------------------------------------------- 7-DOF, paths
+
+HOME = torch.tensor([0.0, 0.6, 0.0, -1.2, 0.0, 0.9, 0.0], dtype=torch.float64)
+
+
+@pytest.fixture(scope="module")
+def noisy_iiwa():  # -> (Robot, CompositeIK): 512 movements measured by 0.05 mm sensors
+    arm = robots.load("iiwa14")
+    joints = plan.paired_grid(arm.joint_ranges, 8, cuts=(2, 4))
+    F, F_I = VirtualSplit(arm, cuts=(2, 4)).measure(
+        joints, 0.05, math.degrees(0.05 / 500), torch.Generator().manual_seed(0)
+    )
+    return arm, CompositeIK.fit(joints, F, F_I, cuts=(2, 4))
+
+
+def test_a_noisy_redundant_models_warm_start_keeps_to_the_start(noisy_iiwa) -> None:
+    """Once the target is reached within what the model explains, the solve stops: chasing the
+    part of the residual no joints remove slid the arm along its self-motion (0.18 rad median,
+    0.98 max, 94 iterations before)."""
+    arm, model = noisy_iiwa
+    true, targets = draw_targets(arm, 100, seed=1)
+    result = model.solve(targets, initial=true)
+    distance = (result.joints - true).abs().amax(-1)
+    assert bool(result.converged.all())
+    assert float(distance.median()) < 1e-3 and float(distance.max()) < 0.01
+    assert float(result.iterations.double().mean()) < 10
+
+
+def smooth_path(count: int = 100) -> torch.Tensor:
+    t = torch.linspace(0, 1, count, dtype=torch.float64)[:, None]
+    j = torch.arange(7, dtype=torch.float64)
+    return HOME + 0.6 * torch.sin(4 * math.pi * t * (0.5 + 0.1 * j) + j)
+
+
+def test_a_path_on_a_noisy_redundant_model_is_continuous(noisy_iiwa) -> None:
+    arm, model = noisy_iiwa
+    path = smooth_path()
+    solved = model.solve_path(arm.fk(path), path[0], max_step=0.15)
+    true_step = float(path.diff(dim=0).abs().max())  # 0.084 rad
+    assert bool(solved.result.converged.all()) and not bool(solved.jumped.any())
+    assert float(solved.steps.max()) < 1.5 * true_step  # 0.27 rad with plain warm starts before
+    error = (arm.fk(solved.result.joints)[:, :3, 3] - arm.fk(path)[:, :3, 3]).norm(dim=-1)
+    assert float(error.max()) < 0.5e-3  # metres: the model's own error
+
+
+def test_a_path_through_a_range_limit_is_flagged_where_it_jumps(puma) -> None:
+    """Joint 1 turning past its limit at +pi: the arm must turn all the way back, and the path
+    says where."""
+    limits = puma.joint_ranges.clone()
+    limits[0] = torch.tensor([-math.pi, math.pi])
+    arm = puma.with_joint_ranges(limits)
+    with pytest.warns(UserWarning, match=r"joint 1 go\(es\) round the whole turn .* ranges="):
+        learn("composite", arm, 3)  # the plan's 3 angles span two thirds of the turn
+    model = learn("composite", arm, 3, ranges=limits)
+    path = torch.tensor([0.0, -2.7, 0.4, -0.9, -0.7, -0.7], dtype=torch.float64).repeat(40, 1)
+    path[:, 0] = torch.linspace(2.6, 3.6, 40, dtype=torch.float64)  # 3.6 is -2.68: past pi
+    wrapped = torch.remainder(path + math.pi, 2 * math.pi) - math.pi
+    solved = model.solve_path(arm.fk(wrapped), wrapped[0], max_step=0.2)
+    crossing = int(torch.nonzero(path[:, 0] > math.pi)[0])
+    assert torch.nonzero(solved.jumped).squeeze(1).tolist() == [crossing]
+    assert float(solved.steps[crossing]) > 5.0
+    assert bool(solved.result.converged.all())
+
+
+def test_a_path_refuses_what_it_cannot_use(noisy_iiwa) -> None:
+    arm, model = noisy_iiwa
+    targets = arm.fk(smooth_path(3))
+    with pytest.raises(ValueError, match="max_step: expected a positive number"):
+        model.solve_path(targets, HOME, max_step=0.0)
+    with pytest.raises(ValueError, match=r"initial: expected shape \(7,\)"):
+        model.solve_path(targets, HOME[:6])
+
+
+def test_compiled_modes_that_do_not_pay_off_solve_eagerly_and_say_so() -> None:
+    compiled = CompiledSolve(max_batch=1, iterations=8)
+    cold, warm = (False, False), (True, False)
+
+    def cold_run(i: int) -> None:  # compiled slower than eager
+        time.sleep(0.02 if cold not in compiled.eager_modes else 0.0)
+
+    def warm_run(i: int) -> None:  # compiled faster
+        time.sleep(0.0 if warm not in compiled.eager_modes else 0.02)
+
+    with pytest.warns(RuntimeWarning, match=r"compiled cold solves took [\d.]+ ms against"):
+        compiled.keep_faster({cold: cold_run, warm: warm_run}, 2)
+    assert compiled.eager_modes == {cold}
+    assert not compiled.takes(1, cold) and compiled.takes(1, warm) and not compiled.takes(2, warm)

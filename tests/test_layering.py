@@ -20,7 +20,8 @@ SHARED = {"_batch", "_checks", "distance", "pose", "solve"}
 LEARNER = {
     "basis", "coverage", "fit", "grid", "io", "logs", "pairs", "psom",
     "ik", "ik.chain", "ik.compiled", "ik.context", "ik.criteria", "ik.driver", "ik.fitting",
-    "ik.latent", "ik.learned", "ik.models", "ik.relation", "ik.results", "ik.saved",
+    "ik.judgement", "ik.latent", "ik.learned", "ik.models", "ik.path", "ik.relation",
+    "ik.results", "ik.saved",
     "ik.settings", "ik.starts", "ik.stats", "ik.threads",
 }  # fmt: skip
 # Movement plans: torch and the learner's node layouts and grids only.

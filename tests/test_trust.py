@@ -212,7 +212,7 @@ def test_a_bug_in_the_compiled_block_is_raised_not_hidden(
     compile_graph = functools.partial(torch_psom.ik.compiled.compile_graph, backend=record)
     monkeypatch.setattr(torch_psom.ik.compiled, "compile_graph", compile_graph)
     with pytest.raises(IndexError, match="a bug in the block"):
-        copy.deepcopy(puma_27).compile_solver()
+        copy.deepcopy(puma_27).compile_solver(keep_slower=True)
 
 
 def test_float32_fits_refuse_rank_deficient_designs(puma) -> None:

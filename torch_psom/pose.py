@@ -187,6 +187,45 @@ def rotation_matrix(rotvec: Tensor) -> Tensor:
     return eye + a * K + b * (K @ K)
 
 
+def rotation_vector(R: Tensor) -> Tensor:
+    """The inverse of :func:`rotation_matrix`: rotation matrices ``(..., 3, 3)`` -> their
+    rotation vectors ``(..., 3)`` (angle at most pi), through the unit quaternion (Shepperd's
+    choice of its largest component, exact near a half turn too)."""
+    m = R
+    trace = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    r21, r12 = m[..., 2, 1], m[..., 1, 2]
+    r02, r20 = m[..., 0, 2], m[..., 2, 0]
+    r10, r01 = m[..., 1, 0], m[..., 0, 1]
+    # Row k is 4 q_k q (w, x, y, z), its diagonal entry 4 q_k^2: the largest is best conditioned.
+    candidates = torch.stack([
+        torch.stack([1 + trace, r21 - r12, r02 - r20, r10 - r01], -1),
+        torch.stack([r21 - r12, 1 + 2 * m[..., 0, 0] - trace, r01 + r10, r02 + r20], -1),
+        torch.stack([r02 - r20, r01 + r10, 1 + 2 * m[..., 1, 1] - trace, r12 + r21], -1),
+        torch.stack([r10 - r01, r02 + r20, r12 + r21, 1 + 2 * m[..., 2, 2] - trace], -1),
+    ], -2)  # fmt: skip
+    which = candidates.diagonal(dim1=-2, dim2=-1).argmax(-1)
+    q = torch.gather(candidates, -2, which[..., None, None].expand(*which.shape, 1, 4))[..., 0, :]
+    q = q / q.norm(dim=-1, keepdim=True)
+    q = torch.where(q[..., :1] < 0, -q, q)  # w >= 0: the angle at most pi
+    sine = q[..., 1:].norm(dim=-1, keepdim=True)
+    angle = 2 * torch.atan2(sine, q[..., :1])
+    # angle / sin(angle / 2), with its series for tiny angles.
+    scale = torch.where(
+        sine < 1e-8, 2 / q[..., :1].clamp_min(1e-300), angle / sine.clamp_min(1e-300)
+    )
+    return scale * q[..., 1:]
+
+
+def interpolate_frames(start: Tensor, end: Tensor, t: Tensor) -> Tensor:
+    """Frames between ``start`` and ``end`` ``(4, 4)`` at fractions ``t (k,)``: positions on the
+    line, rotations on the shortest arc (``R_0 exp(t log(R_0^T R_1))``): ``(k, 4, 4)``."""
+    relative = rotation_vector(start[:3, :3].mT @ end[:3, :3])  # (3,)
+    frames = start.expand(t.shape[0], 4, 4).clone()
+    frames[:, :3, :3] = start[:3, :3] @ rotation_matrix(t[:, None] * relative)
+    frames[:, :3, 3] = start[:3, 3] + t[:, None] * (end[:3, 3] - start[:3, 3])
+    return frames
+
+
 def twist_frames(twists: Tensor, theta: Tensor) -> Tensor:
     """``exp([xi] theta)``: the rigid motions ``(..., 4, 4)`` of twists ``xi = (w, v) (..., 6)``
     (rotation about ``w``, velocity ``v`` of the origin) turned through ``theta (...)``; shapes

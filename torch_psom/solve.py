@@ -249,10 +249,12 @@ def _start(
     reduction_floor: float | Tensor,
     initial_damping: float | Tensor,
     rules: _Rules,
+    rounding_cost: float | Tensor | None = None,
 ) -> tuple[_Iterate, _Limits]:
     """The state at ``x0 (b, m)`` clamped into the box ``lower, upper: (b, m)``, and the
-    problems' constants; ``cost_tolerance``, ``reduction_floor`` and ``initial_damping`` are
-    floats or ``(b,)``. Pure tensor code (it is part of compiled solves)."""
+    problems' constants; ``cost_tolerance``, ``reduction_floor``, ``initial_damping`` and
+    ``rounding_cost`` (None: ``cost_tolerance``) are floats or ``(b,)``. Pure tensor code (it
+    is part of compiled solves)."""
     B = x0.shape[0]
     dtype, device = x0.dtype, x0.device
     x = torch.minimum(torch.maximum(x0, lower), upper)
@@ -273,7 +275,8 @@ def _start(
         torch.zeros(B, dtype=torch.long, device=device), status,
     )  # fmt: skip
     # The residual norm of rounding noise.
-    return state, _Limits(lower, upper, tolerance, (2 * tolerance).sqrt(), slow)
+    noise = tolerance if rounding_cost is None else torch.as_tensor(rounding_cost).to(cost)
+    return state, _Limits(lower, upper, tolerance, (2 * noise.expand(B)).sqrt(), slow)
 
 
 def _step(
@@ -358,6 +361,7 @@ def levenberg_marquardt(
     *,
     max_iterations: int = 100,
     cost_tolerance: float | Tensor = 0.0,
+    rounding_cost: float | Tensor | None = None,
     gradient_tolerance: float = 1e-12,
     step_tolerance: float = 1e-12,
     reduction_tolerance: float = 0.0,
@@ -388,8 +392,11 @@ def levenberg_marquardt(
             (the rounding floor of each problem's residual, :func:`rounding_floor`). Also
             ``COST`` once the decrease the model forecasts for a step at a damping that has not
             grown since the last accepted step is below the cost's resolution,
-            ``4 eps cost + sqrt(2 cost_tolerance) ||r||``: no step can gain (a minimum of
+            ``4 eps cost + sqrt(2 rounding_cost) ||r||``: no step can gain (a minimum of
             nonzero cost, found to the dtype's precision).
+        rounding_cost: a float or ``(B,)``, the cost of the residual's rounding noise (None:
+            ``cost_tolerance``, the tolerance a rounding floor); give it where the tolerance
+            is set above the rounding floor, to stop there and not earlier.
         gradient_tolerance: ``GRADIENT`` once the projected gradient norm is at most this.
         step_tolerance: ``STEP`` once an accepted step is
             ``<= step_tolerance * (||x|| + step_tolerance)``. Rejected steps never count.
@@ -415,8 +422,9 @@ def levenberg_marquardt(
     lo = _box(lower, float("-inf"), B, m, x0, "lower")
     hi = _box(upper, float("inf"), B, m, x0, "upper")
     state, limits = _start(
-        residual_fn, x0, lo, hi, cost_tolerance, reduction_floor, initial_damping, rules
-    )
+        residual_fn, x0, lo, hi, cost_tolerance, reduction_floor, initial_damping, rules,
+        rounding_cost,
+    )  # fmt: skip
     out = LMResult(*(t.clone() for t in (state.x, state.cost, state.grad_norm,
                                          state.iterations, state.status)))  # fmt: skip
 
@@ -461,6 +469,7 @@ def fixed_iterations(
     iterations: int,
     max_iterations: int = 100,
     cost_tolerance: float | Tensor = 0.0,
+    rounding_cost: float | Tensor | None = None,
     gradient_tolerance: float = 1e-12,
     step_tolerance: float = 1e-12,
     initial_damping: float | Tensor = 1e-3,
@@ -476,15 +485,16 @@ def fixed_iterations(
         residual_fn, x0: as for :func:`levenberg_marquardt`.
         lower, upper: ``(B, m)`` bounds.
         iterations: how many iterations to run.
-        max_iterations, cost_tolerance, gradient_tolerance, step_tolerance, initial_damping:
-            as for :func:`levenberg_marquardt` (``initial_damping`` may be a ``()`` tensor).
+        max_iterations, cost_tolerance, rounding_cost, gradient_tolerance, step_tolerance,
+            initial_damping: as for :func:`levenberg_marquardt` (``initial_damping`` may be a
+            ``()`` tensor).
 
     Returns:
         :class:`LMResult`, ``status`` possibly ``RUNNING``.
     """
     rules = _Rules(gradient_tolerance, step_tolerance)
     state, limits = _start(
-        residual_fn, x0, lower, upper, cost_tolerance, 0.0, initial_damping, rules
+        residual_fn, x0, lower, upper, cost_tolerance, 0.0, initial_damping, rules, rounding_cost
     )
     index = torch.arange(x0.shape[0], device=x0.device)
     count = min(iterations, max_iterations)

@@ -14,23 +14,38 @@ from __future__ import annotations
 
 import inspect
 import math
+import statistics
+import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
 
 from torch_psom._checks import check_frames, frame_faults, warn
-from torch_psom.ik.criteria import COVER_SAFETY, Criteria, floors, verdict
+from torch_psom.ik.criteria import COVER_SAFETY, Criteria, explained_cost, floors, verdict
 from torch_psom.ik.driver import COLD_DAMPING, WARM_DAMPING, Posture, Setup, solve_chunk, toward
 from torch_psom.ik.relation import Relation
 from torch_psom.ik.results import IKResult
 from torch_psom.solve import LMResult, Status, default_tolerances, fixed_iterations
 
+if TYPE_CHECKING:
+    from torch_psom.ik.learned import LearnedIK
+
 # Iterations of the compiled solve's first start (a warm PUMA solve needs 4-5, a cold one 5-9).
 ITERATIONS = 8
 
 Graph = Callable[..., tuple[Tensor, ...]]
+# A solve's mode: (warm-started, through the posture graph).
+Mode = tuple[bool, bool]
+MODE_NAMES = {
+    (False, False): "cold",
+    (True, False): "warm-started",
+    (True, True): "posture (and redundant warm-started)",
+}
+# Targets and rounds of the timing that decides whether compiled solves pay off, per mode.
+TIMED = 8
+TIMED_ROUNDS = 3
 
 
 def block(iterations: int, max_iterations: int, given: float | None) -> Graph:
@@ -57,28 +72,32 @@ def block(iterations: int, max_iterations: int, given: float | None) -> Graph:
         def residual(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
             return relation.residual(x, targets)
 
-        def run(fn: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]], start: Tensor) -> LMResult:
+        def run(
+            fn: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]], start: Tensor, stop: Tensor
+        ) -> LMResult:
             return fixed_iterations(
                 fn, start, lower, upper, iterations=iterations, max_iterations=max_iterations,
-                cost_tolerance=floor, initial_damping=damping, **default_tolerances(x0.dtype),
+                cost_tolerance=stop, rounding_cost=floor, initial_damping=damping,
+                **default_tolerances(x0.dtype),
             )  # fmt: skip
 
+        criteria = Criteria(defect, given)
         spent = torch.zeros(b, dtype=torch.long, device=x0.device)
         ready = torch.ones(b, dtype=torch.bool, device=x0.device)
+        stop = floor
         if preferred is not None:  # as eager solves: toward the posture, then without it
             assert root_weight is not None
-            leaning = run(toward(residual, preferred, root_weight), x0)
+            leaning = run(toward(residual, preferred, root_weight), x0, floor)
             x0, spent = leaning.x, leaning.iterations
             ready = leaning.status != int(Status.RUNNING)
-        state = run(residual, x0)
+            stop = explained_cost(relation, criteria, x0, targets, floor, rounding)
+        state = run(residual, x0, stop)
         # Still running (in either solve): the eager solve starts again; where the leaning
         # solve runs, the solve after it is one the eager solve never does.
         status = torch.where(ready, state.status, int(Status.RUNNING))
         spent = spent + torch.where(ready, state.iterations, 0)
         beyond = torch.zeros_like(state.cost, dtype=torch.bool)
-        judged = verdict(
-            relation, Criteria(defect, given), state.x, targets, status, beyond, rounding
-        )
+        judged = verdict(relation, criteria, state.x, targets, status, beyond, rounding)
         # Settled as the eager solve would leave it: stopped, and reached as its restart
         # decision judges (so it would get no further start), with a margin for rounding: a
         # target at the threshold goes on to the eager solve, which decides.
@@ -122,6 +141,38 @@ class CompiledSolve:
         self.max_batch = max_batch
         self.iterations = iterations
         self._graphs: dict[tuple[object, ...], Graph] = {}
+        self.eager_modes: set[Mode] = set()
+
+    def takes(self, batch: int, mode: Mode) -> bool:
+        """Whether a solve of ``batch`` targets in ``mode`` goes through the graph: small
+        enough, and a mode the compiled solve was not found slower in (:meth:`keep_faster`)."""
+        return batch <= self.max_batch and mode not in self.eager_modes
+
+    def keep_faster(self, runs: dict[Mode, Callable[[int], object]], count: int) -> None:
+        """Time each mode's batch-1 solves ``runs[mode](i)`` of ``count`` targets, compiled
+        and eager (``TIMED_ROUNDS`` rounds each, alternating; the medians compared): the modes
+        where the compiled solve is not faster solve eagerly from now on, and a warning says
+        so with both times."""
+        for mode, run in runs.items():
+            seconds: dict[bool, list[float]] = {True: [], False: []}
+            for _ in range(TIMED_ROUNDS):
+                for compiled in (True, False):
+                    if not compiled:
+                        self.eager_modes.add(mode)
+                    start = time.perf_counter()
+                    for i in range(count):
+                        run(i)
+                    seconds[compiled].append((time.perf_counter() - start) / count)
+                    self.eager_modes.discard(mode)
+            fast, slow = (statistics.median(seconds[c]) * 1000 for c in (True, False))
+            if fast >= slow:
+                self.eager_modes.add(mode)
+                warn(
+                    f"compile_solver: on this model the compiled {MODE_NAMES[mode]} solves took "
+                    f"{fast:.3g} ms against {slow:.3g} ms eager (batch 1, measured now): those "
+                    "solve eagerly",
+                    RuntimeWarning,
+                )
 
     @property
     def sizes(self) -> list[int]:
@@ -217,3 +268,23 @@ class CompiledSolve:
                 eager.iterations = eager.iterations + iterations[rest]
             result = result.put(rest, eager)
         return result
+
+
+def timed_solves(model: LearnedIK, posture: bool) -> dict[Mode, Callable[[int], object]]:
+    """Batch-1 solves of ``TIMED`` targets of ``model`` (random joints of its learned ranges)
+    per mode that compiling serves (:meth:`CompiledSolve.keep_faster`): cold, warm-started 0.01
+    rad away and, with ``posture``, toward the middle of the ranges."""
+    low, high = model.joint_ranges.unbind(-1)
+    g = torch.Generator(device=low.device).manual_seed(0)
+    fractions = torch.rand(TIMED, model.dof, generator=g, dtype=low.dtype, device=low.device)
+    joints = low + (high - low) * (0.1 + 0.8 * fractions)
+    targets = model.forward_frames(joints)
+    near = torch.minimum(joints + 0.01, high)
+    runs: dict[Mode, Callable[[int], object]] = {
+        (False, False): lambda i: model.solve(targets[i : i + 1]),
+        (True, model.dof > 6): lambda i: model.solve(targets[i : i + 1], initial=near[i : i + 1]),
+    }
+    if posture:
+        middle = (low + high) / 2
+        runs[(True, True)] = lambda i: model.solve(targets[i : i + 1], posture=middle)
+    return runs

@@ -64,7 +64,12 @@ class Criteria(NamedTuple):
     given: float | None
 
     def tolerance(
-        self, left: Tensor, right: Tensor, rounding: Tensor, slack: float = REPORT_SLACK
+        self,
+        left: Tensor,
+        right: Tensor,
+        rounding: Tensor,
+        slack: float = REPORT_SLACK,
+        close_enough: float = CLOSE_ENOUGH,
     ) -> Tensor:
         """The residual ``(r,)`` below which targets whose sides are the pose vectors
         ``left, right: (r, 9)`` count as reached.
@@ -93,7 +98,7 @@ class Criteria(NamedTuple):
         cols_r = right[:, 3:9].unflatten(-1, (2, 3))
         mismatch = (cols_l @ cols_l.mT - cols_r @ cols_r.mT).flatten(1).norm(dim=-1)
         model = slack / 2 * (mismatch + self.defect) + ROUNDING * rounding
-        return model.clamp_min(CLOSE_ENOUGH)
+        return model.clamp_min(close_enough)
 
     def reached(
         self,
@@ -107,6 +112,22 @@ class Criteria(NamedTuple):
         left, right, _, _ = relation.poses(x, targets, False)
         residual = (relation.root_p * (left - right)).norm(dim=-1)
         return residual <= self.tolerance(left, right, rounding, slack)
+
+
+def explained_cost(
+    relation: Relation, criteria: Criteria, x: Tensor, targets: Tensor, floor: Tensor,
+    rounding: Tensor,
+) -> Tensor:  # fmt: skip
+    """The cost ``(r,)`` at which the solve after a posture's (from its end ``x (r, n)``)
+    stops: the residual the model's non-rigidity and error explain (:meth:`Criteria.tolerance`
+    with slack 1 and no floor of its own), at least the rounding floor ``floor (r,)``. Below it
+    only the part of the residual that no joint values remove goes down, and chasing it slides a
+    redundant arm along its self-motion (on a noisy iiwa model: a median 0.18 rad from where
+    the posture solve put it, against 1e-4 rad with this stop); on an exact model it is the
+    rounding floor."""
+    left, right, _, _ = relation.poses(x, targets, False)
+    explained = criteria.tolerance(left, right, rounding, slack=1.0, close_enough=0.0)
+    return torch.maximum(floor, 0.5 * explained.square())
 
 
 def floors(targets: Tensor, root_p: Tensor) -> tuple[Tensor, Tensor]:

@@ -28,6 +28,7 @@ from torch_psom.ik.criteria import (
     SLOW,
     Criteria,
     cover,
+    explained_cost,
     floors,
     reach_defect,
     verdict,
@@ -244,9 +245,13 @@ def solve_chunk(
                 toward(on(hopeful), posture[0][hopeful], math.sqrt(posture[1])), x0, lower,
                 upper, cost_tolerance=floor[hopeful], callback=callback, **options,
             )  # fmt: skip
-            first = levenberg_marquardt(
-                on(hopeful), leaning.x, lower, upper, cost_tolerance=floor[hopeful], **options
+            settle = explained_cost(
+                relation, criteria, leaning.x, targets[hopeful], floor[hopeful], rounding[hopeful]
             )
+            first = levenberg_marquardt(
+                on(hopeful), leaning.x, lower, upper, cost_tolerance=settle,
+                rounding_cost=floor[hopeful], **options,
+            )  # fmt: skip
             first.iterations += leaning.iterations
         result, again = multistart(
             on(hopeful), starts, setup.starts, solved, lower, upper,

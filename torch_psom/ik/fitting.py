@@ -34,7 +34,8 @@ from torch_psom.fit import (
     refit,
     residual_rms,
 )
-from torch_psom.ik.relation import part_inputs
+from torch_psom.ik.context import check_context
+from torch_psom.ik.relation import part_inputs, virtual_outputs
 from torch_psom.ik.settings import Settings, check_settings
 from torch_psom.ik.threads import running_on, threads_for
 from torch_psom.pose import frame_to_vector, pose_weights
@@ -96,8 +97,12 @@ def check_measurements(
     return joints, checked
 
 
-def learned_ranges(joints: Tensor, ranges: Tensor | Sequence[Sequence[float]] | None) -> Tensor:
-    """``(n, 2)``: the given ranges (checked to hold every movement) or the joints' spans."""
+def learned_ranges(
+    joints: Tensor, ranges: Tensor | Sequence[Sequence[float]] | None, types: Sequence[str]
+) -> Tensor:
+    """``(n, 2)``: the given ranges (checked to hold every movement) or the joints' spans (a
+    revolute joint's movements spread round the whole turn, as a plan over a full turn places
+    them, are warned about: their span leaves out the last gap, ``ranges=`` gives the turn)."""
     n = joints.shape[1]
     if ranges is None:
         low, high = joints.amin(0), joints.amax(0)
@@ -108,11 +113,32 @@ def learned_ranges(joints: Tensor, ranges: Tensor | Sequence[Sequence[float]] | 
                 f"joints: joint {j + 1} takes one value only ({float(low[j]):.6g}): nothing to "
                 "learn along it"
             )
+        around = [
+            j for j, t in enumerate(types) if t == "revolute" and _round_the_turn(joints[:, j])
+        ]
+        if around:
+            warn(
+                f"joints: {_joints_named(around)} go(es) round the whole turn (no gap between "
+                "the values wider than the one from the largest back to the smallest), but the "
+                "learned range is the values' span and leaves that gap out: pass ranges= (a "
+                "full turn, e.g. [-pi, pi]) to learn and solve over the whole turn"
+            )
         return torch.stack([low, high], -1)
     table = torch.as_tensor(ranges, dtype=joints.dtype, device=joints.device)
     check_joint_ranges(table, n, "ranges")
     check_inside("joints", joints, table, "joint", "the given range", "")
     return table
+
+
+def _round_the_turn(values: Tensor) -> bool:
+    """Whether a revolute joint's values ``(M,)`` spread round the whole turn: at least three
+    distinct angles, none of the gaps between them (wrapping round) wider than the others'
+    largest by more than rounding, the wrapping one included."""
+    angles = torch.remainder(values - values.min(), 2 * math.pi).unique()
+    if angles.numel() < 3 or float(values.max() - values.min()) >= 2 * math.pi:
+        return False
+    gaps = torch.cat([angles.diff(), (2 * math.pi - angles[-1:] + angles[:1])])
+    return float(gaps[-1]) <= float(gaps[:-1].max()) * (1 + 1e-6)
 
 
 def check_fit_context(context: object, joints: Tensor) -> Tensor | None:
@@ -265,7 +291,7 @@ def prepare_fit(
     warn of units that look wrong (:func:`warn_of_units`)."""
     types = check_joint_types(joint_types, joints.shape[1])
     warn_of_units(joints, types, frames)
-    table = learned_ranges(joints, ranges)
+    table = learned_ranges(joints, ranges, types)
     fit_options, given = split_options(options)
     return Prepared(
         types, table, fit_options, check_settings(given), check_fit_context(context, joints)
@@ -445,3 +471,78 @@ def folded_report(
     report.residual_rms = residual_rms(factor, weights.reshape(-1, weights.shape[-1]), metric,
                                        movements)  # fmt: skip
     report.updates += 1
+
+
+def checked_movements(
+    model: LearnedIK,
+    joints: Tensor,
+    end_poses: Tensor,
+    mid_poses: Tensor | None,
+    context: float | Tensor | None,
+) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+    """Measured movements for ``model``'s ``validate`` and ``update``, checked: joints ``(M,
+    n)`` inside the learned ranges, ``F (M, 4, 4)``, ``F_I (M, c, 4, 4)`` or None, context
+    ``(M, p)`` or None."""
+    ref = model.psoms[0].weights
+    joints = check_tensor("joints", joints, (None, model.dof))
+    check_like("joints", joints, ref, "the model's buffers")
+    check_inside("joints", joints, model.joint_ranges, "joint")
+    M = joints.shape[0]
+    F = check_frames("end_poses", end_poses, M)
+    check_like("end_poses", F, joints, "joints")
+    F_I = None
+    if mid_poses is not None and model.chain is not None:
+        raise ValueError(
+            "mid_poses: this model learned its cut frames from the end frame alone (they "
+            "are latent, known up to a constant transform): give end_poses only"
+        )
+    if mid_poses is not None:
+        cuts = len(model.psoms) - 1 if model.right else 0
+        if cuts == 0:
+            raise ValueError("mid_poses: a ClassicIK has no cut points; give end_poses only")
+        shape = (M, 4, 4) if cuts == 1 and mid_poses.ndim == 3 else (M, cuts, 4, 4)
+        check_tensor("mid_poses", mid_poses, shape)
+        check_like("mid_poses", mid_poses, joints, "joints")
+        F_I = check_frames("mid_poses", mid_poses.reshape(-1, 4, 4)).reshape(M, cuts, 4, 4)
+    values = check_context(context, (M,), model.context_ranges, ref)
+    return joints, F, F_I, values
+
+
+def part_outputs(model: LearnedIK, F: Tensor, F_I: Tensor | None) -> list[Tensor]:
+    """What each of ``model``'s PSOMs outputs, from measured ``F (M, 4, 4)`` and ``F_I (M, c,
+    4, 4)``."""
+    if not model.right:
+        return [F]
+    if F_I is None:
+        raise ValueError("mid_poses: a CompositeIK learns from F_I too: give it")
+    return virtual_outputs(F, F_I)
+
+
+def update_parts(
+    model: LearnedIK,
+    joints: Tensor,
+    F: Tensor,
+    F_I: Tensor | None,
+    context: Tensor | None,
+    forget: float,
+) -> None:
+    """Fold checked movements (:func:`checked_movements`) into a model fitted with its cut
+    frames measured, in place, all or nothing (:func:`fold_parts` first), its reports
+    following."""
+    columns = [part.columns for part in model.relation.parts]
+    ridges = [r.ridge for r in model.reports] if model.reports else [0.0] * len(columns)
+    folds, kept, named = fold_parts(  # every part first: nothing changes if any fails
+        model.psoms, model.factors, [part_inputs(joints, c, context) for c in columns],
+        part_outputs(model, F, F_I), forget, ridges,
+    )  # fmt: skip
+    metric = pose_weights(model.position_weight, dtype=joints.dtype, device=joints.device)
+    for j, (psom, factor, (folded, weights)) in enumerate(
+        zip(model.psoms, model.factors, folds, strict=True)
+    ):
+        factor.copy_(folded)
+        psom.assign(weights)
+        if model.reports:
+            movements = forget * model.reports[j].movements + kept.shape[0]
+            folded_report(model.reports[j], folded, weights, metric, movements)
+            model.reports[j].outliers = [i for i, _ in named]
+            model.reports[j].outlier_residuals = [mm for _, mm in named]

@@ -33,18 +33,19 @@ from torch_psom._checks import (
 from torch_psom.fit import FitReport
 from torch_psom.ik import saved
 from torch_psom.ik.chain import LatentChain
-from torch_psom.ik.compiled import ITERATIONS, CompiledSolve
+from torch_psom.ik.compiled import ITERATIONS, TIMED, CompiledSolve, timed_solves
 from torch_psom.ik.context import ContextSetups, check_context
 from torch_psom.ik.criteria import Criteria, reach_defect
 from torch_psom.ik.driver import Setup, solve_batch
-from torch_psom.ik.fitting import fold_parts, folded_report
+from torch_psom.ik.fitting import checked_movements, part_outputs, update_parts
 from torch_psom.ik.latent import update_end_frames
-from torch_psom.ik.relation import Relation, build, part_inputs, virtual_outputs
+from torch_psom.ik.path import PathResult, solve_path
+from torch_psom.ik.relation import Relation, build
 from torch_psom.ik.results import IKResult, Validation
 from torch_psom.ik.settings import Settings, check_settings, default_starts
 from torch_psom.ik.threads import running_on, threads_for
 from torch_psom.logs import SolveLog, write_solve
-from torch_psom.pose import frame_errors, pose_weights
+from torch_psom.pose import frame_errors
 from torch_psom.psom import PSOM
 
 
@@ -281,14 +282,11 @@ class LearnedIK(nn.Module):
                 redundant arm has a family of them), one near this posture. A weighted
                 regulariser: the solve first minimises ``||r||^2 + posture_weight ||theta -
                 posture||^2``, then takes the regulariser away and converges from there, so
-                the target is reached exactly, near the regularised optimum. The default weight
-                (1e-3) leaves that optimum close to the target, so the second solve moves
-                little; a much larger weight pulls the optimum toward the posture but far from
-                the target, and the second solve can then land on another solution (0.1 made a
-                path step of 0.4 rad on a 7-DOF arm where 1e-3 kept 0.05). For a redundant arm
-                tracking a path, give ``posture`` (a home posture) as well as ``initial``:
-                with ``initial`` alone each answer is the solution nearest the last one, and
-                the arm drifts along its self-motion over a long path.
+                the target is reached (the second solve stops once the residual is what the
+                model explains), near the regularised optimum. The default weight (1e-3) leaves
+                that optimum close to the target; a much larger one pulls it toward the posture
+                but far from the target, and the second solve can land on another solution.
+                A path: :meth:`solve_path`.
             posture_weight: the regulariser's weight, per squared radian (metre for prismatic
                 joints) against the squared pose residual.
             context: for a model learned with context inputs (``fit(..., context=)``): their
@@ -350,6 +348,33 @@ class LearnedIK(nn.Module):
                 log.write_trace(writer, tag)
         return out.reshaped(batch)
 
+    def solve_path(
+        self,
+        targets: Tensor,
+        initial: Tensor,
+        *,
+        max_step: float = 0.2,
+        context: float | Tensor | None = None,
+    ) -> PathResult:
+        """Solve a path ``targets (T, 4, 4)`` in order, each target from the last answer (the
+        first from ``initial (n,)``, the arm's joints now), keeping the steps continuous: a
+        step larger than ``max_step`` (radians; metres for prismatic joints) is solved again
+        through 2, 4, ... 16 targets between the two poses, each from the last (following the
+        branch the arm is on), and ``jumped`` flags the steps still larger (the arm must move
+        that far: a branch that ends at a range limit or a fold of its reach).
+
+        Args:
+            targets: ``(T, 4, 4)`` the path's end frames, in order.
+            initial: ``(n,)`` the joints the path starts from.
+            max_step: the largest joint change between consecutive answers to accept.
+            context: as :meth:`solve` takes it, one value for all or ``(T, p)``.
+
+        Returns:
+            :class:`~torch_psom.ik.path.PathResult`: per target its ``IKResult``, its step
+            and whether it ``jumped``.
+        """
+        return solve_path(self, targets, initial, max_step, context)
+
     def _solve_flat(
         self,
         flat: Tensor,
@@ -360,7 +385,8 @@ class LearnedIK(nn.Module):
     ) -> IKResult:
         """Solve the checked targets ``flat (N, 4, 4)`` (context ``values (N, p)``): compiled
         where a graph takes them, else eager, one setup per context value."""
-        if self._compiled is not None and len(flat) <= self._compiled.max_batch and log is None:
+        mode = (begin is not None, weighted is not None)
+        if self._compiled is not None and self._compiled.takes(len(flat), mode) and log is None:
             out = self._compiled.solve(self._setup(), flat, begin, weighted)
             if out is not None:
                 return out
@@ -379,6 +405,7 @@ class LearnedIK(nn.Module):
         max_batch: int = 1,
         iterations: int = ITERATIONS,
         posture: bool | None = None,
+        keep_slower: bool = False,
     ) -> Self:
         """Solve batches of up to ``max_batch`` targets through one graph compiled by
         ``torch.compile`` (:mod:`torch_psom.ik.compiled`): a controller's latency path. Per
@@ -408,6 +435,11 @@ class LearnedIK(nn.Module):
 
         Models with context inputs solve eagerly (each context value is a model of its own).
 
+        Then it times batch-1 solves of 8 targets compiled and eager, cold, warm-started and
+        (with ``posture``) toward a posture: where the compiled ones are not faster on this
+        model and machine, a ``RuntimeWarning`` gives both times and those solves stay eager
+        (``keep_slower=True`` skips the timing and keeps the compiled path for every mode).
+
         Returns:
             ``self``.
         """
@@ -432,6 +464,8 @@ class LearnedIK(nn.Module):
                 self.solve(batch, posture=preferred)
                 if self._compiled is None:  # compiling failed (warned)
                     return self
+        if self._compiled is not None and not keep_slower:  # where it does not pay off, say so
+            self._compiled.keep_faster(timed_solves(self, postures[-1] is not None), TIMED)
         return self
 
     # ------------------------------------------------------------------ measuring
@@ -446,46 +480,6 @@ class LearnedIK(nn.Module):
         check_inside("joints", flat, self.joint_ranges, "joint")
         values = check_context(context, batch, self.context_ranges, self.psoms[0].weights)
         return unflatten_batch(self.relation.end_frames(flat, values), batch)
-
-    def _movements(
-        self,
-        joints: Tensor,
-        end_poses: Tensor,
-        mid_poses: Tensor | None,
-        context: float | Tensor | None,
-    ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
-        """Measured movements checked: joints ``(M, n)`` inside the learned ranges, ``F (M, 4,
-        4)``, ``F_I (M, c, 4, 4)`` or None, context ``(M, p)`` or None."""
-        joints = check_tensor("joints", joints, (None, self.dof))
-        check_like("joints", joints, self.psoms[0].weights, "the model's buffers")
-        check_inside("joints", joints, self.joint_ranges, "joint")
-        M = joints.shape[0]
-        F = check_frames("end_poses", end_poses, M)
-        check_like("end_poses", F, joints, "joints")
-        F_I = None
-        if mid_poses is not None and self.chain is not None:
-            raise ValueError(
-                "mid_poses: this model learned its cut frames from the end frame alone (they "
-                "are latent, known up to a constant transform): give end_poses only"
-            )
-        if mid_poses is not None:
-            cuts = len(self.psoms) - 1 if self.right else 0
-            if cuts == 0:
-                raise ValueError("mid_poses: a ClassicIK has no cut points; give end_poses only")
-            shape = (M, 4, 4) if cuts == 1 and mid_poses.ndim == 3 else (M, cuts, 4, 4)
-            check_tensor("mid_poses", mid_poses, shape)
-            check_like("mid_poses", mid_poses, joints, "joints")
-            F_I = check_frames("mid_poses", mid_poses.reshape(-1, 4, 4)).reshape(M, cuts, 4, 4)
-        values = check_context(context, (M,), self.context_ranges, self.psoms[0].weights)
-        return joints, F, F_I, values
-
-    def _part_outputs(self, F: Tensor, F_I: Tensor | None) -> list[Tensor]:
-        """What each PSOM outputs, from measured ``F (M, 4, 4)`` and ``F_I (M, c, 4, 4)``."""
-        if not self.right:
-            return [F]
-        if F_I is None:
-            raise ValueError("mid_poses: a CompositeIK learns from F_I too: give it")
-        return virtual_outputs(F, F_I)
 
     def validate(
         self,
@@ -516,12 +510,12 @@ class LearnedIK(nn.Module):
             ``orientation_deg (M,)`` of the model's end frame against ``F``, and their
             statistics.
         """
-        joints, F, F_I, values = self._movements(joints, end_poses, mid_poses, context)
+        joints, F, F_I, values = checked_movements(self, joints, end_poses, mid_poses, context)
         position_mm, orientation_deg = frame_errors(self.relation.end_frames(joints, values), F)
         parts = []
         if F_I is not None:
             frames = self.relation.part_frames(joints, values)
-            measured = self._part_outputs(F, F_I)
+            measured = part_outputs(self, F, F_I)
             parts = [frame_errors(a, b) for a, b in zip(frames, measured, strict=True)]
         return Validation(position_mm, orientation_deg, parts)
 
@@ -561,27 +555,11 @@ class LearnedIK(nn.Module):
         """
         if not (isinstance(forget, (int, float)) and 0.0 <= forget <= 1.0):
             raise ValueError(f"forget: expected a number in [0, 1], got {forget!r}")
-        joints, F, F_I, values = self._movements(joints, end_poses, mid_poses, context)
+        joints, F, F_I, values = checked_movements(self, joints, end_poses, mid_poses, context)
         if self.chain is not None:
             update_end_frames(self, joints, F, values, float(forget))
-            return self
-        columns = [part.columns for part in self.relation.parts]
-        ridges = [r.ridge for r in self.reports] if self.reports else [0.0] * len(columns)
-        folds, kept, named = fold_parts(  # every part first: nothing changes if any fails
-            self.psoms, self.factors, [part_inputs(joints, c, values) for c in columns],
-            self._part_outputs(F, F_I), forget, ridges,
-        )  # fmt: skip
-        metric = pose_weights(self.position_weight, dtype=joints.dtype, device=joints.device)
-        for j, (psom, factor, (folded, weights)) in enumerate(
-            zip(self.psoms, self.factors, folds, strict=True)
-        ):
-            factor.copy_(folded)
-            psom.assign(weights)
-            if self.reports:
-                movements = forget * self.reports[j].movements + kept.shape[0]
-                folded_report(self.reports[j], folded, weights, metric, movements)
-                self.reports[j].outliers = [i for i, _ in named]
-                self.reports[j].outlier_residuals = [mm for _, mm in named]
+        else:
+            update_parts(self, joints, F, F_I, values, float(forget))
         return self
 
     # ------------------------------------------------------------------ state and files

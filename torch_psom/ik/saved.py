@@ -92,5 +92,5 @@ def parse(cls: type[Model], version: int, saved: dict[str, Any]) -> Model:
         joint_types=state["joint_types"],
         contexts=int(state.get("contexts", 0)),
         chain=None if chain is None else _chain_of(chain),
-        **{k: state[k] for k in Settings.__annotations__},
+        **{k: state[k] for k in Settings.__annotations__ if k in state},  # older: fewer
     )

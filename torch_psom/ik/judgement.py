@@ -1,0 +1,161 @@
+"""What a log of end frames determines of a chain learned from it, and which of its movements
+disagree with the rest: the judgements of the end-frame fit (:mod:`torch_psom.ik.latent`).
+
+The coverage (:func:`~torch_psom.coverage.coverage`) of the chain's parameters by the log,
+against movements spread over the learned ranges: a direction the log leaves undetermined is
+refused, naming the joints it moves and where movements would add it; one whose errors grow
+more than ``WARN_AMPLIFICATION`` times beyond the movements is warned about, as is a chain that
+leaves more than ``WARN_POSITION_MM`` / ``WARN_ORIENTATION_DEG`` at its own movements (frames
+no rigid chain of these joints produces).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+from torch_psom._checks import warn
+from torch_psom.coverage import WARN_AMPLIFICATION, coverage
+from torch_psom.fit import FarRow, farthest_row, leave_out_far_rows
+from torch_psom.ik.chain import LatentChain
+from torch_psom.pose import frame_errors, pose_vectors, pose_weights
+
+# A chain that leaves more than this at its own movements (RMS) is not a rigid chain of these
+# joints: warned about.
+WARN_POSITION_MM = 0.5
+WARN_ORIENTATION_DEG = 0.05
+
+
+def rows_of(
+    rows: Tensor, joints: Tensor, context: Tensor | None, F: Tensor
+) -> tuple[Tensor, Tensor | None, Tensor]:
+    """The movements ``rows`` of a log: joints, context (or None), end frames."""
+    return joints[rows], None if context is None else context[rows], F[rows]
+
+
+def far_movements(
+    chain: LatentChain,
+    x: Tensor,
+    log: tuple[Tensor, Tensor | None, Tensor],
+    mode: str,
+    polish: Callable[[Tensor], Tensor],
+    information: Callable[[Tensor, Tensor], Tensor],
+) -> tuple[Tensor, Tensor, list[tuple[int, float]]]:
+    """The movements of ``log`` (joints, context, end frames) that disagree with the rest far
+    beyond the noise (:func:`~torch_psom.fit.leave_out_far_rows`): the chain's residuals at
+    its parameters, ``x (P,)`` at first, and leverages under ``information(x, rows)`` (the
+    factor of ``[J r]``), ``polish(rows)`` fitting the parameters again. Returns the
+    parameters, the rows kept and the movements named (index, residual in mm)."""
+    fitted = [x]
+
+    def again(rows: Tensor) -> None:
+        fitted[0] = polish(rows)
+
+    def farthest(rows: Tensor) -> FarRow | None:
+        chosen = rows_of(rows, *log)
+        residuals, leverage = chain.movements(fitted[0], *chosen, information(fitted[0], rows))
+        # Its translation entries (3, 7, 11 of the 12), weighted as the fit weighs metres.
+        return farthest_row(residuals, leverage, slice(3, None, 4), chain.position_weight**-0.5)
+
+    rows, named = leave_out_far_rows(log[0].shape[0], farthest, again, mode, log[0].device)
+    return fitted[0], rows, named
+
+
+def _listed(names: Sequence[str]) -> str:
+    """``"a"``, ``"a and b"``, ``"a, b and c"``, single joints merged (``"joints 2, 3 and the
+    end frame"``)."""
+    single = [name[6:] for name in names if name.startswith("joint ")]
+    rest = [name for name in names if not name.startswith("joint ")]
+    if len(single) > 1:
+        single[0] = "joints " + single[0]
+    elif single:
+        single[0] = "joint " + single[0]
+    names = single + rest
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
+
+
+def _named(values: Tensor, types: Sequence[str]) -> str:
+    """Joint values ``(n,)`` for messages: degrees for revolute joints, mm for prismatic."""
+    return "[" + ", ".join(
+        f"{math.degrees(float(v)):.0f} deg" if t == "revolute" else f"{1000 * float(v):.0f} mm"
+        for v, t in zip(values, types, strict=True)
+    ) + "]"  # fmt: skip
+
+
+def judge_chain(
+    chain: LatentChain,
+    x: Tensor,
+    information: Tensor,
+    count: float,
+    joints: Tensor,
+    context: Tensor | None,
+    F: Tensor,
+    sample: Tensor,
+    sample_context: Tensor | None,
+    types: Sequence[str],
+    hint: str = "",
+) -> tuple[float, float, float, float, str]:
+    """The chain at parameters ``x (P,)`` against its movements: the residual (weighted RMS,
+    mm, deg), the amplification of the log whose ``information (P + 1, P + 1)`` (the
+    triangular factor of ``[J r]``) holds ``count`` movements, and what it leaves poorly
+    determined; warned about (``hint`` added to a large residual's message) where it matters.
+    Nothing is changed.
+
+    Raises:
+        ValueError: a direction of the chain the log does not determine, named."""
+    reached = chain.frames_at(x, joints, context)
+    p = pose_weights(chain.position_weight, dtype=F.dtype, device=F.device)
+    left = (p * (pose_vectors(reached) - pose_vectors(F)).square()).sum(-1)
+    residual_rms = float(left.mean().sqrt())
+    position_mm, orientation_deg = frame_errors(reached, F)
+    position_rms = float(position_mm.square().mean().sqrt())
+    orientation_rms = float(orientation_deg.square().mean().sqrt())
+    P = information.shape[0] - 1
+    R = information[:P, :P]
+    model = chain.frames_at(x, sample, sample_context)
+    J = chain.residual(x[None], sample, sample_context, model)[1][0]
+    seen = coverage(R.mT @ R / count, J.mT @ J / sample.shape[0])
+    # Which parameters the worst direction moves: per joint (a twist) or per factor.
+    sizes = (
+        [6] * (len(chain.columns) + 1)
+        if chain.kind == "rigid"
+        else [q.weights.numel() for q in chain.psoms]
+    )
+    energy = torch.stack([b.square().sum() for b in seen.direction.split(sizes)])
+    parts = [
+        f"joint{'s' if g.stop - g.start > 1 else ''} "
+        + ", ".join(str(j + 1) for j in range(g.start, g.stop))
+        for g in chain.columns
+    ] + (["the end frame"] if chain.kind == "rigid" else [])
+    named = _listed([parts[i] for i in torch.nonzero(energy >= 0.25 * energy.max())[:, 0]])
+    step = 1e-6 / max(float(seen.direction.abs().max()), 1e-300)
+    moved = chain.frames_at(x + step * seen.direction, sample, sample_context)
+    worst = _named(sample[int((moved - model)[:, :3, :].flatten(1).norm(dim=-1).argmax())], types)
+    movements = f"{count:.0f} movements" if count != 1 else "1 movement"
+    if not seen.determined:
+        raise ValueError(
+            f"joints: the {movements} do not determine the chain at {named}: it could change "
+            "there without changing any end frame measured; move those joints over more of "
+            f"their ranges and in other combinations (for instance near joints {worst})"
+        )
+    judgement = ""
+    if seen.amplification > WARN_AMPLIFICATION:
+        judgement = (
+            f"the {movements} determine the chain {seen.amplification:.0f} times worse "
+            f"over the learned ranges than at the movements ({named} the least): errors at "
+            f"the movements (now {position_rms:.3g} mm RMS) can grow that much elsewhere; add "
+            f"movements away from the log's tasks, for instance near joints {worst}"
+        )
+    if position_rms > WARN_POSITION_MM or orientation_rms > WARN_ORIENTATION_DEG:
+        judgement = "; ".join(filter(None, [judgement, (
+            f"the chain leaves {position_rms:.3g} mm and {orientation_rms:.3g} deg RMS at its "
+            "own movements: frames that no rigid chain of these joints produces (a base or "
+            "tool moved during the log, a joint read in another convention, as a FANUC's J3 "
+            f"against the horizon, which J3 + J2 undoes, a bent link?){hint}"
+        )]))  # fmt: skip
+    if judgement:
+        warn(f"fit from end frames: {judgement}")
+    return residual_rms, position_rms, orientation_rms, seen.amplification, judgement
