@@ -13,11 +13,11 @@ each frame in its own axes, ``u(F) = R^T p``, does not change when ``F`` is rota
 
 so 3-D points give a lower bound on ``D``. B's points ``u(B_b)`` are fixed; one bounding sphere
 around them bounds every A node against all of B at the cost of one 3-D distance. A nodes are
-then scored exactly against all of B (one batched matrix product) 16 at a time, in order of
+then scored exactly against all of B (one batched matrix product) 8 at a time, in order of
 their bounds, until the ``k``-th best pair found is below the bound of every A node not yet
 scored: the answer is always the exact ``k`` best. On the PUMA at q = 8 a target needs 23 A
 nodes scored in the median and 101 at most (of 512): 10-20 times fewer scores than brute force,
-in target chunks whose intermediates stay in cache.
+in chunks of targets.
 """
 
 from __future__ import annotations
@@ -30,10 +30,13 @@ from torch import Tensor
 from torch_psom.distance import augmented, squared_distances
 from torch_psom.pose import vector_to_frame
 
-# A nodes scored exactly per round, in order of their bounds.
-_ROUND = 16
-# Elements of the largest intermediate per chunk of targets: small enough to stay in cache.
-_CHUNK_ELEMENTS = 2**19
+# A nodes scored exactly per round, in order of their bounds: most targets are done after
+# 3 rounds (a median of 23 nodes on the PUMA at q = 8), and a finer round scores fewer.
+_ROUND = 8
+# Elements of the largest intermediate per chunk of targets (16 MB in float64): large enough
+# that a round's few dozen operations cost little beside its work (a 10^4-target search took
+# 0.63 s with chunks of 512 targets against 0.95 s with chunks of 64, rounds of 16, one run).
+_CHUNK_ELEMENTS = 2**21
 # The bound holds for orthonormal frames; measured frames are, up to rounding and averaging.
 _BOUND_SAFETY = 1 - 1e-6
 
