@@ -472,7 +472,7 @@ OTHER_PROGRAM = "import torch\na = torch.randn(800, 800)\nwhile True:\n    a = (
 
 def contention_table(repeats: int) -> None:
     """Issue 22's check: the PUMA's fit (512 movements) and solves with the default threads
-    (one below 4096 targets, else the cores other programs leave idle) and with torch's
+    (one below 256 targets, else the cores other programs leave idle) and with torch's
     threads forced on, quiet and while another torch program runs on the same cores."""
     cpu = torch.device("cpu")
     robot = load("puma560")

@@ -306,9 +306,7 @@ def test_a_path_through_a_range_limit_is_flagged_where_it_jumps(puma) -> None:
     limits = puma.joint_ranges.clone()
     limits[0] = torch.tensor([-math.pi, math.pi])
     arm = puma.with_joint_ranges(limits)
-    with pytest.warns(UserWarning, match=r"joint 1 go\(es\) round the whole turn .* ranges="):
-        learn("composite", arm, 3)  # the plan's 3 angles span two thirds of the turn
-    model = learn("composite", arm, 3, ranges=limits)
+    model = learn("composite", arm, 3, ranges=limits)  # the plan's 3 angles: 2/3 of the turn
     path = torch.tensor([0.0, -2.7, 0.4, -0.9, -0.7, -0.7], dtype=torch.float64).repeat(40, 1)
     path[:, 0] = torch.linspace(2.6, 3.6, 40, dtype=torch.float64)  # 3.6 is -2.68: past pi
     wrapped = torch.remainder(path + math.pi, 2 * math.pi) - math.pi

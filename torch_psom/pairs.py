@@ -13,9 +13,9 @@ each frame in its own axes, ``u(F) = R^T p``, does not change when ``F`` is rota
 
 so 3-D points give a lower bound on ``D``. B's points ``u(B_b)`` are fixed; one bounding sphere
 around them bounds every A node against all of B at the cost of one 3-D distance. A nodes are
-then scored exactly against all of B (one batched matrix product) 8 at a time, in order of
-their bounds, until the ``k``-th best pair found is below the bound of every A node not yet
-scored: the answer is always the exact ``k`` best. On the PUMA at q = 8 a target needs 23 A
+then scored exactly against all of B (one batched matrix product) 8, then 16 at a time, in
+order of their bounds, until the ``k``-th best pair found is below the bound of every A node not
+yet scored: the answer is always the exact ``k`` best. On the PUMA at q = 8 a target needs 23 A
 nodes scored in the median and 101 at most (of 512): 10-20 times fewer scores than brute force,
 in chunks of targets.
 """
@@ -30,9 +30,11 @@ from torch import Tensor
 from torch_psom.distance import augmented, squared_distances
 from torch_psom.pose import vector_to_frame
 
-# A nodes scored exactly per round, in order of their bounds: most targets are done after
-# 3 rounds (a median of 23 nodes on the PUMA at q = 8), and a finer round scores fewer.
-_ROUND = 8
+# A nodes scored exactly per round, in order of their bounds: the first round small (most
+# targets are done within 24 nodes: a median of 23 on the PUMA at q = 8), the others larger
+# (fewer rounds for the targets that need many, and for the k best of a search for starts).
+_FIRST_ROUND = 8
+_ROUND = 16
 # Elements of the largest intermediate per chunk of targets (16 MB in float64): large enough
 # that a round's few dozen operations cost little beside its work (a 10^4-target search took
 # 0.63 s with chunks of 512 targets against 0.95 s with chunks of 64, rounds of 16, one run).
@@ -123,7 +125,7 @@ class PairIndex:
         pending = torch.arange(n, device=transforms.device)
         scored = 0
         while pending.numel() > 0 and scored < P:
-            upto = min(scored + _ROUND, P)
+            upto = min(scored + (_ROUND if scored else _FIRST_ROUND), P)
             ia, ib, d2 = self._score(R[pending], t[pending], order[pending, scored:upto], k)
             # Merge with the best so far (node pairs are scored once, so no duplicates).
             merged = torch.cat([cost[pending], d2], 1)

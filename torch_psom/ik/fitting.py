@@ -97,12 +97,9 @@ def check_measurements(
     return joints, checked
 
 
-def learned_ranges(
-    joints: Tensor, ranges: Tensor | Sequence[Sequence[float]] | None, types: Sequence[str]
-) -> Tensor:
-    """``(n, 2)``: the given ranges (checked to hold every movement) or the joints' spans (a
-    revolute joint's movements spread round the whole turn, as a plan over a full turn places
-    them, are warned about: their span leaves out the last gap, ``ranges=`` gives the turn)."""
+def learned_ranges(joints: Tensor, ranges: Tensor | Sequence[Sequence[float]] | None) -> Tensor:
+    """``(n, 2)``: the given ranges (checked to hold every movement) or the joints' spans (over
+    a full turn, where a plan places ``q`` distinct angles, give the turn as ``ranges``)."""
     n = joints.shape[1]
     if ranges is None:
         low, high = joints.amin(0), joints.amax(0)
@@ -113,32 +110,11 @@ def learned_ranges(
                 f"joints: joint {j + 1} takes one value only ({float(low[j]):.6g}): nothing to "
                 "learn along it"
             )
-        around = [
-            j for j, t in enumerate(types) if t == "revolute" and _round_the_turn(joints[:, j])
-        ]
-        if around:
-            warn(
-                f"joints: {_joints_named(around)} go(es) round the whole turn (no gap between "
-                "the values wider than the one from the largest back to the smallest), but the "
-                "learned range is the values' span and leaves that gap out: pass ranges= (a "
-                "full turn, e.g. [-pi, pi]) to learn and solve over the whole turn"
-            )
         return torch.stack([low, high], -1)
     table = torch.as_tensor(ranges, dtype=joints.dtype, device=joints.device)
     check_joint_ranges(table, n, "ranges")
     check_inside("joints", joints, table, "joint", "the given range", "")
     return table
-
-
-def _round_the_turn(values: Tensor) -> bool:
-    """Whether a revolute joint's values ``(M,)`` spread round the whole turn: at least three
-    distinct angles, none of the gaps between them (wrapping round) wider than the others'
-    largest by more than rounding, the wrapping one included."""
-    angles = torch.remainder(values - values.min(), 2 * math.pi).unique()
-    if angles.numel() < 3 or float(values.max() - values.min()) >= 2 * math.pi:
-        return False
-    gaps = torch.cat([angles.diff(), (2 * math.pi - angles[-1:] + angles[:1])])
-    return float(gaps[-1]) <= float(gaps[:-1].max()) * (1 + 1e-6)
 
 
 def check_fit_context(context: object, joints: Tensor) -> Tensor | None:
@@ -291,7 +267,7 @@ def prepare_fit(
     warn of units that look wrong (:func:`warn_of_units`)."""
     types = check_joint_types(joint_types, joints.shape[1])
     warn_of_units(joints, types, frames)
-    table = learned_ranges(joints, ranges, types)
+    table = learned_ranges(joints, ranges)
     fit_options, given = split_options(options)
     return Prepared(
         types, table, fit_options, check_settings(given), check_fit_context(context, joints)

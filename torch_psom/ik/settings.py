@@ -38,7 +38,7 @@ class Settings(TypedDict, total=False):
         residual_tolerance: a fixed residual below which a target counts as reached. Default
             None: per target, the residual the model's own non-rigidity explains (see
             :meth:`~torch_psom.ik.learned.LearnedIK.reached`).
-        threads: intra-op threads of a solve or a fit. Default None: one below 4096 targets
+        threads: intra-op threads of a solve or a fit. Default None: one below 256 targets
             (movements), else torch's threads, at most the cores other programs leave idle
             (:func:`~torch_psom.ik.threads.threads_for`).
     """

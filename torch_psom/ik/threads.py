@@ -1,14 +1,15 @@
 """How many intra-op threads a solve or a fit runs on.
 
 A solve's operations are small (a batch of 6x6 systems, 12-number residuals): below a few
-thousand targets, a second thread gains nothing, and every parallel region waits for all its
+hundred targets, a second thread gains nothing, and every parallel region waits for all its
 threads, which another program on the same cores delays. Measured on a 2-core machine (the
-PUMA, 512 movements): quiet, 1 to 1000 targets solve as fast on one thread as on two, 10^4
-targets 1.4 times faster on two; with another torch program running, one thread is 2.4 times
-faster at batch 1, 3.4 at 100, 3.2 at 1000 and 2.1 at 10^4. So work on fewer than
-``THREADED_ROWS`` rows runs on one thread, and larger work on torch's threads, as many as
-cores are idle (on Linux: the cores less the runnable threads of other programs, from
-``/proc``). The ``threads`` setting overrides both.
+PUMA, 512 movements, ``scripts/benchmark.py``): quiet, 1 and 100 targets solve as fast on one
+thread as on two, 1000 targets 1.26 times faster on two; with another torch program running,
+torch's two threads against these defaults were 2.9 times slower at batch 1, 11 at 100, 14 at
+1000 and 2.2 at 10^4 (and the 512-movement fit 1.6). So work on fewer than ``THREADED_ROWS``
+rows runs on one thread, and larger work on torch's threads, as many as cores are idle (on
+Linux: the cores less the runnable threads of other programs, from ``/proc``). The ``threads``
+setting overrides both.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 import torch
 
 # Work on fewer rows (targets, movements) than this runs on one thread.
-THREADED_ROWS = 4096
+THREADED_ROWS = 256
 
 
 def busy_cores() -> int:
