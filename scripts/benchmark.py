@@ -498,6 +498,13 @@ def contention_table(repeats: int) -> None:
                       f"{1e3 * median_seconds(fit, cpu, repeats):9.1f} "
                       f"{1e3 * _one_by_one(model.solve, targets[:40]):13.2f} "
                       + " ".join(f"{r:9.0f}" for r in rates))  # fmt: skip
+                if setting is None:
+                    ours = rates[-1]
+            pk = partial(pseudo_inverse_ik, robot, targets, **PK_CONFIGS["pk early stop"])
+            pk()  # its warm-up
+            rate = 10_000 / median_seconds(pk, cpu, 1)
+            print(f"{'':22s} pytorch-kinematics early stop, batch 10^4: {rate:.0f} solves/s; "
+                  f"ours with the defaults {ours / rate:.1f}x")  # fmt: skip
         finally:
             if other is not None:
                 other.kill()
@@ -515,6 +522,11 @@ def main() -> None:
     parser.add_argument(
         "--speed", action="store_true", help="the batch-1 latency tables only (PUMA and iiwa)"
     )
+    parser.add_argument(
+        "--contention",
+        action="store_true",
+        help="the table with and without another torch program only",
+    )
     args = parser.parse_args()
     torch.manual_seed(0)
     if args.memory:
@@ -524,6 +536,9 @@ def main() -> None:
     names = [args.device] if args.device else ["cpu"] + ["cuda"] * torch.cuda.is_available()
 
     print(f"$ {' '.join(sys.argv)}")
+    if args.contention:
+        contention_table(args.repeats)
+        return
     if args.speed:
         speed_table(args.repeats)
         redundant_arm_latency()
