@@ -29,7 +29,13 @@ from tqdm import tqdm
 
 from torch_psom import CompositeIK, robots
 from torch_psom.calibration import calibrate
-from torch_psom.experiments import TEST_COUNT, draw_targets, pseudo_inverse_ik, write_report
+from torch_psom.experiments import (
+    TEST_COUNT,
+    draw_targets,
+    pseudo_inverse_ik,
+    surface_task,
+    write_report,
+)
 from torch_psom.pose import frame_errors
 from torch_psom.robot import Robot
 from torch_psom.virtual import VirtualSplit, add_sensor_noise
@@ -38,21 +44,6 @@ from torch_psom.virtual import VirtualSplit, add_sensor_noise
 # point 0.5 m away by as much).
 SIGMA_MM = 0.1
 SIGMA_DEG = math.degrees(SIGMA_MM / 1000 / 0.5)
-
-
-def surface_task(robot: Robot, count: int, seed: int) -> torch.Tensor:
-    """``count`` joint vectors on a curved 2-D patch of the joint space: a centre in the middle
-    half of the ranges, moved along ``u``, ``v``, ``u v`` and ``u^2 - v^2`` (each by up to a
-    quarter of the span) for ``u, v`` uniform in [-1, 1]; kept inside the ranges."""
-    g = torch.Generator().manual_seed(seed)
-    lower, upper = robot.joint_ranges.unbind(-1)
-    span = upper - lower
-    centre = lower + span * (0.25 + 0.5 * torch.rand(robot.dof, generator=g, dtype=span.dtype))
-    a, b, c, d = (span / 4 * (2 * torch.rand(robot.dof, generator=g, dtype=span.dtype) - 1)
-                  for _ in range(4))  # fmt: skip
-    u, v = (2 * torch.rand(count, 1, generator=g, dtype=span.dtype) - 1 for _ in range(2))
-    joints = centre + u * a + v * b + u * v * c + (u.square() - v.square()) * d
-    return torch.minimum(torch.maximum(joints, lower), upper)
 
 
 def measured(robot: Robot, joints: torch.Tensor, sigma_mm: float, seed: int) -> torch.Tensor:

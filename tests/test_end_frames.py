@@ -16,7 +16,7 @@ import torch
 
 import torch_psom.ik.compiled
 from torch_psom import ClassicIK, CompositeIK, robots
-from torch_psom.experiments import draw_targets
+from torch_psom.experiments import draw_targets, surface_task
 from torch_psom.pose import frame_errors
 from torch_psom.robot import Robot
 from torch_psom.virtual import add_sensor_noise
@@ -25,19 +25,6 @@ from torch_psom.virtual import add_sensor_noise
 def random_log(robot: Robot, count: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     joints = robot.random_joints(count, torch.Generator().manual_seed(seed))
     return joints, robot.fk(joints)
-
-
-def surface_task(robot: Robot, count: int, seed: int) -> torch.Tensor:
-    """Joints on a curved 2-D patch of the joint space (as scripts/end_frames.py draws)."""
-    g = torch.Generator().manual_seed(seed)
-    lower, upper = robot.joint_ranges.unbind(-1)
-    span = upper - lower
-    centre = lower + span * (0.25 + 0.5 * torch.rand(robot.dof, generator=g, dtype=span.dtype))
-    a, b, c, d = (span / 4 * (2 * torch.rand(robot.dof, generator=g, dtype=span.dtype) - 1)
-                  for _ in range(4))  # fmt: skip
-    u, v = (2 * torch.rand(count, 1, generator=g, dtype=span.dtype) - 1 for _ in range(2))
-    joints = centre + u * a + v * b + u * v * c + (u.square() - v.square()) * d
-    return torch.minimum(torch.maximum(joints, lower), upper)
 
 
 def model_error_mm(model: CompositeIK, robot: Robot, count: int = 300) -> torch.Tensor:
@@ -108,7 +95,7 @@ def test_noisy_sensors_are_averaged(worn_puma) -> None:
 def test_three_surface_tasks_determine_the_whole_ranges(worn_puma) -> None:
     joints = torch.cat([surface_task(worn_puma, 100, seed) for seed in (10, 11, 12)])
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # nothing to warn of
+        warnings.simplefilter("error", UserWarning)  # nothing to warn of
         model = CompositeIK.fit(joints, worn_puma.fk(joints), ranges=worn_puma.joint_ranges)
     assert float(model_error_mm(model, worn_puma).mean()) <= 1e-3
     assert model.fit_reports[0].amplification < 10

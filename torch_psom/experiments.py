@@ -76,6 +76,22 @@ class Evaluation(Errors):
         return self.position_mm.shape[0] / self.seconds
 
 
+def surface_task(robot: Robot, count: int, seed: int) -> Tensor:
+    """``count`` joint vectors ``(count, n)`` on a curved 2-D patch of the joint space (a
+    factory's surface task, as ``scripts/end_frames.py`` logs them): a centre in the middle half
+    of the ranges, moved along ``u``, ``v``, ``u v`` and ``u^2 - v^2`` (each by up to a quarter of
+    the span) for ``u, v`` uniform in [-1, 1]; kept inside the ranges, from ``seed``."""
+    g = torch.Generator().manual_seed(seed)
+    lower, upper = robot.joint_ranges.unbind(-1)
+    span = upper - lower
+    centre = lower + span * (0.25 + 0.5 * torch.rand(robot.dof, generator=g, dtype=span.dtype))
+    a, b, c, d = (span / 4 * (2 * torch.rand(robot.dof, generator=g, dtype=span.dtype) - 1)
+                  for _ in range(4))  # fmt: skip
+    u, v = (2 * torch.rand(count, 1, generator=g, dtype=span.dtype) - 1 for _ in range(2))
+    joints = centre + u * a + v * b + u * v * c + (u.square() - v.square()) * d
+    return torch.minimum(torch.maximum(joints, lower), upper)
+
+
 def draw_targets(
     robot: Robot, count: int = TEST_COUNT, seed: int = TEST_SEED
 ) -> tuple[Tensor, Tensor]:
