@@ -14,6 +14,7 @@ from torch_psom import (
     transform_vectors,
     vector_to_frame,
 )
+from torch_psom.pose import interpolate_frames, rotation_matrix, rotation_vector
 
 
 def random_frames(n: int, generator: torch.Generator) -> torch.Tensor:
@@ -125,3 +126,27 @@ def test_composing_pose_vectors_is_the_frame_product_and_its_jacobian_is_exact(
         J_v = torch.autograd.functional.jacobian(lambda b, a=u[i]: compose_vectors(a, b)[0], v[i])
         torch.testing.assert_close(dw_u[i], du[i] @ J_u.T, atol=1e-12, rtol=0)
         torch.testing.assert_close(dw_v[i], dv[i] @ J_v.T, atol=1e-12, rtol=0)
+
+
+def test_rotation_vector_inverts_rodrigues_up_to_a_half_turn(generator: torch.Generator) -> None:
+    axes = torch.randn(500, 3, generator=generator, dtype=torch.float64)
+    axes = axes / axes.norm(dim=-1, keepdim=True)
+    angles = torch.rand(500, 1, generator=generator, dtype=torch.float64) * math.pi
+    angles[:3] = torch.tensor([[0.0], [1e-10], [math.pi - 1e-9]], dtype=torch.float64)
+    w = axes * angles
+    torch.testing.assert_close(rotation_vector(rotation_matrix(w)), w, atol=1e-8, rtol=0)
+    far = rotation_vector(rotation_matrix(w[:100]))  # away from a half turn: to rounding
+    torch.testing.assert_close(far[3:], w[3:100], atol=1e-12, rtol=0)
+
+
+def test_interpolated_frames_go_from_start_to_end_on_one_arc(generator: torch.Generator) -> None:
+    start, end = torch.eye(4, dtype=torch.float64), torch.eye(4, dtype=torch.float64)
+    end[:3, :3] = rotation_matrix(torch.tensor([0.0, 0.0, 1.2], dtype=torch.float64))
+    end[:3, 3] = torch.tensor([0.3, -0.1, 0.2], dtype=torch.float64)
+    t = torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
+    frames = interpolate_frames(start, end, t)
+    torch.testing.assert_close(frames[0], start)
+    torch.testing.assert_close(frames[2], end)
+    half = rotation_matrix(torch.tensor([0.0, 0.0, 0.6], dtype=torch.float64))
+    torch.testing.assert_close(frames[1, :3, :3], half)
+    torch.testing.assert_close(frames[1, :3, 3], end[:3, 3] / 2)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, NamedTuple, cast
 
@@ -173,6 +173,12 @@ class FitReport:
     updates: int = 0
     outliers: list[int] = field(default_factory=list)
     outlier_residuals: list[float] = field(default_factory=list)
+
+    def name_outliers(self, named: Sequence[tuple[int, float]]) -> None:
+        """Record the movements a fit named as far beyond the noise: ``(index, leave-one-out
+        position residual in mm)`` each (:func:`leave_out_far_rows`)."""
+        self.outliers = [i for i, _ in named]
+        self.outlier_residuals = [mm for _, mm in named]
 
     @property
     def chosen(self) -> Candidate:
@@ -447,6 +453,12 @@ def farthest_row(
     h = float(leverage[worst])
     mm = float(residuals[worst, position].norm()) * metres / max(1 - h, 1e-12) * 1000
     return FarRow(float(score[worst]), worst, mm)
+
+
+def farthest_of(found: Iterable[FarRow | None]) -> FarRow | None:
+    """The farthest of the rows several parts of a fit found (:func:`farthest_row` each), or
+    None where none did."""
+    return max((f for f in found if f is not None), default=None)
 
 
 def leave_out_far_rows(
@@ -829,10 +841,15 @@ def _fit(
         "varied independently (random movements, a grid)"
     ))  # fmt: skip
     weights = torch.linalg.solve_triangular(R, z, upper=True)
-    # Leverages h_i = ||R^-T phi_i||^2 of every sample.
-    leverage = torch.linalg.solve_triangular(R.mT, design.mT, upper=False).square().sum(0)
+    leverage = leverages(R, design)
     within = y - design @ weights
     return weights, factor if P <= MAX_FACTOR else y.new_zeros(0, 0), within, leverage
+
+
+def leverages(R: Tensor, design: Tensor) -> Tensor:
+    """The leverages ``h_i = ||R^-T phi_i||^2`` ``(M,)`` of samples whose design rows are
+    ``design (M, P)``, under the triangular factor ``R (P, P)`` of a fit's design."""
+    return torch.linalg.solve_triangular(R.mT, design.mT, upper=False).square().sum(0)
 
 
 def _loo(residual: Tensor, leverage: Tensor) -> Tensor:

@@ -191,17 +191,16 @@ def rotation_vector(R: Tensor) -> Tensor:
     """The inverse of :func:`rotation_matrix`: rotation matrices ``(..., 3, 3)`` -> their
     rotation vectors ``(..., 3)`` (angle at most pi), through the unit quaternion (Shepperd's
     choice of its largest component, exact near a half turn too)."""
-    m = R
-    trace = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    r21, r12 = m[..., 2, 1], m[..., 1, 2]
-    r02, r20 = m[..., 0, 2], m[..., 2, 0]
-    r10, r01 = m[..., 1, 0], m[..., 0, 1]
+    trace = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
+    r21, r12 = R[..., 2, 1], R[..., 1, 2]
+    r02, r20 = R[..., 0, 2], R[..., 2, 0]
+    r10, r01 = R[..., 1, 0], R[..., 0, 1]
     # Row k is 4 q_k q (w, x, y, z), its diagonal entry 4 q_k^2: the largest is best conditioned.
     candidates = torch.stack([
         torch.stack([1 + trace, r21 - r12, r02 - r20, r10 - r01], -1),
-        torch.stack([r21 - r12, 1 + 2 * m[..., 0, 0] - trace, r01 + r10, r02 + r20], -1),
-        torch.stack([r02 - r20, r01 + r10, 1 + 2 * m[..., 1, 1] - trace, r12 + r21], -1),
-        torch.stack([r10 - r01, r02 + r20, r12 + r21, 1 + 2 * m[..., 2, 2] - trace], -1),
+        torch.stack([r21 - r12, 1 + 2 * R[..., 0, 0] - trace, r01 + r10, r02 + r20], -1),
+        torch.stack([r02 - r20, r01 + r10, 1 + 2 * R[..., 1, 1] - trace, r12 + r21], -1),
+        torch.stack([r10 - r01, r02 + r20, r12 + r21, 1 + 2 * R[..., 2, 2] - trace], -1),
     ], -2)  # fmt: skip
     which = candidates.diagonal(dim1=-2, dim2=-1).argmax(-1)
     q = torch.gather(candidates, -2, which[..., None, None].expand(*which.shape, 1, 4))[..., 0, :]

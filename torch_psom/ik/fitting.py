@@ -27,10 +27,12 @@ from torch_psom.fit import (
     Fitted,
     Undetermined,
     check_outliers,
+    farthest_of,
     farthest_row,
     fit_psom,
     fold,
     leave_out_far_rows,
+    leverages,
     refit,
     residual_rms,
 )
@@ -231,14 +233,12 @@ def fit_parts(
         parts[:] = fitted(rows)
 
     def farthest(rows: Tensor) -> FarRow | None:
-        found = [farthest_row(f.residuals, f.leverage) for f in parts]
-        return max((f for f in found if f is not None), default=None)
+        return farthest_of(farthest_row(f.residuals, f.leverage) for f in parts)
 
     mode = options.get("outliers", "drop")
     _, named = leave_out_far_rows(M, farthest, fit_again, mode, joints.device)
     for f in parts:
-        f.report.outliers = [i for i, _ in named]
-        f.report.outlier_residuals = [mm for _, mm in named]
+        f.report.name_outliers(named)
     for f, c, name in zip(parts, columns, part_names(len(columns)), strict=True):
         warn_of_unexplained(f.report, c, name, len(columns))
     return [f.psom for f in parts], [f.report for f in parts], [f.factor for f in parts]
@@ -426,11 +426,9 @@ def fold_parts(
         found = []
         for p, (factor, weights), x, y in zip(psoms, folds, inputs, outputs, strict=True):
             design = p.design(x[rows])
-            R = factor[: p.size, : p.size]
-            leverage = torch.linalg.solve_triangular(R.mT, design.mT, upper=False).square().sum(0)
             residual = frame_to_vector(y[rows]) - design @ weights.reshape(p.size, -1)
-            found.append(farthest_row(residual, leverage))
-        return max((f for f in found if f is not None), default=None)
+            found.append(farthest_row(residual, leverages(factor[: p.size, : p.size], design)))
+        return farthest_of(found)
 
     fold_again(torch.arange(M, device=inputs[0].device))
     rows, named = leave_out_far_rows(M, farthest, fold_again, "drop", inputs[0].device)
@@ -520,5 +518,4 @@ def update_parts(
         if model.reports:
             movements = forget * model.reports[j].movements + kept.shape[0]
             folded_report(model.reports[j], folded, weights, metric, movements)
-            model.reports[j].outliers = [i for i, _ in named]
-            model.reports[j].outlier_residuals = [mm for _, mm in named]
+            model.reports[j].name_outliers(named)

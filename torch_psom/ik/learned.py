@@ -410,8 +410,9 @@ class LearnedIK(nn.Module):
         """Solve batches of up to ``max_batch`` targets through one graph compiled by
         ``torch.compile`` (:mod:`torch_psom.ik.compiled`): a controller's latency path. Per
         solve the target checks, the first start's ``iterations`` solver iterations and the
-        verdict run in compiled code, with one host sync (warm-started from ``initial`` a PUMA
-        solve needs 4-5 iterations, from the closest pair 5-9); the targets not reached by then
+        verdict run in compiled code, with one host sync (and one for the check that ``initial``
+        lies in the learned ranges; warm-started from ``initial`` a PUMA solve needs 4-5
+        iterations, from the closest pair 5-9); the targets not reached by then
         go on to the eager multistart (from that start's result where it has stopped, from the
         beginning where it still runs), so the joints and flags are the eager solve's whatever
         the count (the joints to rounding: 1e-14 rad on the PUMA; where rounding moves a

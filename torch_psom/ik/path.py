@@ -64,25 +64,28 @@ def solve_path(
         isinstance(context, Tensor) and context.ndim >= 1 and context.shape[0] == len(targets)
     )
     answers: list[IKResult] = []
-    steps, jumped = [], []
+    steps: list[float] = []
     x = initial
     for i, target in enumerate(targets):
         value = context[i] if per_target else context  # type: ignore[index]
         answer = model.solve(target[None], initial=x[None], context=value)
-        step = float((answer.joints[0] - x).abs().max())
+        step = _step(answer, x)
         count = 2
         while step > max_step and count <= MAX_SUBSTEPS:
             through = _through(model, x, target, count, value)
-            if through is not None and float((through.joints[0] - x).abs().max()) < step:
-                answer, step = through, float((through.joints[0] - x).abs().max())
+            if through is not None and _step(through, x) < step:
+                answer, step = through, _step(through, x)
             count *= 2
         answers.append(answer)
         steps.append(step)
-        jumped.append(step > max_step)
         x = answer.joints[0]
-    result = IKResult.cat(answers)
-    flags = torch.tensor(jumped, device=targets.device)
-    return PathResult(result, targets.new_tensor(steps), flags, float(max_step))
+    moved = targets.new_tensor(steps)
+    return PathResult(IKResult.cat(answers), moved, moved > max_step, float(max_step))
+
+
+def _step(answer: IKResult, x: Tensor) -> float:
+    """The largest joint change of a batch-of-one ``answer`` from ``x (n,)``."""
+    return float((answer.joints[0] - x).abs().max())
 
 
 def _through(

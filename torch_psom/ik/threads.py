@@ -5,11 +5,11 @@ hundred targets, a second thread gains nothing, and every parallel region waits 
 threads, which another program on the same cores delays. Measured on a 2-core machine (the
 PUMA, 512 movements, ``scripts/benchmark.py``): quiet, 1 and 100 targets solve as fast on one
 thread as on two, 1000 targets 1.26 times faster on two; with another torch program running,
-torch's two threads against these defaults were 2.9 times slower at batch 1, 11 at 100, 14 at
-1000 and 2.2 at 10^4 (and the 512-movement fit 1.6). So work on fewer than ``THREADED_ROWS``
-rows runs on one thread, and larger work on torch's threads, as many as cores are idle (on
-Linux: the cores less the runnable threads of other programs, from ``/proc``). The ``threads``
-setting overrides both.
+torch's two threads against these defaults were 4.1 times slower at batch 1, 16 at 100, 2.5 at
+1000 and 1.8 at 10^4 (and the 512-movement fit 4.0; the README's Speed table). So work on fewer
+than ``THREADED_ROWS`` rows runs on one thread, and larger work on torch's threads, as many as
+cores are idle (on Linux: the cores less the runnable threads of other programs, from
+``/proc``). The ``threads`` setting overrides both.
 """
 
 from __future__ import annotations
