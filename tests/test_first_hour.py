@@ -14,12 +14,12 @@ from pathlib import Path
 import pytest
 import torch
 
-import torch_psom.fit
 import torch_psom.ik.learned
 from torch_psom import ClassicIK, CompositeIK, Robot, plan, robots
 from torch_psom.basis import nodes
 from torch_psom.experiments import draw_targets, learn
-from torch_psom.fit import Axis, range_information
+from torch_psom.fit import Axis, BasisOptions, basis_of, range_information
+from torch_psom.fit.checks import AXIS_SAMPLES
 from torch_psom.grid import paired_points
 from torch_psom.ik import threads
 from torch_psom.ik.compiled import CompiledSolve
@@ -149,9 +149,10 @@ def test_the_range_information_is_that_of_uniform_points() -> None:
     """The Kronecker product of the axes' Gram matrices is the Gram matrix of the tensor
     basis over points spread uniformly (row-major, as the design)."""
     axes = [Axis("revolute", -1.0, 2.0, "joint 1"), Axis("prismatic", 0.0, 0.5, "joint 2")]
-    bases = torch_psom.fit.basis_of(axes, torch.zeros(1, 2, dtype=torch.float64), degree=1)[0]
+    options = BasisOptions.of(degree=1)
+    bases = basis_of(axes, torch.zeros(1, 2, dtype=torch.float64), options)[0]
     psom = PSOM(bases, torch.zeros(3, 2, 1, dtype=torch.float64))
-    S = torch_psom.fit.AXIS_SAMPLES
+    S = AXIS_SAMPLES
     t = (torch.arange(S, dtype=torch.float64) + 0.5) / S
     points = torch.cartesian_prod(-1.0 + 3.0 * t, 0.5 * t)
     design = psom.design(points)

@@ -4,6 +4,7 @@ noise averages out."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -102,6 +103,20 @@ def test_least_squares_on_the_grids_nodes_is_interpolation(puma) -> None:
     torch.testing.assert_close(
         closed.psom_a(joints[:, :3]), frame_to_vector(F_I), atol=1e-14, rtol=0
     )
+
+
+def test_reports_are_frozen_and_an_update_makes_new_ones(puma) -> None:
+    joints = plan.paired_grid(puma.joint_ranges, 3, 3)
+    model = CompositeIK.fit(joints, *measured(puma, joints), k=3)
+    before = model.fit_reports
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        before[0].movements = 0.0  # type: ignore[misc]
+    more = puma.random_joints(20, torch.Generator().manual_seed(3))
+    model.update(more, *measured(puma, more))
+    after = model.fit_reports
+    assert [r.movements for r in before] == [27, 27] and [r.updates for r in before] == [0, 0]
+    assert [r.movements for r in after] == [47, 47] and [r.updates for r in after] == [1, 1]
+    assert after[0].candidates == before[0].candidates  # the fit's errors, not the update's
 
 
 def test_a_fit_then_an_update_is_one_fit_on_the_union(puma) -> None:

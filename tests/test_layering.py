@@ -18,11 +18,13 @@ PACKAGE = Path(__file__).resolve().parent.parent / "torch_psom"
 SHARED = {"_batch", "_checks", "distance", "pose", "solve"}
 # The learner: learns from measurements alone.
 LEARNER = {
-    "basis", "coverage", "fit", "grid", "io", "logs", "pairs", "psom",
-    "ik", "ik.chain", "ik.compiled", "ik.context", "ik.criteria", "ik.driver", "ik.fitting",
-    "ik.judgement", "ik.latent", "ik.learned", "ik.models", "ik.path", "ik.relation",
-    "ik.results", "ik.saved",
-    "ik.settings", "ik.starts", "ik.stats", "ik.threads",
+    "basis", "grid", "io", "logs", "pairs", "psom",
+    "fit", "fit.bases", "fit.checks", "fit.coverage", "fit.least_squares", "fit.precision",
+    "fit.reports", "fit.screening", "fit.selection",
+    "ik", "ik.chain", "ik.chain_fit", "ik.compiled", "ik.context", "ik.criteria", "ik.driver",
+    "ik.end_frames", "ik.fitting", "ik.judgement", "ik.learned", "ik.models", "ik.path",
+    "ik.relation", "ik.results", "ik.saved", "ik.settings", "ik.starts", "ik.stats",
+    "ik.threads",
 }  # fmt: skip
 # Movement plans: torch and the learner's node layouts and grids only.
 PLAN = {"plan"}

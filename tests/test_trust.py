@@ -279,14 +279,14 @@ def test_a_bad_row_is_named_and_left_out(puma, what: str) -> None:
         UserWarning, match=rf"movement\(s\) {row} \([\d.]+ mm\) disagree .* left out"
     ):
         model = CompositeIK.fit(joints, F, F_I, 3)
-    assert all(r.outliers == [row] for r in model.fit_reports)
+    assert all(r.outliers == (row,) for r in model.fit_reports)
     assert model.fit_reports[0].outlier_residuals[0] > 1.0  # mm
     _, targets = draw_targets(puma, 200)
     result = model.solve(targets)
     assert float(frame_errors(puma.fk(result.joints), targets)[0].max()) < 1e-9
     with pytest.warns(UserWarning, match="kept"):
         kept = CompositeIK.fit(joints, F, F_I, 3, outliers="keep")
-    assert kept.fit_reports[0].outliers == [row]
+    assert kept.fit_reports[0].outliers == (row,)
     error = frame_errors(puma.fk(kept.solve(targets).joints), targets)[0]
     assert float(error.mean()) > 1e-3  # averaged in, as it was before
 
@@ -298,7 +298,7 @@ def test_noisy_but_consistent_logs_lose_no_row(puma) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
         model = CompositeIK.fit(joints, F, F_I, 3)
-    assert all(r.outliers == [] for r in model.fit_reports)
+    assert all(r.outliers == () for r in model.fit_reports)
 
 
 def test_a_flexible_arms_log_loses_no_row() -> None:
@@ -312,7 +312,7 @@ def test_a_flexible_arms_log_loses_no_row() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
         model = CompositeIK.fit(joints, F, F_I, 3, context=payload)
-    assert all(r.outliers == [] for r in model.fit_reports)
+    assert all(r.outliers == () for r in model.fit_reports)
 
 
 def test_more_rows_standing_out_than_a_log_has_bad_ones_are_all_kept() -> None:
@@ -326,7 +326,7 @@ def test_more_rows_standing_out_than_a_log_has_bad_ones_are_all_kept() -> None:
     F, F_I = VirtualSplit(arm, 3).measure(joints, payload=payload)
     with pytest.warns(UserWarning, match=r"more than 30 of the 300 .* every movement kept"):
         model = CompositeIK.fit(joints, F, F_I, 3)
-    assert all(r.outliers == [] and r.movements == 300 for r in model.fit_reports)
+    assert all(r.outliers == () and r.movements == 300 for r in model.fit_reports)
 
 
 def test_a_bad_row_is_found_in_a_classic_fit_an_end_frame_fit_and_an_update(puma) -> None:
@@ -335,13 +335,13 @@ def test_a_bad_row_is_found_in_a_classic_fit_an_end_frame_fit_and_an_update(puma
     F[40, 1, 3] -= 0.004
     with pytest.warns(UserWarning, match=r"movement\(s\) 40 "):
         classic = ClassicIK.fit(grid, F, basis="fourier")
-    assert classic.fit_report is not None and classic.fit_report.outliers == [40]
+    assert classic.fit_report is not None and classic.fit_report.outliers == (40,)
     joints = puma.random_joints(60, torch.Generator().manual_seed(3))
     F = puma.fk(joints)
     F[40, 1, 3] -= 0.004
     with pytest.warns(UserWarning, match=r"movement\(s\) 40 "):
         chain = CompositeIK.fit(joints, F, ranges=puma.joint_ranges)
-    assert chain.fit_reports[0].outliers == [40]
+    assert chain.fit_reports[0].outliers == (40,)
     check = puma.random_joints(100, torch.Generator().manual_seed(4))
     assert float(frame_errors(chain.forward_frames(check), puma.fk(check))[0].max()) < 1e-9
     model = learn("composite", puma, 3)
@@ -350,4 +350,4 @@ def test_a_bad_row_is_found_in_a_classic_fit_an_end_frame_fit_and_an_update(puma
     F[7, 2, 3] += 0.003
     with pytest.warns(UserWarning, match=r"movement\(s\) 7 "):
         model.update(moves, F, F_I)
-    assert model.fit_reports[1].outliers == [7] and model.fit_reports[1].movements == 27 + 59
+    assert model.fit_reports[1].outliers == (7,) and model.fit_reports[1].movements == 27 + 59

@@ -32,7 +32,9 @@ driver        chunks, first and further starts, posture phases, targets out of r
 compiled      the compiled small-batch solve
 context       context inputs and the setups at fixed values
 fitting       checks of a log, the fit of each PSOM, the fold of an update
-latent        learning from the end frame alone: the chain's fit, judgement and update
+end_frames    a model learned from the end frame alone: its chain, then its virtual robots
+chain_fit     the chain's fit to end frames, and its refit by an update (tensors in, chain out)
+judgement     what a log of end frames determines of a chain
 chain         the chain such a model learns (rigid, or factor PSOMs)
 saved         the saved form of a model, older versions migrated
 settings      the solve settings and their defaults

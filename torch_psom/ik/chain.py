@@ -6,7 +6,7 @@ c_n)) M_0`` (a twist per joint and the home frame), or a chain of factor PSOMs, 
 joints (and the context inputs) to the top rows of a homogeneous matrix. Both are evaluated at
 any joints, give the latent frame at a cut, and their fit residual with its Jacobian in
 compressed form (the triangular factor of ``[J r]``: the cost, gradient and normal equations in
-as many rows as parameters, however long the log), which :mod:`torch_psom.ik.latent` fits and
+as many rows as parameters, however long the log), which :mod:`torch_psom.ik.chain_fit` fits and
 updates with.
 """
 
@@ -228,6 +228,15 @@ class LatentChain(nn.Module):
     def psoms(self) -> list[PSOM]:
         """The factor PSOMs (``"factors"``; empty for a rigid chain)."""
         return list(self.factors)  # type: ignore[arg-type]
+
+    @property
+    def unknowns(self) -> int:
+        """The chain's parameters beyond its gauge: ``6 n + 6`` for a rigid chain (a twist per
+        joint, the home frame's motion), for factors their coefficients less the constant
+        transform between neighbours (12 each)."""
+        if self.kind == "rigid":
+            return self.twists.numel() + 6
+        return 12 * sum(p.size for p in self.psoms) - 12 * (len(self.psoms) - 1)
 
     def flat(self) -> Tensor:
         """The parameters as one vector ``(P,)``: the twists and a zero motion of the home

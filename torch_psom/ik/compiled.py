@@ -17,7 +17,7 @@ import math
 import statistics
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -28,9 +28,6 @@ from torch_psom.ik.driver import COLD_DAMPING, WARM_DAMPING, Posture, Setup, sol
 from torch_psom.ik.relation import Relation
 from torch_psom.ik.results import IKResult
 from torch_psom.solve import LMResult, Status, default_tolerances, fixed_iterations
-
-if TYPE_CHECKING:
-    from torch_psom.ik.learned import LearnedIK
 
 # Iterations of the compiled solve's first start (a warm PUMA solve needs 4-5, a cold one 5-9).
 ITERATIONS = 8
@@ -142,6 +139,32 @@ class CompiledSolve:
         self.iterations = iterations
         self._graphs: dict[tuple[object, ...], Graph] = {}
         self.eager_modes: set[Mode] = set()
+        self.failed = False
+
+    def warm_up(
+        self,
+        solve: Callable[..., IKResult],
+        forward_frames: Callable[[Tensor], Tensor],
+        ranges: Tensor,
+        posture: bool,
+        keep_slower: bool,
+    ) -> None:
+        """Compile now, through the model's ``solve``: a batch of every size (1, 2, 4, ... up
+        to ``max_batch``) of the model's pose (``forward_frames``) at the middle of its
+        ``ranges (n, 2)``, cold (whose graph warm starts share: the damping is an input) and,
+        with ``posture``, toward a posture; then, unless ``keep_slower``, time the compiled
+        solves against eager ones (:meth:`keep_faster`). Stops where compiling failed."""
+        middle = ranges.mean(-1)
+        target = forward_frames(middle)
+        postures = [None, middle] if posture else [None]
+        for size in self.sizes:
+            for preferred in postures:  # the largest size is reached by padding max_batch
+                solve(target.expand(min(size, self.max_batch), 4, 4).contiguous(),
+                      posture=preferred)  # fmt: skip
+                if self.failed:  # warned
+                    return
+        if not keep_slower:  # where it does not pay off, say so
+            self.keep_faster(timed_solves(solve, forward_frames, ranges, posture), TIMED)
 
     def takes(self, batch: int, mode: Mode) -> bool:
         """Whether a solve of ``batch`` targets in ``mode`` goes through the graph: small
@@ -222,6 +245,7 @@ class CompiledSolve:
             # same block runs uncompiled: anything else is raised as it is, never hidden.
             block(self.iterations, setup.max_iterations, setup.criteria.given)(*inputs)
             text = str(error).strip()
+            self.failed = True
             warn(
                 f"compile_solver: the compiled solve failed ({type(error).__name__}: "
                 f"{text.splitlines()[0] if text else ''}); this model solves eagerly from now on",
@@ -270,21 +294,28 @@ class CompiledSolve:
         return result
 
 
-def timed_solves(model: LearnedIK, posture: bool) -> dict[Mode, Callable[[int], object]]:
-    """Batch-1 solves of ``TIMED`` targets of ``model`` (random joints of its learned ranges)
-    per mode that compiling serves (:meth:`CompiledSolve.keep_faster`): cold, warm-started 0.01
-    rad away and, with ``posture``, toward the middle of the ranges."""
-    low, high = model.joint_ranges.unbind(-1)
+def timed_solves(
+    solve: Callable[..., IKResult],
+    forward_frames: Callable[[Tensor], Tensor],
+    ranges: Tensor,
+    posture: bool,
+) -> dict[Mode, Callable[[int], object]]:
+    """Batch-1 solves (``solve``, the model's) of ``TIMED`` targets (``forward_frames`` of
+    random joints of the learned ``ranges (n, 2)``) per mode that compiling serves
+    (:meth:`CompiledSolve.keep_faster`): cold, warm-started 0.01 rad away and, with ``posture``,
+    toward the middle of the ranges."""
+    low, high = ranges.unbind(-1)
+    n = ranges.shape[0]
     g = torch.Generator(device=low.device).manual_seed(0)
-    fractions = torch.rand(TIMED, model.dof, generator=g, dtype=low.dtype, device=low.device)
+    fractions = torch.rand(TIMED, n, generator=g, dtype=low.dtype, device=low.device)
     joints = low + (high - low) * (0.1 + 0.8 * fractions)
-    targets = model.forward_frames(joints)
+    targets = forward_frames(joints)
     near = torch.minimum(joints + 0.01, high)
     runs: dict[Mode, Callable[[int], object]] = {
-        (False, False): lambda i: model.solve(targets[i : i + 1]),
-        (True, model.dof > 6): lambda i: model.solve(targets[i : i + 1], initial=near[i : i + 1]),
+        (False, False): lambda i: solve(targets[i : i + 1]),
+        (True, n > 6): lambda i: solve(targets[i : i + 1], initial=near[i : i + 1]),
     }
     if posture:
         middle = (low + high) / 2
-        runs[(True, True)] = lambda i: model.solve(targets[i : i + 1], posture=middle)
+        runs[(True, True)] = lambda i: solve(targets[i : i + 1], posture=middle)
     return runs

@@ -27,6 +27,26 @@ from torch_psom.psom import PSOM
 KEPT_CONTEXTS = 16
 
 
+def check_contexts(psoms: Sequence[PSOM], contexts: object) -> int:
+    """``p``, how many of every PSOM's last axes are context inputs: an int ``>= 0``, each
+    PSOM with joint axes besides them, and one domain of the context axes across the PSOMs."""
+    if isinstance(contexts, bool) or not isinstance(contexts, int) or contexts < 0:
+        raise ValueError(f"contexts: expected an int >= 0, got {contexts!r}")
+    if any(p.dim <= contexts for p in psoms):
+        raise ValueError(
+            f"contexts: every PSOM needs joint axes besides its {contexts} context axes, got "
+            f"PSOMs of {[p.dim for p in psoms]} axes"
+        )
+    if contexts:
+        domain = torch.stack(psoms[0].bounds(), -1)[-contexts:]
+        for j, p in enumerate(psoms[1:], start=1):
+            if not torch.equal(torch.stack(p.bounds(), -1)[-contexts:], domain):
+                raise ValueError(
+                    f"psoms[{j}]: expected the context axes' domain {domain.tolist()} of psoms[0]"
+                )
+    return contexts
+
+
 def check_context(
     context: float | Tensor | None,
     batch: tuple[int, ...],

@@ -19,6 +19,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torch_psom._checks import check_inside, check_like, check_tensor
 from torch_psom.fit import FitReport
 from torch_psom.ik.criteria import (
     COVER_SAFETY,
@@ -123,6 +124,24 @@ def solve_batch(
     if len(solved) == 1:  # one chunk of one group: the targets in their own order
         return solved[0]
     return IKResult.cat(solved, torch.cat(order).argsort())
+
+
+def target_joints(
+    name: str, value: object, batch: tuple[int, ...], ranges: Tensor, ref: Tensor
+) -> Tensor:
+    """Joints given with targets of batch dims ``batch`` (a start, a posture): ``(N, n)``,
+    from ``(*batch, n)`` or one ``(n,)`` for all, in the dtype and on the device of ``ref``;
+    a warning where they lie outside the learned ``ranges (n, 2)``, which the solve keeps to."""
+    n = ranges.shape[0]
+    one = isinstance(value, Tensor) and tuple(value.shape) == (n,)
+    checked = check_tensor(name, value, (n,) if one else (*batch, n))
+    check_like(name, checked, ref, "the model's buffers")
+    joints = checked.expand(math.prod(batch), n) if one else checked.reshape(-1, n)
+    check_inside(
+        name, joints, ranges, "joint",
+        then=": the solve keeps to the learned ranges (radians? a turn off?)", refuse=False,
+    )  # fmt: skip
+    return joints
 
 
 def toward(residual: ResidualFn, preferred: Tensor, root_w: float | Tensor) -> ResidualFn:

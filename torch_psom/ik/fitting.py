@@ -1,12 +1,14 @@
 """Fitting a model's PSOMs from measured movements: the checks of a log, the learned ranges, the
 basis options, one least-squares fit per virtual robot (:func:`~torch_psom.fit.fit_psom`), and
-the fold of new movements into a fitted model (online updates)."""
+the fold of new movements into a fitted model (online updates). A fit returns the parts of a
+model (:class:`ModelParts`), an update the model's new state (:class:`Update`): nothing here
+changes a model."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, Any, NamedTuple, TypedDict, TypeVar
+from typing import Any, NamedTuple, TypedDict
 
 import torch
 from torch import Tensor
@@ -22,6 +24,7 @@ from torch_psom._checks import (
 )
 from torch_psom.fit import (
     Axis,
+    BasisOptions,
     FarRow,
     FitReport,
     Fitted,
@@ -31,22 +34,18 @@ from torch_psom.fit import (
     farthest_row,
     fit_psom,
     fold,
-    leave_out_far_rows,
     leverages,
     refit,
     residual_rms,
+    screen,
 )
+from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.context import check_context
-from torch_psom.ik.relation import part_inputs, virtual_outputs
+from torch_psom.ik.relation import Relation, part_inputs, virtual_outputs
 from torch_psom.ik.settings import Settings, check_settings
 from torch_psom.ik.threads import running_on, threads_for
 from torch_psom.pose import frame_to_vector, pose_weights
 from torch_psom.psom import PSOM
-
-if TYPE_CHECKING:
-    from torch_psom.ik.learned import LearnedIK
-
-Model = TypeVar("Model", bound="LearnedIK")
 
 
 class FitOptions(TypedDict, total=False):
@@ -67,13 +66,32 @@ class FitAndSettings(FitOptions, Settings, total=False):
     :class:`~torch_psom.ik.settings.Settings`."""
 
 
-def split_options(options: Mapping[str, Any]) -> tuple[FitOptions, dict[str, Any]]:
-    """Basis options and the rest (the solve settings; anything else is refused when the
-    settings are checked)."""
+class Options(NamedTuple):
+    """A fit's options, checked: the basis (resolved, :class:`~torch_psom.fit.BasisOptions`),
+    the ridge, the tolerance that groups grid nodes, and what to do with bad rows."""
+
+    basis: BasisOptions = BasisOptions()
+    ridge: float = 0.0
+    tolerance: float = 1e-6
+    outliers: str = "drop"
+
+
+def split_options(options: Mapping[str, Any]) -> tuple[Options, dict[str, Any]]:
+    """The fit's options (checked, the basis resolved) and the rest (the solve settings;
+    anything else is refused when the settings are checked)."""
     fit_keys = set(FitOptions.__annotations__)
-    fit = FitOptions(**{k: v for k, v in options.items() if k in fit_keys})  # type: ignore[typeddict-item]
-    check_outliers(fit.get("outliers", "drop"))
-    return fit, {k: v for k, v in options.items() if k not in fit_keys}
+    given = {k: v for k, v in options.items() if k in fit_keys}
+    basis = BasisOptions.of(
+        given.get("basis"), given.get("degree"), given.get("context_degree"),
+        given.get("nodes"), given.get("local"),
+    )  # fmt: skip
+    checked = Options(
+        basis,
+        float(given.get("ridge", 0.0)),
+        float(given.get("tolerance", 1e-6)),
+        check_outliers(given.get("outliers", "drop")),
+    )
+    return checked, {k: v for k, v in options.items() if k not in fit_keys}
 
 
 def check_measurements(
@@ -148,19 +166,6 @@ def part_names(count: int) -> list[str]:
     return [f"virtual robot {j + 1}" for j in range(count)]
 
 
-def slice_option(name: str, value: Any, columns: slice, n: int) -> Any:
-    """A per-joint option ``name`` (a sequence of ``n``) cut to one PSOM's joints
-    ``columns``; others as they are."""
-    if isinstance(value, (int, float)) or value is None:
-        return value
-    values = list(value)
-    if len(values) != n:
-        raise ValueError(
-            f"{name}: expected an int or {n} values (one per joint), got {len(values)}"
-        )
-    return values[columns]
-
-
 def part_axes(
     ranges: Tensor, types: Sequence[str], columns: slice, context: Tensor | None
 ) -> list[Axis]:
@@ -185,29 +190,30 @@ def fit_parts(
     ranges: Tensor,
     types: Sequence[str],
     position_weight: float,
-    options: FitOptions,
+    options: Options,
     context: Tensor | None,
 ) -> tuple[list[PSOM], list[FitReport], list[Tensor]]:
     """Fit one PSOM per virtual robot: joints ``columns[j]`` (and ``context (M, p)``) -> pose
-    vectors of ``outputs[j] (M, 4, 4)``, over the learned ``ranges (n, 2)``.
+    vectors of ``outputs[j] (M, 4, 4)``, over the learned ``ranges (n, 2)``: the PSOMs, their
+    reports and their factors.
 
     Movements that disagree with the rest far beyond the noise in any part (a joint misread, a
-    frame the tracker lost) are left out (:func:`~torch_psom.fit.leave_out_far_rows`;
-    ``options["outliers"]``: ``"drop"``, the default, ``"keep"`` or ``"ignore"``); the reports
+    frame the tracker lost) are left out (:func:`~torch_psom.fit.screen`;
+    ``options.outliers``: ``"drop"``, the default, ``"keep"`` or ``"ignore"``); the reports
     and a warning name them (index, residual)."""
     n, M = joints.shape[1], joints.shape[0]
     metric = pose_weights(position_weight, dtype=joints.dtype, device=joints.device)
     for c in columns:
         for axis in part_axes(ranges, types, c, context):
             too_wide = axis.kind == "revolute" and axis.high - axis.low > 2 * math.pi + 1e-9
-            if too_wide and options.get("basis") == "lagrange":
+            if too_wide and options.basis.family == "lagrange":
                 raise ValueError(
                     f"ranges: {axis.name} spans {math.degrees(axis.high - axis.low):.0f} deg, "
                     "more than one turn: a Lagrange basis over it would learn the same poses "
                     "again and again; learn at most one turn, or use basis='fourier' (periodic)"
                 )
 
-    def fitted(rows: Tensor) -> list[Fitted]:
+    def fitted(rows: Tensor, _: list[Fitted] | None) -> list[Fitted]:
         context_rows = None if context is None else context[rows]
         return [
             fit_psom(
@@ -216,32 +222,21 @@ def fit_parts(
                 part_axes(ranges, types, c, context),
                 what=name,
                 metric=metric,
-                basis=options.get("basis"),
-                degree=slice_option("degree", options.get("degree"), c, n),
-                context_degree=options.get("context_degree"),
-                nodes_=slice_option("nodes", options.get("nodes"), c, n),
-                local=options.get("local"),
-                ridge=float(options.get("ridge", 0.0)),
-                tolerance=float(options.get("tolerance", 1e-6)),
+                options=options.basis.part(c, n),
+                ridge=options.ridge,
+                tolerance=options.tolerance,
             )
             for c, out, name in zip(columns, outputs, part_names(len(columns)), strict=True)
         ]
 
-    parts = fitted(torch.arange(M, device=joints.device))
-
-    def fit_again(rows: Tensor) -> None:
-        parts[:] = fitted(rows)
-
-    def farthest(rows: Tensor) -> FarRow | None:
+    def farthest(parts: list[Fitted], rows: Tensor) -> FarRow | None:
         return farthest_of(farthest_row(f.residuals, f.leverage) for f in parts)
 
-    mode = options.get("outliers", "drop")
-    _, named = leave_out_far_rows(M, farthest, fit_again, mode, joints.device)
-    for f in parts:
-        f.report.name_outliers(named)
-    for f, c, name in zip(parts, columns, part_names(len(columns)), strict=True):
-        warn_of_unexplained(f.report, c, name, len(columns))
-    return [f.psom for f in parts], [f.report for f in parts], [f.factor for f in parts]
+    parts, _, named = screen(M, fitted, farthest, options.outliers, joints.device)
+    reports = [f.report.with_outliers(named) for f in parts]
+    for report, c, name in zip(reports, columns, part_names(len(columns)), strict=True):
+        warn_of_unexplained(report, c, name, len(columns))
+    return [f.psom for f in parts], reports, [f.factor for f in parts]
 
 
 class Prepared(NamedTuple):
@@ -250,7 +245,7 @@ class Prepared(NamedTuple):
 
     types: list[str]
     ranges: Tensor
-    options: FitOptions
+    options: Options
     settings: Settings
     context: Tensor | None
 
@@ -338,8 +333,43 @@ def warn_of_unexplained(report: FitReport, columns: slice, name: str, parts: int
     )
 
 
+class ModelParts(NamedTuple):
+    """What a fit gives a model's constructor: the PSOMs in joint order, their reports and
+    factors, the joint types, the number of context inputs, the solve settings and the chain
+    of a model learned from the end frame alone (or None)."""
+
+    psoms: list[PSOM]
+    reports: list[FitReport]
+    factors: list[Tensor] | None
+    joint_types: list[str]
+    contexts: int
+    settings: Settings
+    chain: LatentChain | None = None
+
+    def options(self) -> dict[str, Any]:
+        """The model constructor's keyword options (all but the PSOMs)."""
+        return {
+            "reports": self.reports or None,
+            "factors": self.factors,
+            "joint_types": self.joint_types,
+            "contexts": self.contexts,
+            "chain": self.chain,
+            **self.settings,
+        }
+
+
+class Update(NamedTuple):
+    """A model's state after an update, computed whole before the model takes it (so that an
+    update that fails changes nothing): per PSOM its reference vectors, factor and report, and
+    the chain of a model learned from the end frame alone (or None)."""
+
+    weights: list[Tensor]
+    factors: list[Tensor]
+    reports: list[FitReport]
+    chain: LatentChain | None = None
+
+
 def fit_model(
-    cls: type[Model],
     joints: Tensor,
     outputs: Sequence[Tensor],
     columns: Sequence[slice],
@@ -347,8 +377,8 @@ def fit_model(
     joint_types: Sequence[str] | None,
     context: object,
     options: Mapping[str, Any],
-) -> Model:
-    """The model of class ``cls`` whose PSOMs map joints ``columns[j]`` (and the context) to
+) -> ModelParts:
+    """The parts of a model whose PSOMs map joints ``columns[j]`` (and the context) to
     ``outputs[j] (M, 4, 4)``, fitted with ``options`` (the basis and the settings)."""
     types, table, fit_options, settings, values = prepare_fit(
         joints, outputs, ranges, joint_types, context, options
@@ -358,10 +388,25 @@ def fit_model(
             joints, outputs, columns, table, types, settings["position_weight"], fit_options,
             values,
         )  # fmt: skip
-    return cls.from_psoms(
-        psoms, reports=reports, factors=factors, joint_types=types,
-        contexts=0 if values is None else values.shape[1], **settings,
-    )  # fmt: skip
+    contexts = 0 if values is None else values.shape[1]
+    return ModelParts(psoms, reports, factors, types, contexts, settings)
+
+
+def check_factors(psoms: Sequence[PSOM], factors: Sequence[Tensor] | None) -> list[Tensor]:
+    """A model's factors, one per PSOM: each ``(P + d, P + d)`` (the PSOM's functions and
+    outputs) or ``(0, 0)`` (none kept); all ``(0, 0)`` where ``factors`` is None."""
+    if factors is None:
+        return [p.weights.new_zeros(0, 0) for p in psoms]
+    if len(factors) != len(psoms):
+        raise ValueError(f"factors: expected one per PSOM ({len(psoms)}), got {len(factors)}")
+    for j, (p, f) in enumerate(zip(psoms, factors, strict=True)):
+        side = p.size + p.out_features
+        if f.numel() and tuple(f.shape) != (side, side):
+            raise ValueError(
+                f"factors[{j}]: expected ({side}, {side}) (PSOM {j + 1}'s functions and "
+                f"outputs) or (0, 0), got {tuple(f.shape)}"
+            )
+    return list(factors)
 
 
 def fold_part(
@@ -398,124 +443,97 @@ def fold_part(
     return folded, weights.reshape(psom.weights.shape)
 
 
-def fold_parts(
-    psoms: Sequence[PSOM],
+def update_parts(
+    relation: Relation,
     factors: Sequence[Tensor],
-    inputs: Sequence[Tensor],
+    reports: Sequence[FitReport],
+    joints: Tensor,
     outputs: Sequence[Tensor],
+    context: Tensor | None,
     forget: float,
-    ridges: Sequence[float],
-) -> tuple[list[tuple[Tensor, Tensor]], Tensor, list[tuple[int, float]]]:
-    """Every PSOM's fold (:func:`fold_part`) of movements whose inputs are ``inputs[j] (M,
-    m_j)`` and outputs ``outputs[j] (M, 4, 4)``, the new movements that disagree with the rest
-    far beyond the noise against the folded fit left out
-    (:func:`~torch_psom.fit.leave_out_far_rows`). Nothing is changed. Returns the folds
-    ``(factor, weights)``, the movements kept and those left out (index, residual in mm)."""
-    M = inputs[0].shape[0]
-    folds: list[tuple[Tensor, Tensor]] = []
+) -> Update:
+    """A model fitted with its cut frames measured (its ``relation``, ``factors`` and
+    ``reports``; empty where built by hand) after checked movements (:func:`checked_movements`)
+    are folded in: every PSOM's fold (:func:`fold_part`) of the movements' inputs and measured
+    ``outputs[j] (M, 4, 4)``, the movements that disagree with the rest far beyond the noise
+    against the folded fit left out (:func:`~torch_psom.fit.screen`). Nothing is changed."""
+    parts = relation.parts
+    inputs = [part_inputs(joints, part.columns, context) for part in parts]
+    ridges = [r.ridge for r in reports] if reports else [0.0] * len(parts)
 
-    def fold_again(rows: Tensor) -> None:
-        folds[:] = [
-            fold_part(p, f, x[rows], y[rows], forget, ridge, f"PSOM {j + 1}")
-            for j, (p, f, x, y, ridge) in enumerate(
-                zip(psoms, factors, inputs, outputs, ridges, strict=True)
+    def folded(rows: Tensor, _: list[tuple[Tensor, Tensor]] | None) -> list[tuple[Tensor, Tensor]]:
+        return [
+            fold_part(part.psom, f, x[rows], y[rows], forget, ridge, f"PSOM {j + 1}")
+            for j, (part, f, x, y, ridge) in enumerate(
+                zip(parts, factors, inputs, outputs, ridges, strict=True)
             )
         ]
 
-    def farthest(rows: Tensor) -> FarRow | None:
+    def farthest(folds: list[tuple[Tensor, Tensor]], rows: Tensor) -> FarRow | None:
         found = []
-        for p, (factor, weights), x, y in zip(psoms, folds, inputs, outputs, strict=True):
+        for part, (factor, weights), x, y in zip(parts, folds, inputs, outputs, strict=True):
+            p = part.psom
             design = p.design(x[rows])
             residual = frame_to_vector(y[rows]) - design @ weights.reshape(p.size, -1)
             found.append(farthest_row(residual, leverages(factor[: p.size, : p.size], design)))
         return farthest_of(found)
 
-    fold_again(torch.arange(M, device=inputs[0].device))
-    rows, named = leave_out_far_rows(M, farthest, fold_again, "drop", inputs[0].device)
-    return folds, rows, named
-
-
-def folded_report(
-    report: FitReport, factor: Tensor, weights: Tensor, metric: Tensor, movements: float
-) -> None:
-    """Refresh ``report`` after an update: the movements it now holds (the old scaled by
-    ``forget``), the residual its factor says the new reference vectors leave, one more
-    update (its candidates' errors stay the fit's)."""
-    report.movements = movements
-    report.residual_rms = residual_rms(factor, weights.reshape(-1, weights.shape[-1]), metric,
-                                       movements)  # fmt: skip
-    report.updates += 1
+    folds, kept, named = screen(joints.shape[0], folded, farthest, "drop", joints.device)
+    metric = relation.root_p.square()
+    updated = []
+    for report, (factor, weights) in zip(reports, folds, strict=False):  # none: built by hand
+        movements = forget * report.movements + kept.shape[0]
+        left = residual_rms(factor, weights.reshape(-1, weights.shape[-1]), metric, movements)
+        updated.append(report.updated(movements, left, named))
+    return Update([w for _, w in folds], [f for f, _ in folds], updated)
 
 
 def checked_movements(
-    model: LearnedIK,
     joints: Tensor,
     end_poses: Tensor,
     mid_poses: Tensor | None,
     context: float | Tensor | None,
+    *,
+    ref: Tensor,
+    ranges: Tensor,
+    context_ranges: Tensor,
+    cuts: int,
+    latent: bool,
 ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
-    """Measured movements for ``model``'s ``validate`` and ``update``, checked: joints ``(M,
-    n)`` inside the learned ranges, ``F (M, 4, 4)``, ``F_I (M, c, 4, 4)`` or None, context
-    ``(M, p)`` or None."""
-    ref = model.psoms[0].weights
-    joints = check_tensor("joints", joints, (None, model.dof))
+    """Measured movements for a model's ``validate`` and ``update``, checked: joints ``(M, n)``
+    inside the learned ``ranges (n, 2)``, ``F (M, 4, 4)``, ``F_I (M, c, 4, 4)`` or None,
+    context ``(M, p)`` (inside ``context_ranges (p, 2)``) or None, in the dtype and on the
+    device of the model's buffers ``ref``. ``cuts``: the cut frames a movement of the model
+    measures (0 for a ClassicIK); ``latent``: the model learned them from the end frame alone.
+    """
+    joints = check_tensor("joints", joints, (None, ranges.shape[0]))
     check_like("joints", joints, ref, "the model's buffers")
-    check_inside("joints", joints, model.joint_ranges, "joint")
+    check_inside("joints", joints, ranges, "joint")
     M = joints.shape[0]
     F = check_frames("end_poses", end_poses, M)
     check_like("end_poses", F, joints, "joints")
     F_I = None
-    if mid_poses is not None and model.chain is not None:
+    if mid_poses is not None and latent:
         raise ValueError(
             "mid_poses: this model learned its cut frames from the end frame alone (they "
             "are latent, known up to a constant transform): give end_poses only"
         )
     if mid_poses is not None:
-        cuts = len(model.psoms) - 1 if model.right else 0
         if cuts == 0:
             raise ValueError("mid_poses: a ClassicIK has no cut points; give end_poses only")
         shape = (M, 4, 4) if cuts == 1 and mid_poses.ndim == 3 else (M, cuts, 4, 4)
         check_tensor("mid_poses", mid_poses, shape)
         check_like("mid_poses", mid_poses, joints, "joints")
         F_I = check_frames("mid_poses", mid_poses.reshape(-1, 4, 4)).reshape(M, cuts, 4, 4)
-    values = check_context(context, (M,), model.context_ranges, ref)
+    values = check_context(context, (M,), context_ranges, ref)
     return joints, F, F_I, values
 
 
-def part_outputs(model: LearnedIK, F: Tensor, F_I: Tensor | None) -> list[Tensor]:
-    """What each of ``model``'s PSOMs outputs, from measured ``F (M, 4, 4)`` and ``F_I (M, c,
-    4, 4)``."""
-    if not model.right:
+def part_outputs(right: bool, F: Tensor, F_I: Tensor | None) -> list[Tensor]:
+    """What each PSOM of a model outputs, from measured ``F (M, 4, 4)`` and ``F_I (M, c, 4,
+    4)``: ``F`` alone for a model with nothing on the right of its relation (ClassicIK)."""
+    if not right:
         return [F]
     if F_I is None:
         raise ValueError("mid_poses: a CompositeIK learns from F_I too: give it")
     return virtual_outputs(F, F_I)
-
-
-def update_parts(
-    model: LearnedIK,
-    joints: Tensor,
-    F: Tensor,
-    F_I: Tensor | None,
-    context: Tensor | None,
-    forget: float,
-) -> None:
-    """Fold checked movements (:func:`checked_movements`) into a model fitted with its cut
-    frames measured, in place, all or nothing (:func:`fold_parts` first), its reports
-    following."""
-    columns = [part.columns for part in model.relation.parts]
-    ridges = [r.ridge for r in model.reports] if model.reports else [0.0] * len(columns)
-    folds, kept, named = fold_parts(  # every part first: nothing changes if any fails
-        model.psoms, model.factors, [part_inputs(joints, c, context) for c in columns],
-        part_outputs(model, F, F_I), forget, ridges,
-    )  # fmt: skip
-    metric = pose_weights(model.position_weight, dtype=joints.dtype, device=joints.device)
-    for j, (psom, factor, (folded, weights)) in enumerate(
-        zip(model.psoms, model.factors, folds, strict=True)
-    ):
-        factor.copy_(folded)
-        psom.assign(weights)
-        if model.reports:
-            movements = forget * model.reports[j].movements + kept.shape[0]
-            folded_report(model.reports[j], folded, weights, metric, movements)
-            model.reports[j].name_outliers(named)

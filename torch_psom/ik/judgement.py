@@ -1,7 +1,7 @@
-"""What a log of end frames determines of a chain learned from it, and which of its movements
-disagree with the rest: the judgements of the end-frame fit (:mod:`torch_psom.ik.latent`).
+"""What a log of end frames determines of a chain learned from it: the judgement of the
+end-frame fit (:mod:`torch_psom.ik.chain_fit`).
 
-The coverage (:func:`~torch_psom.coverage.coverage`) of the chain's parameters by the log,
+The coverage (:func:`~torch_psom.fit.coverage.coverage`) of the chain's parameters by the log,
 against movements spread over the learned ranges: a direction the log leaves undetermined is
 refused, naming the joints it moves and where movements would add it; one whose errors grow
 more than ``WARN_AMPLIFICATION`` times beyond the movements is warned about, as is a chain that
@@ -12,14 +12,13 @@ no rigid chain of these joints produces).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 
 from torch_psom._checks import warn
-from torch_psom.coverage import WARN_AMPLIFICATION, coverage
-from torch_psom.fit import FarRow, farthest_row, leave_out_far_rows
+from torch_psom.fit.coverage import WARN_AMPLIFICATION, coverage
 from torch_psom.ik.chain import LatentChain
 from torch_psom.pose import frame_errors, pose_vectors, pose_weights
 
@@ -34,34 +33,6 @@ def rows_of(
 ) -> tuple[Tensor, Tensor | None, Tensor]:
     """The movements ``rows`` of a log: joints, context (or None), end frames."""
     return joints[rows], None if context is None else context[rows], F[rows]
-
-
-def far_movements(
-    chain: LatentChain,
-    x: Tensor,
-    log: tuple[Tensor, Tensor | None, Tensor],
-    mode: str,
-    polish: Callable[[Tensor], Tensor],
-    information: Callable[[Tensor, Tensor], Tensor],
-) -> tuple[Tensor, Tensor, list[tuple[int, float]]]:
-    """The movements of ``log`` (joints, context, end frames) that disagree with the rest far
-    beyond the noise (:func:`~torch_psom.fit.leave_out_far_rows`): the chain's residuals at
-    its parameters, ``x (P,)`` at first, and leverages under ``information(x, rows)`` (the
-    factor of ``[J r]``), ``polish(rows)`` fitting the parameters again. Returns the
-    parameters, the rows kept and the movements named (index, residual in mm)."""
-    fitted = [x]
-
-    def again(rows: Tensor) -> None:
-        fitted[0] = polish(rows)
-
-    def farthest(rows: Tensor) -> FarRow | None:
-        chosen = rows_of(rows, *log)
-        residuals, leverage = chain.movements(fitted[0], *chosen, information(fitted[0], rows))
-        # Its translation entries (3, 7, 11 of the 12), weighted as the fit weighs metres.
-        return farthest_row(residuals, leverage, slice(3, None, 4), chain.position_weight**-0.5)
-
-    rows, named = leave_out_far_rows(log[0].shape[0], farthest, again, mode, log[0].device)
-    return fitted[0], rows, named
 
 
 def _listed(names: Sequence[str]) -> str:

@@ -9,7 +9,6 @@ fitting (:mod:`~torch_psom.ik.fitting`) and the saved form (:mod:`~torch_psom.ik
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -33,12 +32,19 @@ from torch_psom._checks import (
 from torch_psom.fit import FitReport
 from torch_psom.ik import saved
 from torch_psom.ik.chain import LatentChain
-from torch_psom.ik.compiled import ITERATIONS, TIMED, CompiledSolve, timed_solves
-from torch_psom.ik.context import ContextSetups, check_context
-from torch_psom.ik.criteria import Criteria, reach_defect
-from torch_psom.ik.driver import Setup, solve_batch
-from torch_psom.ik.fitting import checked_movements, part_outputs, update_parts
-from torch_psom.ik.latent import update_end_frames
+from torch_psom.ik.compiled import ITERATIONS, CompiledSolve
+from torch_psom.ik.context import ContextSetups, check_context, check_contexts
+from torch_psom.ik.criteria import reach_defect
+from torch_psom.ik.driver import Setup, solve_batch, target_joints
+from torch_psom.ik.end_frames import update_end_frames
+from torch_psom.ik.fitting import (
+    ModelParts,
+    Update,
+    check_factors,
+    checked_movements,
+    part_outputs,
+    update_parts,
+)
 from torch_psom.ik.path import PathResult, solve_path
 from torch_psom.ik.relation import Relation, build
 from torch_psom.ik.results import IKResult, Validation
@@ -89,34 +95,12 @@ class LearnedIK(nn.Module):
         self.threads = checked["threads"]
         self.parts = nn.ModuleList(psoms)
         ref = psoms[0].weights
-        for name, given in (("reports", reports), ("factors", factors)):
-            if given is not None and len(given) != len(psoms):
-                raise ValueError(f"{name}: expected one per PSOM ({len(psoms)}), got {len(given)}")
-        for j, f in enumerate(factors or [ref.new_zeros(0, 0)] * len(psoms)):
-            side = psoms[j].size + psoms[j].out_features
-            if f.numel() and tuple(f.shape) != (side, side):
-                raise ValueError(
-                    f"factors[{j}]: expected ({side}, {side}) (PSOM {j + 1}'s functions and "
-                    f"outputs) or (0, 0), got {tuple(f.shape)}"
-                )
+        if reports is not None and len(reports) != len(psoms):
+            raise ValueError(f"reports: expected one per PSOM ({len(psoms)}), got {len(reports)}")
+        for j, f in enumerate(check_factors(psoms, factors)):
             self.register_buffer(f"factor_{j}", f.detach().clone().to(ref))
         self.reports = list(reports) if reports is not None else []
-        if isinstance(contexts, bool) or not isinstance(contexts, int) or contexts < 0:
-            raise ValueError(f"contexts: expected an int >= 0, got {contexts!r}")
-        if any(p.dim <= contexts for p in psoms):
-            raise ValueError(
-                f"contexts: every PSOM needs joint axes besides its {contexts} context axes, got "
-                f"PSOMs of {[p.dim for p in psoms]} axes"
-            )
-        self.contexts = contexts
-        if contexts:
-            domain = torch.stack(psoms[0].bounds(), -1)[-contexts:]
-            for j, p in enumerate(psoms[1:], start=1):
-                if not torch.equal(torch.stack(p.bounds(), -1)[-contexts:], domain):
-                    raise ValueError(
-                        f"psoms[{j}]: expected the context axes' domain {domain.tolist()} of "
-                        "psoms[0]"
-                    )
+        self.contexts = check_contexts(psoms, contexts)
         self.joint_types = check_joint_types(joint_types, sum(p.dim - contexts for p in psoms))
         self.chain = chain
         self._cache: dict[str, tuple[tuple[object, ...], Any]] = {}
@@ -127,6 +111,11 @@ class LearnedIK(nn.Module):
         """The model of these PSOMs in joint order, with the constructor's keyword
         ``options`` (each class takes its PSOMs its own way)."""
         raise NotImplementedError
+
+    @classmethod
+    def from_parts(cls, parts: ModelParts) -> Self:
+        """The model a fit's parts make (:class:`~torch_psom.ik.fitting.ModelParts`)."""
+        return cls.from_psoms(parts.psoms, **parts.options())
 
     def to(self, *args: Any, **kwargs: Any) -> Self:
         """``nn.Module.to``; a device this machine lacks is a clear ``ValueError``."""
@@ -165,12 +154,10 @@ class LearnedIK(nn.Module):
     def _settings(self) -> Settings:
         """The solve settings, as the constructor takes them."""
         return Settings(
-            position_weight=self.position_weight,
-            starts=self._given_starts,
-            max_iterations=self.max_iterations,
-            residual_tolerance=self._given_tolerance,
+            position_weight=self.position_weight, starts=self._given_starts,
+            max_iterations=self.max_iterations, residual_tolerance=self._given_tolerance,
             threads=self.threads,
-        )
+        )  # fmt: skip
 
     def _cached(self, name: str, compute: Callable[[], Any]) -> Any:
         """``compute()``, kept until a PSOM's buffers change (:attr:`PSOM.generation
@@ -225,25 +212,8 @@ class LearnedIK(nn.Module):
     # ------------------------------------------------------------------ convergence
     def reach_defect(self) -> float:
         """How far the model's reach may differ from the arm's
-        (:func:`~torch_psom.ik.criteria.reach_defect`). See :meth:`reached`."""
+        (:func:`~torch_psom.ik.criteria.reach_defect`)."""
         return float(self._cached("defect", lambda: reach_defect(self.psoms, self.reports)))
-
-    def reached(
-        self,
-        left: Tensor,
-        right: Tensor,
-        residual: Tensor,
-        defect: float | Tensor,
-        rounding: Tensor,
-        slack: float = 4.0,
-    ) -> tuple[Tensor, Tensor]:
-        """Whether residuals ``(r,)`` between pose vectors ``left, right: (r, 9)`` mean the
-        target is reached, and the tolerance they were judged with: ``(r,)`` bool, ``(r,)``;
-        ``defect`` is :meth:`reach_defect`, ``rounding (r,)`` the residual of each target's
-        cost floor. The rule is :meth:`Criteria.tolerance
-        <torch_psom.ik.criteria.Criteria.tolerance>`."""
-        tolerance = Criteria(defect, self._given_tolerance).tolerance(left, right, rounding, slack)
-        return residual <= tolerance, tolerance
 
     # ------------------------------------------------------------------ solving
     def solve(
@@ -273,8 +243,8 @@ class LearnedIK(nn.Module):
                 restarted and per-status fractions, the iterations, histograms of the residuals
                 against the model (and of the errors against the arm, with ``fk``).
             initial: ``(..., n)`` joints to start from (a controller's previous solution), or
-                ``(n,)`` for every target:
-                no start search; further starts only where the target is not reached from it.
+                ``(n,)`` for every target: no start search; further starts only where the
+                target is not reached from it.
                 Unless ``posture`` is given, the solution nearest ``initial`` is sought (for an
                 arm of more than 6 joints, with ``initial`` as the posture); without
                 ``initial``, a ``posture`` is where the solve starts.
@@ -292,12 +262,9 @@ class LearnedIK(nn.Module):
             context: for a model learned with context inputs (``fit(..., context=)``): their
                 values at each target, ``(p,)`` for all (a number for one input), ``(...)``
                 (one input) or ``(..., p)``; inside the learned ranges (:attr:`context_ranges`),
-                never extrapolated. The solve runs over the joints with the context fixed: targets
-                that share a context value are solved in one batch, and each distinct value
-                costs the set-up of its own start search (about 15 ms on a 2-core CPU), so a
-                batch of 1000 distinct payloads runs at about 70 solves/s against 5000/s for
-                one; round the values to the resolution that matters (0.1 kg: 51 values
-                from 0 to 5 kg, 1000 solves/s at the same accuracy).
+                never extrapolated. Targets that share a value are solved in one batch; each
+                distinct value costs its own start search's set-up (about 15 ms on a 2-core
+                CPU): round the values to the resolution that matters.
             fk: ``joints (B, n) -> frames (B, 4, 4)``, the true forward kinematics, to log the
                 position (mm) and orientation (deg) errors of the solutions.
             tag: prefix of the logged series.
@@ -316,19 +283,11 @@ class LearnedIK(nn.Module):
         check_tensor("targets", targets, ("...", 4, 4), finite=False)  # check_frames: finite
         flat, batch = flatten_batch(targets, 2)
         check_like("targets", flat, ref, "the model's buffers")
-        joints = {}
-        for name, value in (("initial", initial), ("posture", posture)):
-            if value is not None:  # one per target, or one (n,) for all
-                one = isinstance(value, Tensor) and tuple(value.shape) == (self.dof,)
-                check_tensor(name, value, (self.dof,) if one else (*batch, self.dof))
-                check_like(name, value, ref, "the model's buffers")
-                count = math.prod(batch)
-                joints[name] = value.expand(count, self.dof) if one else value.reshape(-1, self.dof)
-                check_inside(
-                    name, joints[name], self.joint_ranges, "joint",
-                    then=": the solve keeps to the learned ranges (radians? a turn off?)",
-                    refuse=False,
-                )  # fmt: skip
+        joints = {
+            name: target_joints(name, value, batch, self.joint_ranges, ref)
+            for name, value in (("initial", initial), ("posture", posture))
+            if value is not None
+        }
         if not (isinstance(posture_weight, (int, float)) and posture_weight > 0):
             raise ValueError(f"posture_weight: expected a positive number, got {posture_weight!r}")
         values = check_context(context, batch, self.context_ranges, ref)  # (N, p) or None
@@ -373,7 +332,9 @@ class LearnedIK(nn.Module):
             :class:`~torch_psom.ik.path.PathResult`: per target its ``IKResult``, its step
             and whether it ``jumped``.
         """
-        return solve_path(self, targets, initial, max_step, context)
+        return solve_path(
+            self.solve, self.forward_frames, targets, initial, max_step, context, self.dof
+        )
 
     def _solve_flat(
         self,
@@ -408,38 +369,31 @@ class LearnedIK(nn.Module):
         keep_slower: bool = False,
     ) -> Self:
         """Solve batches of up to ``max_batch`` targets through one graph compiled by
-        ``torch.compile`` (:mod:`torch_psom.ik.compiled`): a controller's latency path. Per
-        solve the target checks, the first start's ``iterations`` solver iterations and the
-        verdict run in compiled code, with one host sync (and one for the check that ``initial``
-        lies in the learned ranges; warm-started from ``initial`` a PUMA solve needs 4-5
-        iterations, from the closest pair 5-9); the targets not reached by then
-        go on to the eager multistart (from that start's result where it has stopped, from the
-        beginning where it still runs), so the joints and flags are the eager solve's whatever
-        the count (the joints to rounding: 1e-14 rad on the PUMA; where rounding moves a
-        solution more, up to 1e-10 rad at the nonzero-residual minimum of a noisy fit and 1e-9
-        rad along a 7-joint arm's self-motion, the end pose within 1e-11 mm). A cold solve's
-        start search stays eager. With a ``posture`` (and for the warm starts of an arm of more
-        than 6 joints, which seek the solution nearest ``initial``) the first start is the
-        eager solve's two solves, toward the posture and then without it: a graph of its own,
-        compiled by this call if ``posture`` (None: for arms of more than 6 joints), else at
-        the first posture solve. Traced solves and larger batches are eager.
+        ``torch.compile`` (:mod:`torch_psom.ik.compiled`): a controller's latency path. The
+        target checks, the first start's ``iterations`` solver iterations and the verdict run
+        in compiled code, with one host sync (and one for the check that ``initial`` lies in
+        the learned ranges; a warm PUMA solve needs 4-5 iterations, a cold one 5-9); the
+        targets not reached by then go on to the eager multistart, so the joints and flags are
+        the eager solve's whatever the count (the joints to rounding: 1e-14 rad on the PUMA,
+        up to 1e-10 rad at the nonzero-residual minimum of a noisy fit and 1e-9 rad along a
+        7-joint arm's self-motion, the end pose within 1e-11 mm). A cold solve's start search
+        stays eager. With a ``posture`` (and for the warm starts of an arm of more than 6
+        joints, which seek the solution nearest ``initial``) the first start's two solves are a
+        graph of their own, compiled by this call if ``posture`` (None: for arms of more than
+        6 joints), else at the first posture solve. Traced solves, larger batches and models
+        with context inputs are eager.
 
-        Compiles now, for batch sizes 1, 2, 4, ... up to ``max_batch`` (other sizes are padded
-        to the next), so that no solve pays it later: 25-50 s per size on a 2-core CPU the
-        first time (4-5 min for a 7-joint arm, with its posture graph), a few seconds once
-        torch's compile cache on disk holds it. The model's tensors are the graph's inputs:
-        :meth:`update` and ``load_state_dict`` need no new graph; ``.to()`` another dtype or
-        device, or a changed setting, compiles one at the next small solve (call this again to
-        pay that at once). If compilation fails (no C++ compiler, a backend without support),
-        a ``RuntimeWarning`` says so and the model solves eagerly. ``max_batch=0`` turns the
-        compiled solve off. It is a property of this object, not saved with the model.
-
-        Models with context inputs solve eagerly (each context value is a model of its own).
-
-        Then it times batch-1 solves of 8 targets compiled and eager, cold, warm-started and
-        (with ``posture``) toward a posture: where the compiled ones are not faster on this
-        model and machine, a ``RuntimeWarning`` gives both times and those solves stay eager
-        (``keep_slower=True`` skips the timing and keeps the compiled path for every mode).
+        Compiles now, for batch sizes 1, 2, 4, ... up to ``max_batch`` (others are padded to
+        the next): 25-50 s per size on a 2-core CPU the first time (4-5 min for a 7-joint arm,
+        with its posture graph), seconds once torch's compile cache on disk holds it. The
+        model's tensors are the graph's inputs: :meth:`update` and ``load_state_dict`` need no
+        new graph; ``.to()`` another dtype or device, or a changed setting, compiles one at
+        the next small solve. If compilation fails (no C++ compiler, a backend without
+        support), a ``RuntimeWarning`` says so and the model solves eagerly. ``max_batch=0``
+        turns it off. It is a property of this object, not saved with the model. Then it times
+        batch-1 solves of 8 targets compiled and eager, per mode: where the compiled ones are
+        not faster on this model and machine, a ``RuntimeWarning`` gives both times and those
+        solves stay eager (``keep_slower=True`` skips the timing and keeps the graphs).
 
         Returns:
             ``self``.
@@ -454,19 +408,11 @@ class LearnedIK(nn.Module):
                 "value is a model of its own); max_batch must be 0"
             )
         self._compiled = CompiledSolve(max_batch, iterations) if max_batch else None
-        middle = self.joint_ranges.mean(-1)
-        target = self.forward_frames(middle)
-        # A cold solve compiles the graph warm starts use too (the damping is an input), and
-        # a posture solve the posture graph.
-        postures = [None, middle] if (self.dof > 6 if posture is None else posture) else [None]
-        for size in self._compiled.sizes if self._compiled else []:
-            for preferred in postures:  # the largest size is reached by padding max_batch
-                batch = target.expand(min(size, max_batch), 4, 4).contiguous()
-                self.solve(batch, posture=preferred)
-                if self._compiled is None:  # compiling failed (warned)
-                    return self
-        if self._compiled is not None and not keep_slower:  # where it does not pay off, say so
-            self._compiled.keep_faster(timed_solves(self, postures[-1] is not None), TIMED)
+        if self._compiled is not None:
+            self._compiled.warm_up(
+                self.solve, self.forward_frames, self.joint_ranges,
+                self.dof > 6 if posture is None else posture, keep_slower,
+            )  # fmt: skip
         return self
 
     # ------------------------------------------------------------------ measuring
@@ -490,13 +436,11 @@ class LearnedIK(nn.Module):
         *,
         context: float | Tensor | None = None,
     ) -> Validation:
-        """How far the learned model is from the arm, on held-out movements.
-
-        The movements may be any joint values inside the learned ranges (not a grid): hold out
-        some of a log, or move the arm to random poses. On a coarse model of the PUMA's
-        enlarged workspace (64 movements) the mean this reports from 300 random movements is
-        within a factor 1.5 of the true mean IK error on random targets, so it answers what
-        ``converged`` cannot: how good the model is.
+        """How far the learned model is from the arm, on held-out movements: any joint values
+        inside the learned ranges (hold out some of a log, or move the arm to random poses).
+        On a coarse model of the PUMA (64 movements, enlarged workspace) its mean from 300
+        random movements is within a factor 1.5 of the true mean IK error: it answers what
+        ``converged`` cannot, how good the model is.
 
         Args:
             joints: ``(M, n)`` joint values of the movements.
@@ -511,12 +455,12 @@ class LearnedIK(nn.Module):
             ``orientation_deg (M,)`` of the model's end frame against ``F``, and their
             statistics.
         """
-        joints, F, F_I, values = checked_movements(self, joints, end_poses, mid_poses, context)
+        joints, F, F_I, values = self._movements(joints, end_poses, mid_poses, context)
         position_mm, orientation_deg = frame_errors(self.relation.end_frames(joints, values), F)
         parts = []
         if F_I is not None:
             frames = self.relation.part_frames(joints, values)
-            measured = part_outputs(self, F, F_I)
+            measured = part_outputs(self.right, F, F_I)
             parts = [frame_errors(a, b) for a, b in zip(frames, measured, strict=True)]
         return Validation(position_mm, orientation_deg, parts)
 
@@ -537,8 +481,9 @@ class LearnedIK(nn.Module):
         information down first, so a model follows an arm that drifts; ``forget=0.0`` keeps
         only the new movements. The basis, ranges and settings stay as fitted. A model
         learned from the end frame alone refits its chain to the new movements and its old
-        information (:func:`~torch_psom.ik.latent.update_end_frames`: the union's fit to first
-        order in the change), then its virtual robots to the chain.
+        information (:func:`~torch_psom.ik.end_frames.update_end_frames`: the union's fit to
+        first order in the change), then its virtual robots to the chain. The new state is
+        computed whole first: an update that raises leaves the model as it was.
 
         Args:
             joints: ``(M, n)`` joint values, inside the learned ranges.
@@ -550,18 +495,48 @@ class LearnedIK(nn.Module):
             forget: in ``[0, 1]``.
 
         Raises:
-            ValueError: a model without factors (more than
-                :data:`~torch_psom.fit.MAX_FACTOR` basis functions, or built by hand), joints
-                outside the ranges, or bad shapes and frames.
+            ValueError: a model without factors (more than :data:`~torch_psom.fit.MAX_FACTOR`
+                functions, or built by hand), joints outside the ranges, bad shapes and frames.
         """
         if not (isinstance(forget, (int, float)) and 0.0 <= forget <= 1.0):
             raise ValueError(f"forget: expected a number in [0, 1], got {forget!r}")
-        joints, F, F_I, values = checked_movements(self, joints, end_poses, mid_poses, context)
+        joints, F, F_I, values = self._movements(joints, end_poses, mid_poses, context)
+        relation = self.relation
         if self.chain is not None:
-            update_end_frames(self, joints, F, values, float(forget))
+            ranges = self.context_ranges if self.contexts else None
+            update = update_end_frames(
+                relation, self.reports, self.chain, self.joint_types, ranges, joints, F, values,
+                float(forget),
+            )  # fmt: skip
         else:
-            update_parts(self, joints, F, F_I, values, float(forget))
+            update = update_parts(
+                relation, self.factors, self.reports, joints, part_outputs(self.right, F, F_I),
+                values, float(forget),
+            )  # fmt: skip
+        self._take(update)
         return self
+
+    def _movements(
+        self,
+        joints: Tensor,
+        end_poses: Tensor,
+        mid_poses: Tensor | None,
+        context: float | Tensor | None,
+    ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+        """:func:`~torch_psom.ik.fitting.checked_movements` of this model."""
+        return checked_movements(
+            joints, end_poses, mid_poses, context, ref=self.psoms[0].weights,
+            ranges=self.joint_ranges, context_ranges=self.context_ranges,
+            cuts=len(self.psoms) - 1 if self.right else 0, latent=self.chain is not None,
+        )  # fmt: skip
+
+    def _take(self, update: Update) -> None:
+        """Assign an update's new state, computed whole before (nothing here can fail)."""
+        for j, (psom, weights) in enumerate(zip(self.psoms, update.weights, strict=True)):
+            psom.assign(weights)
+            setattr(self, f"factor_{j}", update.factors[j])
+        self.reports = list(update.reports)
+        self.chain = update.chain
 
     # ------------------------------------------------------------------ state and files
     def get_extra_state(self) -> dict[str, Any]:
@@ -604,7 +579,8 @@ class LearnedIK(nn.Module):
         alone, as plain tensors and numbers that
         ``torch.load(weights_only=True)`` reads. A crash mid-save leaves any previous model
         there intact."""
-        return io.write(path, type(self).__name__, saved.body(self))
+        state = saved.body(self.psoms, self.factors, self.get_extra_state(), self.chain)
+        return io.write(path, type(self).__name__, state)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> Self:
@@ -618,7 +594,7 @@ class LearnedIK(nn.Module):
         """
         version, body = io.read(path, cls.__name__, "cpu")
         try:
-            model = saved.parse(cls, version, body)
+            model = cls.from_parts(saved.parse(version, body))
         except (KeyError, TypeError, ValueError, AttributeError) as error:
             raise ValueError(f"path: {str(path)!r} holds an inconsistent model: {error}") from None
         return model.to(map_location)

@@ -14,8 +14,8 @@ from typing_extensions import Self, Unpack
 from torch_psom._checks import check_cuts, check_like
 from torch_psom.fit import FitReport, Undetermined
 from torch_psom.ik.chain import LatentChain
+from torch_psom.ik.end_frames import fit_end_frames
 from torch_psom.ik.fitting import FitAndSettings, check_measurements, fit_model
-from torch_psom.ik.latent import fit_end_frames
 from torch_psom.ik.learned import LearnedIK
 from torch_psom.ik.relation import virtual_outputs
 from torch_psom.ik.settings import Settings
@@ -109,9 +109,9 @@ class ClassicIK(LearnedIK):
         joints, frames = check_measurements(joints, {"end_poses": end_poses})
         n = joints.shape[1]
         try:
-            return fit_model(
-                cls, joints, [frames["end_poses"]], [slice(0, n)], ranges, joint_types,
-                context, options,
+            parts = fit_model(
+                joints, [frames["end_poses"]], [slice(0, n)], ranges, joint_types, context,
+                options,
             )  # fmt: skip
         except Undetermined as error:
             raise Undetermined(
@@ -119,6 +119,7 @@ class ClassicIK(LearnedIK):
                 "the arm as a chain of its joints: learn from the end frame alone with "
                 "CompositeIK.fit(joints, end_poses)"
             ) from None
+        return cls.from_parts(parts)
 
 
 class CompositeIK(LearnedIK):
@@ -206,7 +207,7 @@ class CompositeIK(LearnedIK):
         and, where a sensor sees the cut points, ``F_I`` measured in each.
 
         With ``F_I`` each virtual robot is fitted to its measured output. Without it
-        (:mod:`torch_psom.ik.latent`) the cut frames are latent: the end frame is learned as a
+        (:mod:`torch_psom.ik.end_frames`) the cut frames are latent: the end frame is learned as a
         product of factors, one per joint (or per group of joints between ``cuts``), by
         alternating least squares and a Levenberg-Marquardt polish; a factor per joint of the
         default basis is a rigid chain (a twist per joint), exact for a rigid arm from a few
@@ -256,8 +257,10 @@ class CompositeIK(LearnedIK):
             joints, frames = check_measurements(joints, {"end_poses": end_poses})
             n = joints.shape[1]
             groups = None if k is None and cuts is None else check_cuts(k, cuts, n)
-            return fit_end_frames(
-                cls, joints, frames["end_poses"], groups, ranges, joint_types, context, options
+            return cls.from_parts(
+                fit_end_frames(
+                    joints, frames["end_poses"], groups, ranges, joint_types, context, options
+                )
             )
         joints, frames = check_measurements(
             joints, {"end_poses": end_poses, "mid_poses": mid_poses}
@@ -272,6 +275,7 @@ class CompositeIK(LearnedIK):
                 f"mid_poses: expected one frame per cut ({len(chosen)}), got {F_I.shape[1]}"
             )
         columns = [slice(a, b) for a, b in itertools.pairwise([0, *chosen, n])]
-        return fit_model(
-            cls, joints, virtual_outputs(F, F_I), columns, ranges, joint_types, context, options
+        outputs = virtual_outputs(F, F_I)
+        return cls.from_parts(
+            fit_model(joints, outputs, columns, ranges, joint_types, context, options)
         )

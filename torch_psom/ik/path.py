@@ -11,8 +11,8 @@ steps follow the branch the arm is on; a step still larger is what the arm must 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
@@ -21,8 +21,10 @@ from torch_psom._checks import check_like, check_tensor
 from torch_psom.ik.results import IKResult
 from torch_psom.pose import interpolate_frames
 
-if TYPE_CHECKING:
-    from torch_psom.ik.learned import LearnedIK
+# The model's solve and its learned forward kinematics, as the methods of
+# :class:`~torch_psom.ik.learned.LearnedIK` take them.
+Solve = Callable[..., IKResult]
+Frames = Callable[[Tensor, "float | Tensor | None"], Tensor]
 
 # A step too large is solved again through 2, 4, ... up to this many targets between.
 MAX_SUBSTEPS = 16
@@ -47,16 +49,19 @@ class PathResult:
 
 
 def solve_path(
-    model: LearnedIK,
+    solve: Solve,
+    forward_frames: Frames,
     targets: Tensor,
     initial: Tensor,
     max_step: float,
     context: float | Tensor | None,
+    dof: int,
 ) -> PathResult:
-    """Solve ``targets (T, 4, 4)`` in order from ``initial (n,)``, each from the last answer
-    (see :meth:`~torch_psom.ik.learned.LearnedIK.solve_path`)."""
+    """Solve ``targets (T, 4, 4)`` in order from ``initial (n,)`` (``n = dof``), each from the
+    last answer with the model's ``solve``, the targets between two poses from its
+    ``forward_frames`` (see :meth:`~torch_psom.ik.learned.LearnedIK.solve_path`)."""
     check_tensor("targets", targets, (None, 4, 4))
-    check_tensor("initial", initial, (model.dof,))
+    check_tensor("initial", initial, (dof,))
     check_like("initial", initial, targets, "targets")
     if isinstance(max_step, bool) or not isinstance(max_step, (int, float)) or not max_step > 0:
         raise ValueError(f"max_step: expected a positive number, got {max_step!r}")
@@ -68,11 +73,11 @@ def solve_path(
     x = initial
     for i, target in enumerate(targets):
         value = context[i] if per_target else context  # type: ignore[index]
-        answer = model.solve(target[None], initial=x[None], context=value)
+        answer = solve(target[None], initial=x[None], context=value)
         step = _step(answer, x)
         count = 2
         while step > max_step and count <= MAX_SUBSTEPS:
-            through = _through(model, x, target, count, value)
+            through = _through(solve, forward_frames, x, target, count, value)
             if through is not None and _step(through, x) < step:
                 answer, step = through, _step(through, x)
             count *= 2
@@ -89,16 +94,21 @@ def _step(answer: IKResult, x: Tensor) -> float:
 
 
 def _through(
-    model: LearnedIK, x: Tensor, target: Tensor, count: int, context: float | Tensor | None
+    solve: Solve,
+    forward_frames: Frames,
+    x: Tensor,
+    target: Tensor,
+    count: int,
+    context: float | Tensor | None,
 ) -> IKResult | None:
     """``target`` solved from ``x (n,)`` through ``count - 1`` targets between the model's
     pose at ``x`` and it, each from the last: the last answer (a batch of one), or None where
     a sub-step was not reached."""
-    here = model.forward_frames(x, context)
+    here = forward_frames(x, context)
     fractions = torch.arange(1, count + 1, dtype=target.dtype, device=target.device) / count
     answer = None
     for sub in interpolate_frames(here, target, fractions):
-        answer = model.solve(sub[None], initial=x[None], context=context)
+        answer = solve(sub[None], initial=x[None], context=context)
         if not bool(answer.converged[0]):
             return None
         x = answer.joints[0]

@@ -13,31 +13,37 @@ version 1 held per PSOM its Lagrange nodes, reference vectors (pose, then the jo
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, TypeVar
+from collections.abc import Sequence
+from typing import Any
 
+from torch import Tensor
+
+from torch_psom._checks import check_joint_types
 from torch_psom.basis import basis_from_config
 from torch_psom.fit import FitReport
 from torch_psom.ik.chain import LatentChain
-from torch_psom.ik.settings import Settings
+from torch_psom.ik.fitting import ModelParts
+from torch_psom.ik.settings import Settings, check_settings
 from torch_psom.pose import POSE_DIM
 from torch_psom.psom import PSOM
 
-if TYPE_CHECKING:
-    from torch_psom.ik.learned import LearnedIK
 
-Model = TypeVar("Model", bound="LearnedIK")
-
-
-def body(model: LearnedIK) -> dict[str, Any]:
-    """What :func:`torch_psom.io.write` saves of ``model``: plain tensors (on the CPU), numbers
-    and strings."""
+def body(
+    psoms: Sequence[PSOM],
+    factors: Sequence[Tensor],
+    state: dict[str, Any],
+    chain: LatentChain | None,
+) -> dict[str, Any]:
+    """What :func:`torch_psom.io.write` saves of a model of ``psoms``, their ``factors``, its
+    ``state`` (:meth:`~torch_psom.ik.learned.LearnedIK.get_extra_state`) and ``chain``: plain
+    tensors (on the CPU), numbers and strings."""
     return {
         "psoms": [
             {**_psom_body(p), "factor": factor.detach().cpu()}
-            for p, factor in zip(model.psoms, model.factors, strict=True)
+            for p, factor in zip(psoms, factors, strict=True)
         ],
-        "state": model.get_extra_state(),
-        "chain": None if model.chain is None else _chain_body(model.chain),
+        "state": state,
+        "chain": None if chain is None else _chain_body(chain),
     }
 
 
@@ -73,8 +79,8 @@ def _chain_of(body: dict[str, Any]) -> LatentChain:
     )
 
 
-def parse(cls: type[Model], version: int, saved: dict[str, Any]) -> Model:
-    """The model of class ``cls`` that ``saved`` (the body of a file of format ``version``)
+def parse(version: int, saved: dict[str, Any]) -> ModelParts:
+    """The parts of the model that ``saved`` (the body of a file of format ``version``)
     holds, on the CPU.
 
     Raises:
@@ -82,15 +88,18 @@ def parse(cls: type[Model], version: int, saved: dict[str, Any]) -> Model:
     """
     if version == 1:  # Lagrange nodes; reference vectors (pose, then the joints)
         psoms = [PSOM(p["nodes"], p["weights"][..., :POSE_DIM], p["local"]) for p in saved["psoms"]]
-        return cls.from_psoms(psoms, **saved["settings"])
+        types = check_joint_types(None, sum(p.dim for p in psoms))
+        return ModelParts(psoms, [], None, types, 0, check_settings(saved["settings"]))
     state = saved["state"]
     chain = saved.get("chain")  # versions 2 and 3 have none
-    return cls.from_psoms(
-        [_psom_of(p) for p in saved["psoms"]],
-        reports=[FitReport.from_dict(r) for r in state["reports"]] or None,
-        factors=[p["factor"] for p in saved["psoms"]],
-        joint_types=state["joint_types"],
-        contexts=int(state.get("contexts", 0)),
-        chain=None if chain is None else _chain_of(chain),
-        **{k: state[k] for k in Settings.__annotations__ if k in state},  # older: fewer
+    contexts = int(state.get("contexts", 0))
+    psoms = [_psom_of(p) for p in saved["psoms"]]
+    return ModelParts(
+        psoms,
+        [FitReport.from_dict(r) for r in state["reports"]],
+        [p["factor"] for p in saved["psoms"]],
+        check_joint_types(state["joint_types"], sum(p.dim - contexts for p in psoms)),
+        contexts,
+        check_settings({k: state[k] for k in Settings.__annotations__ if k in state}),
+        None if chain is None else _chain_of(chain),
     )

@@ -1,4 +1,4 @@
-"""Learning from the end frame alone: the frames between the virtual robots are latent.
+"""Fitting a chain to end frames: tensors in, a chain out (no models, no reports).
 
 The end frame of a serial arm is a product of factors, one per group of joints,
 
@@ -18,29 +18,24 @@ relaxed factors give its start (each twist is ``dF/dtheta_i F^-1`` at the ranges
 Levenberg-Marquardt polish over the twists and the home frame holds it to a rigid motion per
 joint, which a log of tasks cannot pull away from.
 
-What the log determines is judged by :func:`~torch_psom.coverage.coverage`: the fit refuses a
-log that leaves a direction of the chain undetermined, and warns of one whose errors grow far
-beyond the movements, naming the joints and where movements would add most.
+What the log determines is judged (:func:`~torch_psom.ik.judgement.judge_chain`), and the
+movements that disagree with the rest far beyond the noise are left out
+(:func:`~torch_psom.fit.screen`). An update (:func:`refit_chain`) fits a copy of a chain to new
+movements and its old information.
 """
 
 from __future__ import annotations
 
-import itertools
+import copy
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, TypeVar
 
 import torch
 from torch import Tensor
 
 from torch_psom.basis import nodes
-from torch_psom.fit import (
-    FitReport,
-    basis_of,
-    triangular_factor,
-)
-from torch_psom.grid import grid_points, paired_points
+from torch_psom.fit import FarRow, basis_of, farthest_row, screen, triangular_factor
 from torch_psom.ik.chain import (
     Factors,
     LatentChain,
@@ -49,15 +44,10 @@ from torch_psom.ik.chain import (
     homogeneous,
     products,
 )
-from torch_psom.ik.fitting import FitOptions, fit_parts, part_axes, prepare_fit, slice_option
-from torch_psom.ik.judgement import far_movements, judge_chain, rows_of
-from torch_psom.ik.relation import part_inputs, virtual_outputs
-from torch_psom.ik.threads import running_on, threads_for
-from torch_psom.pose import (
-    frame_to_vector,
-    invert_frames,
-    rotation_matrix,
-)
+from torch_psom.ik.fitting import Options, part_axes
+from torch_psom.ik.judgement import judge_chain, rows_of
+from torch_psom.ik.relation import part_inputs
+from torch_psom.pose import invert_frames, rotation_matrix
 from torch_psom.psom import PSOM
 from torch_psom.solve import (
     LMResult,
@@ -66,11 +56,6 @@ from torch_psom.solve import (
     levenberg_marquardt,
     rounding_floor,
 )
-
-if TYPE_CHECKING:
-    from torch_psom.ik.learned import LearnedIK
-
-Model = TypeVar("Model", bound="LearnedIK")
 
 # Starts of the alternating least squares (the first: every joint turning about z with no
 # frame between; the others: random frames between), their sweeps, and how many of the best
@@ -84,6 +69,9 @@ ITERATIONS = 200
 SLOW = 1e-4
 # Points of the learned ranges the coverage is judged at.
 _RANGE_SAMPLES = 2048
+
+# The log of a chain fit: joints (M, n), context (M, p) or None, end frames (M, 4, 4).
+Log = tuple[Tensor, Tensor | None, Tensor]
 
 
 def _solve_normal(JtJ: Tensor, Jty: Tensor, ridge: float) -> Tensor:
@@ -123,7 +111,7 @@ def _rigid_start(
     return W.reshape(-1, 3, 4)
 
 
-@dataclass
+@dataclass(frozen=True)
 class ChainFit:
     """How a chain was fitted to end frames.
 
@@ -134,9 +122,10 @@ class ChainFit:
         position_mm, orientation_deg: RMS position and orientation residual at the movements.
         iterations: alternating sweeps and solver iterations spent.
         converged: the last solver stopped on a tolerance (not its iteration limit).
-        amplification: :attr:`~torch_psom.coverage.Coverage.amplification` of the log.
+        amplification: :attr:`~torch_psom.fit.Coverage.amplification` of the log.
         judgement: what the log leaves poorly determined (empty where nothing).
-        unknowns, equations: the chain's parameters beyond its gauge, and the numbers the
+        unknowns, equations: the chain's parameters beyond its gauge
+            (:attr:`~torch_psom.ik.chain.LatentChain.unknowns`), and the numbers the
             movements give (12 per frame).
         outliers, outlier_residuals: the movements that disagreed with the rest far beyond
             the noise, and their residuals when found (mm).
@@ -152,8 +141,8 @@ class ChainFit:
     judgement: str
     unknowns: int
     equations: int
-    outliers: list[int]
-    outlier_residuals: list[float]
+    outliers: tuple[int, ...]
+    outlier_residuals: tuple[float, ...]
 
 
 def _factor_psoms(
@@ -162,7 +151,7 @@ def _factor_psoms(
     types: Sequence[str],
     ranges: Tensor,
     context: Tensor | None,
-    options: Mapping[str, Any],
+    options: Options,
 ) -> tuple[list[PSOM], list[str]]:
     """A factor PSOM (12 outputs, zero coefficients) per group of joints, on the basis the
     options ask (``fourier`` degree 1 by default), and their labels."""
@@ -172,11 +161,7 @@ def _factor_psoms(
         bases, label = basis_of(
             part_axes(ranges, types, g, context),
             part_inputs(joints, g, context),
-            basis=options.get("basis"),
-            degree=slice_option("degree", options.get("degree"), g, n),
-            context_degree=options.get("context_degree"),
-            nodes_=slice_option("nodes", options.get("nodes"), g, n),
-            local=options.get("local"),
+            options.basis.part(g, n),
         )
         psoms.append(PSOM(bases, joints.new_zeros(*[b.size for b in bases], 12)))
         labels.append(label)
@@ -272,7 +257,7 @@ def _solve(
     )  # fmt: skip
 
 
-def _range_sample(ranges: Tensor, context_ranges: Tensor | None) -> tuple[Tensor, Tensor | None]:
+def range_sample(ranges: Tensor, context_ranges: Tensor | None) -> tuple[Tensor, Tensor | None]:
     """Joints ``(S, n)`` (and context values ``(S, p)``) spread uniformly over the learned
     ranges ``(n, 2)`` (and ``(p, 2)``), from a fixed seed: where the coverage is judged."""
     generator = torch.Generator().manual_seed(1)
@@ -292,19 +277,18 @@ def fit_chain(
     types: Sequence[str],
     ranges: Tensor,
     context: Tensor | None,
-    options: Mapping[str, Any],
+    options: Options,
     position_weight: float,
 ) -> tuple[LatentChain, ChainFit]:
     """Fit ``F (M, 4, 4) = M_1 ... M_f`` at ``joints (M, n)`` (and ``context (M, p)``), a
     factor per group of joints; a rigid chain where every group is one joint of the default
-    degree-1 basis without context or ridge.
+    degree-1 basis without context or ridge. Returns the chain and how it was fitted.
 
     Raises:
         ValueError: fewer movements than the factors' unknowns need (the number needed named),
             or a log that leaves a direction of the chain undetermined (the joints named).
     """
-    M, n = joints.shape
-    ridge = float(options.get("ridge", 0.0))
+    M = joints.shape[0]
     psoms, labels = _factor_psoms(joints, groups, types, ranges, context, options)
     unknowns = 12 * sum(p.size for p in psoms) - 12 * (len(psoms) - 1)
     if 12 * M < unknowns:
@@ -325,7 +309,7 @@ def fit_chain(
     for _ in range(SWEEPS):  # alternating least squares, every start at once
         for j in range(len(W)):
             JtJ, Jty = factors.normal_equations(j, W, F)
-            W[j] = _solve_normal(JtJ, Jty, ridge).reshape(W[j].shape)
+            W[j] = _solve_normal(JtJ, Jty, options.ridge).reshape(W[j].shape)
     x = torch.cat([w.flatten(1) for w in W], -1)
     cost = compress(factors.chunks(x, F))[0].square().sum(-1)
     result = _solve(
@@ -337,7 +321,7 @@ def fit_chain(
     context_ranges = (
         None if context is None else torch.stack([context.amin(0), context.amax(0)], -1)
     )
-    sample, sample_context = _range_sample(ranges, context_ranges)
+    sample, sample_context = range_sample(ranges, context_ranges)
     W = _rigidify([w[0] for w in factors.split(result.x[best : best + 1])], [
         p.design(part_inputs(sample, g, sample_context)) for p, g in zip(psoms, groups, strict=True)
     ])  # fmt: skip
@@ -346,51 +330,141 @@ def fit_chain(
     rigid = (
         all(g.stop - g.start == 1 for g in groups)
         and context is None
-        and ridge == 0.0
-        and options.get("basis") in (None, "fourier")
-        and options.get("degree") in (None, 1)
+        and options.ridge == 0.0
+        and options.basis.degree_one
     )
     empty = joints.new_zeros(0, 0)
     if rigid:
         twists, home = _to_rigid(psoms, centre)
         chain = LatentChain("rigid", groups, 0, position_weight, empty, twists=twists, home=home,
                             centre=centre)  # fmt: skip
-        unknowns = 6 * n + 6
     else:
         chain = LatentChain("factors", groups, 0 if context is None else context.shape[1],
                             position_weight, empty, factors=psoms)  # fmt: skip
-
+    log = (joints, context, F)
     solved: list[LMResult] = []
 
-    def polish(rows: Tensor) -> Tensor:
-        """The chain polished on the movements ``rows``, in place: its parameters."""
-        chosen = rows_of(rows, joints, context, F)
-        solved.append(_solve(lambda v, index: chain.residual(v, *chosen), chain.flat()[None],
+    def polish(rows: Tensor, previous: Tensor | None) -> Tensor:
+        """The chain's parameters polished on the movements ``rows``, from ``previous`` (the
+        relaxed factors' where None; a chain of factors is fitted already)."""
+        if previous is None and not rigid:
+            return chain.flat()
+        chosen = rows_of(rows, *log)
+        start = chain.flat() if previous is None else previous
+        solved.append(_solve(lambda v, index: chain.residual(v, *chosen), start[None],
                              _floor(chosen[2], weights)))  # fmt: skip
-        chain.assign(solved[-1].x[0])
-        return chain.flat()
+        return solved[-1].x[0]
 
     def information(x: Tensor, rows: Tensor) -> Tensor:
-        r, J = chain.residual(x[None], *rows_of(rows, joints, context, F))
+        r, J = chain.residual(x[None], *rows_of(rows, *log))
         return torch.cat([J[0], r[0, :, None]], -1)
 
-    everyone = torch.arange(M, device=joints.device)
-    x = polish(everyone) if rigid else chain.flat()
-    x, rows, named = far_movements(
-        chain, x, (joints, context, F), options.get("outliers", "drop"), polish, information
-    )
+    x, rows, named = _screened(chain, log, options.outliers, polish, information)
     if solved:  # the polished chain's: its last solve is the fit it keeps
         iterations += sum(int(r.iterations[0]) for r in solved)
         status = int(solved[-1].status[0])
-    kept = rows_of(rows, joints, context, F)
+    kept = rows_of(rows, *log)
     held = information(x, rows)
     count = rows.shape[0]
     judged = judge_chain(chain, x, held, count, *kept, sample, sample_context, types)
     chain.assign(x, held)
     return chain, ChainFit(
-        chain.kind, *judged[:3], iterations, _converged(status), *judged[3:], unknowns,
-        (6 if rigid else 12) * count, [i for i, _ in named], [mm for _, mm in named],
+        chain.kind, *judged[:3], iterations, _converged(status), *judged[3:], chain.unknowns,
+        (6 if rigid else 12) * count, tuple(i for i, _ in named), tuple(mm for _, mm in named),
     )  # fmt: skip
+
+
+def refit_chain(
+    chain: LatentChain,
+    joints: Tensor,
+    F: Tensor,
+    context: Tensor | None,
+    forget: float,
+    held: float,
+    types: Sequence[str],
+    ranges: Tensor,
+    context_ranges: Tensor | None,
+) -> tuple[LatentChain, ChainFit]:
+    """A copy of ``chain`` refitted to movements ``joints (M, n)``, ``F (M, 4, 4)``
+    (``context (M, p)``) and its old information (the triangular factor of the old fit's
+    ``[J r]``, of ``held`` movements, scaled by ``forget``: for ``forget=1`` the union's fit
+    to first order in the change), judged as a fit is over the learned ``ranges (n, 2)`` (and
+    ``context_ranges (p, 2)``); the new movements that disagree with the rest far beyond the
+    noise left out. ``chain`` is not changed.
+
+    Raises:
+        ValueError: what the old information (scaled by ``forget``) and the new movements
+            leave undetermined (for ``forget=0``, the new movements alone), named."""
+    x0 = chain.flat()
+    P = x0.shape[0]
+    old = chain.information
+    root = forget**0.5
+    prior_J = root * old[:, :P]  # (P + 1, P): R over a zero row
+    prior_r = root * old[:, P]  # z; rho
+    log = (joints, context, F)
+
+    def residual(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
+        """The old information's and the movements ``rows``' residual, compressed."""
+        r, J = chain.residual(x, *rows_of(rows, *log))
+        moved = prior_r + (x - x0) @ prior_J.mT  # (b, P + 1)
+        rows_J = torch.cat([prior_J.expand(x.shape[0], -1, -1), J], 1)
+        factor = triangular_factor(rows_J, torch.cat([moved, r], 1)[..., None])
+        return factor[..., -1], factor[..., :-1]
+
+    weights = column_weights(chain.position_weight, joints)
+    solved: list[LMResult] = []
+
+    def refit(rows: Tensor, previous: Tensor | None) -> Tensor:
+        """The parameters fitted to the old information and the movements ``rows``."""
+        solved.append(_solve(lambda v, i: residual(v, rows), x0[None], _floor(F[rows], weights)))
+        return solved[-1].x[0]
+
+    def information(x: Tensor, rows: Tensor) -> Tensor:
+        r, J = residual(x[None], rows)
+        return torch.cat([J[0], r[0, :, None]], -1)
+
+    x, rows, named = _screened(chain, log, "drop", refit, information)
+    combined = information(x, rows)
+    count = forget * held + rows.shape[0]
+    sample, sample_context = range_sample(ranges, context_ranges)
+    hint = (
+        f"; with forget={forget:g} the old movements weigh {forget:g} times these: lower "
+        "forget to follow an arm that changed"
+        if forget > 0
+        else ""
+    )
+    judged = judge_chain(
+        chain, x, combined, count, *rows_of(rows, *log), sample, sample_context, types, hint
+    )
+    updated = copy.deepcopy(chain)
+    updated.assign(x, combined)
+    result = solved[-1]
+    return updated, ChainFit(
+        chain.kind, *judged[:3], int(result.iterations[0]), _converged(int(result.status[0])),
+        *judged[3:], chain.unknowns, (6 if chain.kind == "rigid" else 12) * int(count),
+        tuple(i for i, _ in named), tuple(mm for _, mm in named),
+    )  # fmt: skip
+
+
+def _screened(
+    chain: LatentChain,
+    log: Log,
+    mode: str,
+    fit: Callable[[Tensor, Tensor | None], Tensor],
+    information: Callable[[Tensor, Tensor], Tensor],
+) -> tuple[Tensor, Tensor, list[tuple[int, float]]]:
+    """The chain's parameters ``fit(rows, previous)`` on the movements of ``log`` that agree
+    with the rest (:func:`~torch_psom.fit.screen`): each movement judged by its residual and
+    its leverage under ``information(x, rows)`` (the factor of ``[J r]``). Returns the
+    parameters, the rows kept and the movements named (index, residual in mm)."""
+
+    def farthest(x: Tensor, rows: Tensor) -> FarRow | None:
+        chosen = rows_of(rows, *log)
+        residuals, leverage = chain.movements(x, *chosen, information(x, rows))
+        # Its translation entries (3, 7, 11 of the 12), weighted as the fit weighs metres.
+        return farthest_row(residuals, leverage, slice(3, None, 4), chain.position_weight**-0.5)
+
+    return screen(log[0].shape[0], fit, farthest, mode, log[0].device)
 
 
 def _floor(F: Tensor, weights: Tensor) -> Tensor:
@@ -402,195 +476,3 @@ def _floor(F: Tensor, weights: Tensor) -> Tensor:
 def _converged(status: int) -> bool:
     """The solver stopped on a tolerance (cost, gradient or step), not its iteration limit."""
     return Status.COST <= status <= Status.STEP
-
-
-def _degree(chain: LatentChain) -> int:
-    """The highest degree along a joint of the chain's factors (1 for a rigid chain)."""
-    if chain.kind == "rigid":
-        return 1
-    degrees = [
-        getattr(b, "degree", b.size - 1)
-        for p, g in zip(chain.psoms, chain.columns, strict=True)
-        for b in p.axes[: g.stop - g.start]
-    ]
-    return max(degrees, default=1)
-
-
-def virtual_samples(
-    chain: LatentChain, cuts: Sequence[int], ranges: Tensor, context_ranges: Tensor | None
-) -> tuple[Tensor, Tensor | None, list[Tensor]]:
-    """Where the virtual robots of a split at ``cuts`` are fitted to a chain, and what they
-    output there: the paired grid of ``4 d + 1`` Chebyshev nodes per joint over the learned
-    ``ranges (n, 2)`` (``d`` the chain's degree: enough for a part's inverse), times 5 values
-    of each context input over ``context_ranges (p, 2)``; joints ``(S, n)``, context ``(S, p)``
-    or None, and each virtual robot's output ``(S, 4, 4)``. The latent cut point on each cut
-    link is put where it moves least as seen from both sides (near the joints between the
-    virtual robots, where a sensor on the link would be): that keeps both robots' stored
-    poses compact."""
-    q = 4 * _degree(chain) + 1
-    axes = [nodes(float(lo), float(hi), q, dtype=ranges.dtype, device=ranges.device)
-            for lo, hi in ranges.tolist()]  # fmt: skip
-    joints = paired_points(axes, (0, *cuts, ranges.shape[0]))
-    context = None
-    if context_ranges is not None:
-        values = grid_points([
-            nodes(float(lo), float(hi), 5, dtype=ranges.dtype, device=ranges.device)
-            for lo, hi in context_ranges.tolist()
-        ]).reshape(-1, context_ranges.shape[0])  # fmt: skip
-        rows = joints.shape[0]
-        joints, context = joints.repeat(values.shape[0], 1), values.repeat_interleave(rows, 0)
-    F = chain.frames(joints, context)
-    F_I = torch.stack([chain.cut_frames(joints, context, c) for c in cuts], 1)  # (S, c, 4, 4)
-    # min_p sum |R p + t - mean(R p + t)|^2 of the point F_I p seen from the base and the end.
-    views = torch.stack([F_I, invert_frames(F)[:, None] @ F_I])  # (2, S, c, 4, 4)
-    rotation, position = views[..., :3, :3], views[..., :3, 3]
-    A = (rotation - rotation.mean(1, keepdim=True)).transpose(0, 2).flatten(1, 3)  # (c, 6 S, 3)
-    b = (position.mean(1, keepdim=True) - position).transpose(0, 2).flatten(1, 3)  # (c, 6 S)
-    point = torch.eye(4, dtype=F.dtype, device=F.device).repeat(len(cuts), 1, 1)
-    point[:, :3, 3] = torch.linalg.lstsq(A, b[..., None]).solution[..., 0]
-    return joints, context, virtual_outputs(F, F_I @ point)
-
-
-def _reported(
-    reports: Sequence[FitReport], chain: LatentChain, fitted: ChainFit, count: float
-) -> None:
-    """Write the chain's fit into the virtual robots' reports."""
-    described = (
-        f"the end frames: a rigid chain of {len(chain.columns)} joints (product of exponentials)"
-        if chain.kind == "rigid"
-        else f"the end frames: a chain of {len(chain.columns)} factor(s)"
-    )
-    for report in reports:
-        report.source = described
-        report.movements = count
-        report.residual_rms = fitted.residual_rms
-        report.iterations = fitted.iterations
-        report.converged = fitted.converged
-        report.amplification = fitted.amplification
-        report.judgement = fitted.judgement
-        report.unknowns = fitted.unknowns
-        report.equations = fitted.equations
-        report.outliers = fitted.outliers
-        report.outlier_residuals = fitted.outlier_residuals
-
-
-def fit_end_frames(
-    cls: type[Model],
-    joints: Tensor,
-    F: Tensor,
-    cuts: Sequence[int] | None,
-    ranges: Tensor | Sequence[Sequence[float]] | None,
-    joint_types: Sequence[str] | None,
-    context: object,
-    options: Mapping[str, Any],
-) -> Model:
-    """A composite model learned from end frames ``F (M, 4, 4)`` alone: the chain
-    (:func:`fit_chain`, a factor per joint, or per group of joints between ``cuts``), then its
-    virtual robots, split at ``cuts`` (one cut in the middle if None), fitted to the chain's
-    own outputs (:func:`virtual_samples`; :func:`~torch_psom.ik.fitting.fit_parts`, which
-    chooses their basis: exact for a rigid chain)."""
-    n = joints.shape[1]
-    types, table, fit_options, settings, values = prepare_fit(
-        joints, [F], ranges, joint_types, context, options
-    )
-    groups = [slice(a, b) for a, b in itertools.pairwise([0, *(cuts or range(1, n)), n])]
-    weight = settings["position_weight"]
-    split = tuple(cuts) if cuts else (n // 2,)
-    spans = None if values is None else torch.stack([values.amin(0), values.amax(0)], -1)
-    columns = [slice(a, b) for a, b in itertools.pairwise((0, *split, n))]
-    with running_on(threads_for(joints.shape[0], settings["threads"])):
-        chain, fitted = fit_chain(joints, F, groups, types, table, values, fit_options, weight)
-        rows, row_context, outputs = virtual_samples(chain, split, table, spans)
-        psoms, reports, _ = fit_parts(  # the chain's own outputs: no movement to judge
-            rows, outputs, columns, table, types, weight, FitOptions(outliers="ignore"),
-            row_context,
-        )  # fmt: skip
-    _reported(reports, chain, fitted, float(joints.shape[0]))
-    return cls.from_psoms(
-        psoms, reports=reports, joint_types=types, chain=chain,
-        contexts=0 if values is None else values.shape[1], **settings,
-    )  # fmt: skip
-
-
-def update_end_frames(
-    model: LearnedIK,
-    joints: Tensor,
-    F: Tensor,
-    context: Tensor | None,
-    forget: float,
-) -> None:
-    """Fold movements ``joints (M, n)``, ``F (M, 4, 4)`` (``context (M, p)``) into a model
-    learned from end frames, in place, all or nothing: its chain refitted to the new movements
-    and its old information (the triangular factor of the old fit's ``[J r]``, scaled by
-    ``forget``: for ``forget=1`` the union's fit to first order in the change), judged as a
-    fit is, then the virtual robots refitted to the chain in their own bases.
-
-    Raises:
-        ValueError: what the old information (scaled by ``forget``) and the new movements
-            leave undetermined (for ``forget=0``, the new movements alone), named."""
-    assert model.chain is not None
-    chain = model.chain  # evaluated at trial parameters only: it changes at the end
-    x0 = chain.flat()
-    P = x0.shape[0]
-    old = chain.information
-    root = forget**0.5
-    prior_J = root * old[:, :P]  # (P + 1, P): R over a zero row
-    prior_r = root * old[:, P]  # z; rho
-
-    def residual(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
-        """The old information's and the movements ``rows``' residual, compressed."""
-        r, J = chain.residual(x, *rows_of(rows, joints, context, F))
-        moved = prior_r + (x - x0) @ prior_J.mT  # (b, P + 1)
-        rows_J = torch.cat([prior_J.expand(x.shape[0], -1, -1), J], 1)
-        factor = triangular_factor(rows_J, torch.cat([moved, r], 1)[..., None])
-        return factor[..., -1], factor[..., :-1]
-
-    weights = column_weights(chain.position_weight, joints)
-    solved: list[LMResult] = []
-
-    def refit(rows: Tensor) -> Tensor:
-        """The parameters fitted to the old information and the movements ``rows``."""
-        solved.append(_solve(lambda v, i: residual(v, rows), x0[None], _floor(F[rows], weights)))
-        return solved[-1].x[0]
-
-    def information(x: Tensor, rows: Tensor) -> Tensor:
-        r, J = residual(x[None], rows)
-        return torch.cat([J[0], r[0, :, None]], -1)
-
-    everyone = torch.arange(joints.shape[0], device=joints.device)
-    x, rows, named = far_movements(
-        chain, refit(everyone), (joints, context, F), "drop", refit, information
-    )
-    combined = information(x, rows)
-    reports = model.reports
-    count = forget * (reports[0].movements if reports else 0.0) + rows.shape[0]
-    ranges = model.joint_ranges
-    context_ranges = model.context_ranges if model.contexts else None
-    sample, sample_context = _range_sample(ranges, context_ranges)
-    hint = (
-        f"; with forget={forget:g} the old movements weigh {forget:g} times these: lower "
-        "forget to follow an arm that changed"
-        if forget > 0
-        else ""
-    )
-    judged = judge_chain(
-        chain, x, combined, count, *rows_of(rows, joints, context, F), sample, sample_context,
-        model.joint_types, hint,
-    )  # fmt: skip
-    chain.assign(x, combined)
-    cuts = [part.columns.stop for part in model.relation.parts[:-1]]
-    points, point_context, outputs = virtual_samples(chain, cuts, ranges, context_ranges)
-    for psom, part, out in zip(model.psoms, model.relation.parts, outputs, strict=True):
-        design = psom.design(part_inputs(points, part.columns, point_context))
-        fitted_weights = torch.linalg.lstsq(design, frame_to_vector(out)).solution
-        psom.assign(fitted_weights.reshape(psom.weights.shape))
-    result = solved[-1]
-    fitted = ChainFit(
-        chain.kind, *judged[:3], int(result.iterations[0]), _converged(int(result.status[0])),
-        *judged[3:], reports[0].unknowns if reports else P,
-        (6 if chain.kind == "rigid" else 12) * int(count), [i for i, _ in named],
-        [mm for _, mm in named],
-    )  # fmt: skip
-    _reported(reports, chain, fitted, count)
-    for report in reports:
-        report.updates += 1

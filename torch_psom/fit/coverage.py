@@ -23,16 +23,13 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-# An amplification above this is a direction the log does not determine (rounding decides it),
-# times 1/sqrt(eps) of the dtype: 7e5 in float64.
-_UNDETERMINED = 0.01
-# Eigenvalues of the range information below this fraction of its largest are a gauge.
-_GAUGE = 1e-10
+from torch_psom.fit.precision import GAUGE, undetermined_amplification
+
 # A log whose errors can grow more than this many times beyond its movements is warned about.
 WARN_AMPLIFICATION = 10.0
 
 
-@dataclass
+@dataclass(frozen=True)
 class Coverage:
     """What a log determines of a model.
 
@@ -57,11 +54,11 @@ def coverage(log: Tensor, range_: Tensor) -> Coverage:
     ``range_: (P, P)``, each ``J^T J / rows`` (``J``: the derivative of every weighted output
     of every movement by the parameters)."""
     e, V = torch.linalg.eigh(range_)
-    keep = e > _GAUGE * e.max()
+    keep = e > GAUGE * e.max()
     whiten = V[:, keep] / e[keep].sqrt()  # (P, K): range information = identity
     seen, U = torch.linalg.eigh(whiten.mT @ log @ whiten)  # ascending
     least = float(seen[0])
-    limit = _UNDETERMINED / math.sqrt(torch.finfo(log.dtype).eps)
+    limit = undetermined_amplification(log.dtype)
     amplification = math.inf if least <= limit**-2 else 1 / math.sqrt(least)
     direction = whiten @ U[:, 0]
     return Coverage(amplification, direction / direction.norm())

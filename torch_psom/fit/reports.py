@@ -1,0 +1,180 @@
+"""What a fit says of itself: the inputs it saw (:class:`Axis`), the bases it tried
+(:class:`Candidate`) and its report (:class:`FitReport`), and a fitted PSOM with them
+(:class:`Fitted`). Reports are frozen: a later stage (an update, the rows a screening named)
+makes a new one with :func:`dataclasses.replace`, so a field means one thing in every model.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, replace
+from typing import Any, NamedTuple
+
+from torch import Tensor
+
+from torch_psom.psom import PSOM
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One input of a PSOM as the fit sees it.
+
+    Attributes:
+        kind: ``"revolute"`` (radians), ``"prismatic"`` (metres) or ``"context"`` (the user's
+            unit: payload, temperature, ...).
+        low, high: the learned range.
+        name: for messages, e.g. ``"joint 3"``.
+    """
+
+    kind: str
+    low: float
+    high: float
+    name: str
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One basis the fit tried.
+
+    Attributes:
+        label: e.g. ``"fourier degree 1"``, ``"lagrange 8x8x8 (the grid's nodes)"``.
+        functions: ``P``, the number of tensor-product functions.
+        loo_rms: RMS over the movements of the weighted leave-one-out residual, in the solve's
+            metric (metres for position, scaled by the position weight's square root, and
+            rotation entries); ``inf`` where it is undefined (a basis that interpolates).
+        loo_position_mm: mean leave-one-out position error (mm); ``nan`` where undefined.
+        loo_rotation: mean leave-one-out error of the six rotation entries; ``nan`` likewise.
+        note: why the candidate was not usable, if it was not.
+    """
+
+    label: str
+    functions: int
+    loo_rms: float = math.inf
+    loo_position_mm: float = math.nan
+    loo_rotation: float = math.nan
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class FitReport:
+    """How one PSOM was fitted: the basis chosen from ``candidates`` and why.
+
+    Attributes:
+        label: the chosen basis.
+        movements: how many movements it was fitted to (updates add theirs, scaled by
+            ``forget``).
+        ridge: the ridge factor used (relative to the mean of ``diag(Phi^T Phi)``).
+        residual_rms: RMS over the movements of the weighted residual the fit leaves (the
+            solve's metric): sensor noise, what the basis cannot represent, and rounding.
+        candidates: every basis tried, in order of preference.
+        source: what the PSOM was fitted to: empty for the measured outputs of its virtual
+            robot; for a model learned from the end frame alone, the chain learned (whose
+            residual, iterations and judgement the following fields hold), the PSOM then
+            being fitted to that chain's own outputs (``candidates``).
+        iterations: the chain fit's alternating sweeps and solver iterations (0: a linear fit).
+        converged: the chain fit's solver stopped on a tolerance, not its iteration limit.
+        amplification: how many times worse the log determines the model over the learned
+            ranges than at its movements (:func:`~torch_psom.fit.coverage.coverage`; nan: not
+            judged).
+        judgement: what the log leaves poorly determined, or what the fit leaves that it
+            should not (empty where nothing).
+        unknowns, equations: the chain's parameters (beyond its gauge) and the numbers its
+            movements gave; 0 for a linear fit, whose are its functions and movements.
+        updates: how many updates were folded in since the fit (``movements`` and
+            ``residual_rms`` follow them; the candidates' errors are the fit's).
+        outliers: the movements (rows of the log, or of the last update's) that disagreed
+            with the rest far beyond the noise, left out unless the fit was told to keep them.
+        outlier_residuals: their leave-one-out position residuals when found (mm).
+    """
+
+    label: str
+    movements: float
+    ridge: float
+    residual_rms: float
+    candidates: tuple[Candidate, ...] = ()
+    source: str = ""
+    iterations: int = 0
+    converged: bool = True
+    amplification: float = math.nan
+    judgement: str = ""
+    unknowns: int = 0
+    equations: int = 0
+    updates: int = 0
+    outliers: tuple[int, ...] = ()
+    outlier_residuals: tuple[float, ...] = ()
+
+    def with_outliers(self, named: Sequence[tuple[int, float]]) -> FitReport:
+        """This report naming the movements a fit found far beyond the noise: ``(index,
+        leave-one-out position residual in mm)`` each
+        (:func:`~torch_psom.fit.screening.screen`)."""
+        return replace(
+            self,
+            outliers=tuple(i for i, _ in named),
+            outlier_residuals=tuple(mm for _, mm in named),
+        )
+
+    def updated(
+        self, movements: float, residual_rms: float, named: Sequence[tuple[int, float]]
+    ) -> FitReport:
+        """The report after one more update: the movements it now holds (the old scaled by
+        ``forget``), the residual left, the update's rows named; the candidates' errors stay
+        the fit's."""
+        return replace(
+            self.with_outliers(named),
+            movements=movements,
+            residual_rms=residual_rms,
+            updates=self.updates + 1,
+        )
+
+    @property
+    def chosen(self) -> Candidate:
+        """The candidate that was chosen."""
+        return next(c for c in self.candidates if c.label == self.label)
+
+    @property
+    def error_estimate(self) -> float:
+        """The model's expected RMS error at the movements, in the solve's metric: the fit's
+        residual times ``sqrt(P / (M - P))``, the standard error of a least-squares fit of
+        ``P`` functions to ``M`` samples (``M - P`` taken as 1 for an interpolating fit, whose
+        residual is rounding); for a chain, ``sqrt(unknowns / (equations - unknowns))``."""
+        if self.unknowns:
+            ratio = self.unknowns / max(self.equations - self.unknowns, 1.0)
+        else:
+            P = self.chosen.functions
+            ratio = P / max(self.movements - P, 1.0)
+        return self.residual_rms * math.sqrt(ratio)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain numbers, strings and lists, for saved models."""
+        data = asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in data.items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FitReport:
+        """The report of :meth:`to_dict` (or of an older release, with fewer fields)."""
+        known = {f: data[f] for f in cls.__dataclass_fields__ if f in data}
+        for name in ("outliers", "outlier_residuals"):
+            if name in known:
+                known[name] = tuple(known[name])
+        candidates = tuple(Candidate(**c) for c in data["candidates"])
+        return cls(**{**known, "candidates": candidates})
+
+
+class Fitted(NamedTuple):
+    """A fitted PSOM, its report and its factor.
+
+    Attributes:
+        psom: the PSOM.
+        report: :class:`FitReport`.
+        factor: ``(P + d, P + d)`` the triangular factor of ``[Phi Y]``, or ``(0, 0)`` when
+            ``P > MAX_FACTOR`` (no online updates).
+        residuals: ``(M, d)`` what the fit leaves at each sample.
+        leverage: ``(M,)`` each sample's leverage (1: the fit interpolates it).
+    """
+
+    psom: PSOM
+    report: FitReport
+    factor: Tensor
+    residuals: Tensor
+    leverage: Tensor
