@@ -25,6 +25,9 @@ from torch_psom.psom import PSOM
 
 # Rows of a chunk whose Jacobian is formed at once.
 ROWS = 512
+# Products of two design columns at a row that a factor's normal equations form at once (16 MB
+# in float64): the rows of their chunk times the factor's functions squared.
+PAIRS = 2**21
 
 
 def homogeneous(top: Tensor) -> Tensor:
@@ -90,23 +93,31 @@ class Factors:
         ``(b, P 12, P 12)``, ``(b, P 12)``. Each movement's block of ``J^T J`` is a Kronecker
         product, ``phi phi^T (x) A^T A (x) R D R^T`` (``A`` the rotation block of the product
         before the factor, ``R`` the product after it, ``D`` the column weights squared), so
-        ``J`` itself is never formed."""
+        ``J`` itself is never formed: the sum over the movements is one matrix product of the
+        ``(b 144, m)`` blocks ``A^T A (x) R D R^T`` with the ``(m, P^2)`` pairs ``phi_k phi_l``,
+        movements at most ``PAIRS / P^2`` at a time (the result and its reordering aside, no
+        intermediate grows with the rows or the starts times ``P^2``)."""
         P = self.designs[j].shape[1]
         b = W[0].shape[0]
-        JtJ = F.new_zeros(b, P, 3, 4, P, 3, 4)
-        Jty = F.new_zeros(b, P, 3, 4)
+        JtJ = F.new_zeros(b * 144, P * P)  # rows (b, p, q, r, s), columns (k, l)
+        Jty = F.new_zeros(b, P, 12)
         square = self.weights.square()
-        for start in range(0, F.shape[0], ROWS):
-            rows = slice(start, start + ROWS)
+        step = max(1, min(ROWS, PAIRS // P**2))
+        for start in range(0, F.shape[0], step):
+            rows = slice(start, start + step)
             phi = self.designs[j][rows]
             before, after = products(self.matrices(W, rows))
             A, R = before[j][..., :3, :3], after[j]
             # What the other factors give alone: the translation of the product before.
             target = F[rows, :3, :] - torch.cat([torch.zeros_like(A), before[j][..., :3, 3:]], -1)
-            RDR = (R * square) @ R.mT  # (b, m, 4, 4)
-            JtJ += torch.einsum("mk,ml,bmpr,bmqs->bkpqlrs", phi, phi, A.mT @ A, RDR)
-            Jty += torch.einsum("mk,bmpq->bkpq", phi, A.mT @ (target * square) @ R.mT)
+            AtA = (A.mT @ A).permute(0, 2, 3, 1)  # (b, 3, 3, m): p, r, movement
+            RDR = ((R * square) @ R.mT).permute(0, 2, 3, 1)  # (b, 4, 4, m): q, s, movement
+            blocks = AtA[:, :, None, :, None] * RDR[:, None, :, None]  # (b, 3, 4, 3, 4, m)
+            pairs = (phi[:, :, None] * phi[:, None, :]).flatten(1)  # (m, P^2)
+            JtJ.addmm_(blocks.reshape(b * 144, -1), pairs)
+            Jty += phi.mT @ (A.mT @ (target * square) @ R.mT).flatten(2)  # (b, P, 12)
         size = P * 12
+        JtJ = JtJ.view(b, 3, 4, 3, 4, P, P).permute(0, 5, 1, 2, 6, 3, 4)  # (b, P, 3, 4, P, 3, 4)
         return JtJ.reshape(b, size, size), Jty.reshape(b, size)
 
     def chunks(self, x: Tensor, F: Tensor) -> Iterator[tuple[Tensor, Tensor]]:
