@@ -1,6 +1,7 @@
 """The linear algebra of the end-frame fit's alternating least squares: each factor's normal
-equations against the Jacobian formed explicitly, and their memory bounded whatever the log's
-length."""
+equations against the Jacobian formed explicitly, their memory bounded whatever the log's
+length, and their solve by Cholesky (never LU) that raises the damping where the
+factorisation fails."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import torch
 import torch_psom.ik.chain
 from torch_psom.experiments import peak_tensor_mb
 from torch_psom.ik.chain import Factors, column_weights
+from torch_psom.ik.chain_fit import _solve_normal
 
 
 def random_factors(
@@ -55,3 +57,33 @@ def test_normal_equations_memory_does_not_grow_with_the_rows(generator: torch.Ge
         returned = JtJ.numel() * JtJ.element_size() / 2**20
         assert returned == pytest.approx(28.8, rel=1e-2)
         assert peak < 2 * returned + 24
+
+
+def no_lu(*args: object, **kwargs: object) -> None:
+    raise AssertionError("an LU factorisation (torch 2.13's batched LU is broken after any "
+                         "torch.set_num_threads in the process)")  # fmt: skip
+
+
+def test_the_normal_equations_are_solved_by_cholesky_raising_the_damping_where_it_fails(
+    generator: torch.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Three starts' equations, 200 unknowns: one positive definite, one that rounding left
+    with an eigenvalue below zero beyond the damping's floor (factored again, more damped),
+    one not finite (NaN, alone: its batch-mates' answers are their own)."""
+    for name in ("solve", "lu_factor", "lu", "inv"):
+        monkeypatch.setattr(torch.linalg, name, no_lu)
+    Q = torch.linalg.qr(torch.randn(3, 200, 200, generator=generator, dtype=torch.float64)).Q
+    e = torch.rand(3, 200, generator=generator, dtype=torch.float64) + 0.5
+    e[1, 0] = -1e-9  # 1e-9 of the mean diagonal: the floor is 100 rounding units, 2.2e-14
+    JtJ = Q @ torch.diag_embed(e) @ Q.mT
+    JtJ[2, 5, 7] = JtJ[2, 7, 5] = torch.nan
+    Jty = torch.randn(3, 200, generator=generator, dtype=torch.float64)
+    x = _solve_normal(JtJ, Jty, 0.0)
+    assert bool(x[:2].isfinite().all()) and bool(x[2].isnan().all())
+    eye = torch.eye(200, dtype=JtJ.dtype)
+    floor = 100 * torch.finfo(JtJ.dtype).eps * JtJ[:2].diagonal(dim1=-2, dim2=-1).mean(-1)
+    torch.testing.assert_close((JtJ[0] + floor[0] * eye) @ x[0], Jty[0], rtol=0, atol=1e-12)
+    # Its damping: the first of the floor's 100-fold steps above the eigenvalue's -1e-9.
+    lam = floor[1] * 100**3
+    assert lam > 1e-9 > lam / 100
+    torch.testing.assert_close((JtJ[1] + lam * eye) @ x[1], Jty[1], rtol=0, atol=1e-6)

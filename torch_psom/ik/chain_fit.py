@@ -63,6 +63,11 @@ from torch_psom.solve import (
 STARTS = 16
 SWEEPS = 10
 POLISHED = 3
+# A sweep's normal equations that rounding leaves short of positive definite are factored
+# again with the damping raised this much, at most this many times (from the floor of 100
+# rounding units of the mean diagonal to far above the mean diagonal itself).
+DAMPING_STEP = 100.0
+REFACTORISATIONS = 8
 # Levenberg-Marquardt iterations of each polish, and the fraction of the cost below which a
 # step's gain is too slow to go on for (a minimum of nonzero cost).
 ITERATIONS = 200
@@ -75,12 +80,30 @@ Log = tuple[Tensor, Tensor | None, Tensor]
 
 
 def _solve_normal(JtJ: Tensor, Jty: Tensor, ridge: float) -> Tensor:
-    """``(J^T J + lambda I)^-1 J^T y`` batched, ``lambda`` the ridge relative to the mean of
-    ``diag(J^T J)`` (at least a rounding-level floor, for directions nothing determines)."""
-    scale = JtJ.diagonal(dim1=-2, dim2=-1).mean(-1)[..., None, None]
+    """``(J^T J + lambda I)^-1 J^T y`` batched, ``JtJ (b, P, P)``, ``Jty (b, P)`` -> ``(b,
+    P)``, by Cholesky: ``lambda`` the ridge relative to the mean of ``diag(J^T J)`` (at least a
+    rounding-level floor, for directions nothing determines). Where rounding leaves ``J^T J +
+    lambda I`` short of positive definite, its ``lambda`` is raised ``DAMPING_STEP``-fold and
+    it is factored again, up to ``REFACTORISATIONS`` times; a start whose matrix is still not
+    positive definite (not finite, or ``J^T J`` zero) gets NaN coefficients, and its cost ranks
+    it last."""
+    scale = JtJ.diagonal(dim1=-2, dim2=-1).mean(-1)  # (b,)
     lam = max(ridge, 100 * torch.finfo(JtJ.dtype).eps) * scale
-    eye = torch.eye(JtJ.shape[-1], dtype=JtJ.dtype, device=JtJ.device)
-    return torch.linalg.solve(JtJ + lam * eye, Jty)
+
+    def factored(index: Tensor | slice) -> tuple[Tensor, Tensor]:
+        A = JtJ[index].clone()
+        A.diagonal(dim1=-2, dim2=-1).add_(lam[index, None])
+        L, info = torch.linalg.cholesky_ex(A)
+        return torch.cholesky_solve(Jty[index, :, None], L)[..., 0], info
+
+    x, info = factored(slice(None))
+    for _ in range(REFACTORISATIONS):
+        failed = info.nonzero()[:, 0]
+        if failed.numel() == 0:
+            break
+        lam[failed] *= DAMPING_STEP
+        x[failed], info[failed] = factored(failed)
+    return torch.where((info == 0)[:, None], x, torch.nan)
 
 
 def _rigid_start(
