@@ -173,38 +173,65 @@ def test_update_with_context_equals_one_fit() -> None:
     assert float(difference.abs().max()) < 1e-10
 
 
-def test_two_context_inputs_through_fit_and_solve() -> None:
-    # The upper arm stretches with c1 and the tool with c2: p = 2 context axes.
-    def arm(c1: float, c2: float) -> Robot:
-        rows = arm_at(c1).dh.rows.clone()
-        rows[5, 2] += 0.02 * c2
-        return Robot.from_dh(rows, arm_at(0.0).joint_ranges)
+def arm_at_two(c1: float, c2: float) -> Robot:
+    """``arm_at(c1)`` whose tool also stretches with ``c2``: p = 2 context axes."""
+    rows = arm_at(c1).dh.rows.clone()
+    rows[5, 2] += 0.02 * c2
+    return Robot.from_dh(rows, arm_at(0.0).joint_ranges)
 
+
+@pytest.fixture(scope="module")
+def model_two() -> CompositeIK:
     grid = plan.paired_grid(arm_at(0.0).joint_ranges, 4, 3)  # more movements than functions
     rows = []
     for c1 in (0.0, 0.75, 1.5):
         for c2 in (-1.0, 1.0):
-            F, F_I = VirtualSplit(arm(c1, c2), 3).measure(grid)
+            F, F_I = VirtualSplit(arm_at_two(c1, c2), 3).measure(grid)
             context = torch.tensor([c1, c2], dtype=torch.float64).expand(grid.shape[0], 2)
             rows.append((grid, F, F_I, context))
     joints, F, F_I, context = (torch.cat(column) for column in zip(*rows, strict=True))
-    model = CompositeIK.fit(joints, F, F_I, 3, context=context)
+    return CompositeIK.fit(joints, F, F_I, 3, context=context)
+
+
+def test_two_context_inputs_through_fit_and_solve(model_two: CompositeIK) -> None:
     # Each context axis gets its own degree: quadratic in c1 and linear in c2 for robot A,
     # linear in both for robot B.
-    labels = [r.label for r in model.fit_reports]
+    labels = [r.label for r in model_two.fit_reports]
     assert labels == [
         "fourier degree 1, context degree (2, 1)",
         "fourier degree 1, context degree 1",
     ]
-    assert model.contexts == 2
+    assert model_two.contexts == 2
     check = arm_at(0.0).random_joints(20, torch.Generator().manual_seed(8))
-    truth = arm(0.6, 0.3)
-    result = model.solve(truth.fk(check), context=torch.tensor([0.6, 0.3], dtype=torch.float64))
+    truth = arm_at_two(0.6, 0.3)
+    result = model_two.solve(truth.fk(check), context=torch.tensor([0.6, 0.3], dtype=torch.float64))
     assert bool(result.converged.all())
     error = (truth.fk(result.joints) - truth.fk(check))[:, :3, 3].norm(dim=-1)
     assert float(error.max()) < 1e-12
     with pytest.raises(ValueError, match=re.escape("context: expected one of (2,), (20, 2)")):
-        model.solve(truth.fk(check), context=0.6)  # one value for two inputs
+        model_two.solve(truth.fk(check), context=0.6)  # one value for two inputs
+
+
+def test_a_paths_context_for_all_is_not_read_per_target(model_two: CompositeIK) -> None:
+    """A path of 2 targets with ``(p,)`` context, p = 2: one value for both targets, as
+    :meth:`solve` reads it (it was read as one value per target: ``0.6`` for the first, and
+    refused)."""
+    truth = arm_at_two(0.6, 0.3)
+    context = torch.tensor([0.6, 0.3], dtype=torch.float64)
+    joints = torch.tensor([-1.6, -2.8, 0.3, -0.5, -0.7, -0.4], dtype=torch.float64)
+    path = joints + torch.tensor([[0.0], [0.1]], dtype=torch.float64)  # (2, 6)
+    targets = truth.fk(path)
+    solved = model_two.solve_path(targets, path[0], context=context)
+    x = path[0]
+    for i in range(2):
+        alone = model_two.solve(targets[i], initial=x, context=context)
+        assert torch.equal(solved.result.joints[i], alone.joints)
+        x = alone.joints
+    assert float((solved.result.joints - path).abs().max()) < 1e-9
+    per_target = model_two.solve_path(targets, path[0], context=context.expand(2, 2))
+    assert torch.equal(per_target.result.joints, solved.result.joints)
+    with pytest.raises(ValueError, match=re.escape("context: expected one of (2,), (2, 2)")):
+        model_two.solve_path(targets, path[0], context=0.6)  # one value for two inputs
 
 
 def test_the_models_kept_per_context_follow_the_settings_and_stay_right() -> None:

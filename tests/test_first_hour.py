@@ -301,20 +301,27 @@ def test_a_path_on_a_noisy_redundant_model_is_continuous(noisy_iiwa) -> None:
     assert float(error.max()) < 0.5e-3  # metres: the model's own error
 
 
-def test_a_path_through_a_range_limit_is_flagged_where_it_jumps(puma) -> None:
-    """Joint 1 turning past its limit at +pi: the arm must turn all the way back, and the path
-    says where."""
+@pytest.fixture(scope="module")
+def puma_full_turn(puma):  # joint 1 over a full turn, and its model
     limits = puma.joint_ranges.clone()
     limits[0] = torch.tensor([-math.pi, math.pi])
     arm = puma.with_joint_ranges(limits)
-    model = learn("composite", arm, 3, ranges=limits)  # the plan's 3 angles: 2/3 of the turn
-    path = torch.tensor([0.0, -2.7, 0.4, -0.9, -0.7, -0.7], dtype=torch.float64).repeat(40, 1)
-    path[:, 0] = torch.linspace(2.6, 3.6, 40, dtype=torch.float64)  # 3.6 is -2.68: past pi
+    return arm, learn("composite", arm, 3, ranges=limits)  # the plan's 3 angles: 2/3 of the turn
+
+
+@pytest.mark.parametrize("count", [40, 5])  # steps of 0.026 and 0.25 rad
+def test_a_path_through_a_range_limit_is_flagged_where_it_jumps(puma_full_turn, count) -> None:
+    """Joint 1 turning past its limit at +pi: the arm must turn all the way back, and the path
+    says where; on a path coarser than ``max_step`` there only (every step was flagged)."""
+    arm, model = puma_full_turn
+    path = torch.tensor([0.0, -2.7, 0.4, -0.9, -0.7, -0.7], dtype=torch.float64).repeat(count, 1)
+    path[:, 0] = torch.linspace(2.6, 3.6, count, dtype=torch.float64)  # 3.6 is -2.68: past pi
     wrapped = torch.remainder(path + math.pi, 2 * math.pi) - math.pi
     solved = model.solve_path(arm.fk(wrapped), wrapped[0], max_step=0.2)
     crossing = int(torch.nonzero(path[:, 0] > math.pi)[0])
     assert torch.nonzero(solved.jumped).squeeze(1).tolist() == [crossing]
     assert float(solved.steps[crossing]) > 5.0
+    assert float(solved.steps[~solved.jumped].max()) < 1.01 / (count - 1)  # the path's own
     assert bool(solved.result.converged.all())
 
 

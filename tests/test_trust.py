@@ -3,7 +3,8 @@ before its fix: updates that wrote garbage or half a model, a start filter that 
 distance with a squared one, a target's flags that depended on its batch-mates, state that
 followed the file rather than the model, a compiled path that hid bugs, float32 fits that took
 rank-deficient designs, unbounded memory, too few starts over wide ranges, bad rows of a log
-averaged in silently, and a status that claimed a proof."""
+averaged in silently, a status that claimed a proof, and a coarse path's continuous steps
+flagged as jumps."""
 
 from __future__ import annotations
 
@@ -351,3 +352,34 @@ def test_a_bad_row_is_found_in_a_classic_fit_an_end_frame_fit_and_an_update(puma
     with pytest.warns(UserWarning, match=r"movement\(s\) 7 "):
         model.update(moves, F, F_I)
     assert model.fit_reports[1].outliers == (7,) and model.fit_reports[1].movements == 27 + 59
+
+
+# ---------------------------------------------------------------------------- paths
+
+
+@pytest.mark.parametrize(
+    ("step", "max_step", "most_solves"), [(0.3, 0.2, 8), (0.7, 0.2, 24), (0.3, 0.01, 31)]
+)
+def test_a_coarse_continuous_path_is_not_flagged_as_jumped(
+    puma, puma_27, monkeypatch, step: float, max_step: float, most_solves: int
+) -> None:
+    """A straight joint line in steps longer than ``max_step``: each step is continuous, its
+    sub-steps within ``max_step`` once the poses between are halved (or, for a ``max_step``
+    finer than 1/16 of the way, shrinking as they are); before, every step was flagged
+    jumped after 31 solves."""
+    start = torch.tensor([-2.2, -3.4, -0.3, -1.5, -0.3, -1.4], dtype=torch.float64)
+    direction = torch.tensor([1.0, 1, 1, 1, -1, 1], dtype=torch.float64)
+    path = start + step * torch.arange(3, dtype=torch.float64)[:, None] * direction  # (3, 6)
+    solves = []
+    solve = puma_27.solve
+
+    def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        solves.append(args[0])  # the targets of one solve
+        return solve(*args, **kwargs)
+
+    monkeypatch.setattr(puma_27, "solve", counted)
+    solved = puma_27.solve_path(puma.fk(path), path[0], max_step=max_step)
+    assert not bool(solved.jumped.any())
+    torch.testing.assert_close(solved.steps, torch.tensor([0.0, step, step]).double())
+    assert float((solved.result.joints - path).abs().max()) < 1e-9
+    assert len(solves) <= 1 + 2 * most_solves  # the first target is where the path starts

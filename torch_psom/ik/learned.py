@@ -317,23 +317,23 @@ class LearnedIK(nn.Module):
     ) -> PathResult:
         """Solve a path ``targets (T, 4, 4)`` in order, each target from the last answer (the
         first from ``initial (n,)``, the arm's joints now), keeping the steps continuous: a
-        step larger than ``max_step`` (radians; metres for prismatic joints) is solved again
-        through 2, 4, ... 16 targets between the two poses, each from the last (following the
-        branch the arm is on), and ``jumped`` flags the steps still larger (the arm must move
-        that far: a branch that ends at a range limit or a fold of its reach).
+        step larger than ``max_step`` (radians; metres for prismatic joints) is followed
+        through the poses between, each from the last (the arm's branch), halving a sub-step
+        too large down to 1/16 of the way; a long continuous step is kept, and ``jumped``
+        flags one whose sub-steps stay larger (the arm must move that far at once).
 
         Args:
             targets: ``(T, 4, 4)`` the path's end frames, in order.
             initial: ``(n,)`` the joints the path starts from.
-            max_step: the largest joint change between consecutive answers to accept.
-            context: as :meth:`solve` takes it, one value for all or ``(T, p)``.
+            max_step: the largest joint change taken at once; a larger step is followed.
+            context: as :meth:`solve` takes it for ``T`` targets (``(p,)``: one for all).
 
         Returns:
-            :class:`~torch_psom.ik.path.PathResult`: per target its ``IKResult``, its step
-            and whether it ``jumped``.
+            :class:`~torch_psom.ik.path.PathResult`: each target's ``IKResult``, step, jump.
         """
+        ranges = self.context_ranges
         return solve_path(
-            self.solve, self.forward_frames, targets, initial, max_step, context, self.dof
+            self.solve, self.forward_frames, targets, initial, max_step, context, ranges, self.dof
         )
 
     def _solve_flat(
