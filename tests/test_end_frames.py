@@ -128,7 +128,7 @@ def test_too_few_movements_name_the_number_needed(puma) -> None:
     with pytest.raises(ValueError, match=r"needs at least 13 movements .* got 12"):
         CompositeIK.fit(*random_log(puma, 12, seed=9), ranges=puma.joint_ranges)
     with pytest.raises(ValueError, match=r"needs at least 53 movements .* got 40"):
-        CompositeIK.fit(*random_log(puma, 40, seed=9), k=3, ranges=puma.joint_ranges)
+        CompositeIK.fit(*random_log(puma, 40, seed=9), groups=(3,), ranges=puma.joint_ranges)
 
 
 def test_frames_no_rigid_chain_produces_are_said_in_the_residual(puma) -> None:
@@ -151,8 +151,8 @@ def test_any_order_and_repeated_rows_give_the_same_chain(puma, puma_30) -> None:
                                rtol=0, atol=1e-12)  # fmt: skip
 
 
-def test_factors_grouped_by_cuts_are_exact_for_a_rigid_arm(worn_puma) -> None:
-    model = CompositeIK.fit(*random_log(worn_puma, 150, seed=11), k=3,
+def test_factors_grouped_by_links_are_exact_for_a_rigid_arm(worn_puma) -> None:
+    model = CompositeIK.fit(*random_log(worn_puma, 150, seed=11), groups=(3,),
                             ranges=worn_puma.joint_ranges)  # fmt: skip
     assert model.chain is not None and model.chain.kind == "factors" and model.cuts == (3,)
     assert float(model_error_mm(model, worn_puma).max()) < 1e-8

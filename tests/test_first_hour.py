@@ -5,8 +5,6 @@ along curves, a wrong link or a xacro file, a GPU this machine lacks)."""
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -14,14 +12,12 @@ from pathlib import Path
 import pytest
 import torch
 
-import torch_psom.ik.learned
 from torch_psom import ClassicIK, CompositeIK, Robot, plan, robots
 from torch_psom.basis import nodes
 from torch_psom.experiments import draw_targets, learn
 from torch_psom.fit import Axis, BasisOptions, basis_of, range_information
 from torch_psom.fit.checks import AXIS_SAMPLES
 from torch_psom.grid import paired_points
-from torch_psom.ik import threads
 from torch_psom.ik.compiled import CompiledSolve
 from torch_psom.psom import PSOM
 from torch_psom.virtual import VirtualSplit
@@ -46,8 +42,23 @@ def test_a_clean_log_fits_without_a_word(log) -> None:
 
 def test_joints_in_degrees_are_warned_about(log) -> None:
     joints, F, F_I = log
-    with pytest.warns(UserWarning, match=r"joints: joint 1, .* more than a turn: .* degrees"):
+    with pytest.warns(UserWarning, match=r"joints: joint 1, .* more than any arm's joint .* degr"):
         CompositeIK.fit(torch.rad2deg(joints), F, F_I, 3)
+
+
+def test_joints_that_turn_as_far_as_real_wrists_are_not_taken_for_degrees() -> None:
+    """A UR5 over its limits (+/-360 deg on every joint), a log of random movements: fitted
+    from its end frames without a word, with its ranges given or not."""
+    ur5 = robots.load("ur5", "limits")
+    joints = ur5.random_joints(40, torch.Generator().manual_seed(3))
+    assert float((joints.amax(0) - joints.amin(0)).max()) > 3 * math.pi  # 1.5 turns and more
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        CompositeIK.fit(joints, ur5.fk(joints), ranges=ur5.joint_ranges)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        CompositeIK.fit(joints, ur5.fk(joints))
+    assert not any("degrees" in str(w.message) for w in caught)
 
 
 def test_frames_in_millimetres_are_warned_about(log) -> None:
@@ -208,52 +219,6 @@ def test_moving_to_a_gpu_this_machine_lacks_is_a_clear_error(puma) -> None:
     with pytest.raises(ValueError, match=r"device: 'cuda:0' asked"):
         Robot.from_dh(torch.zeros(2, 4, dtype=torch.float64), [[-1, 1]] * 2, device="cuda:0")
     assert model.to(torch.float32).psoms[0].weights.dtype == torch.float32
-
-
-# ---------------------------------------------------------------------------- threads
-
-
-def test_small_work_runs_on_one_thread_and_large_on_the_idle_cores(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    monkeypatch.setattr(torch, "get_num_threads", lambda: 8)
-    monkeypatch.setattr(threads, "cores", lambda: 8)
-    monkeypatch.setattr(threads, "busy_cores", lambda: 3)
-    assert threads.threads_for(1) == threads.threads_for(threads.THREADED_ROWS - 1) == 1
-    assert threads.threads_for(threads.THREADED_ROWS) == 5  # 3 cores taken by other programs
-    assert threads.threads_for(10, setting=4) == 4
-    monkeypatch.setattr(threads, "busy_cores", lambda: 12)
-    assert threads.threads_for(10**6) == 1
-
-
-def test_a_solve_runs_on_the_threads_chosen_and_restores_torchs(
-    puma, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    model = learn("composite", puma, 3)
-    _, targets = draw_targets(puma, 20)
-    seen = []
-    solve_batch = torch_psom.ik.learned.solve_batch
-
-    def recording(*args, **kwargs):  # type: ignore[no-untyped-def]
-        seen.append(torch.get_num_threads())
-        return solve_batch(*args, **kwargs)
-
-    monkeypatch.setattr(torch_psom.ik.learned, "solve_batch", recording)
-    before = torch.get_num_threads()
-    alone = model.solve(targets)
-    model.threads = 2
-    pinned = model.solve(targets)
-    assert seen == [1, 2] and torch.get_num_threads() == before
-    assert torch.equal(alone.joints, pinned.joints)  # threads change no answer here
-
-
-def test_busy_cores_sees_another_program_running() -> None:
-    spinning = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-    try:
-        time.sleep(0.5)
-        assert max(threads.busy_cores() for _ in range(20)) >= 1
-    finally:
-        spinning.kill()
 
 
 # ---------------------------------------------------------------------------- 7-DOF, paths

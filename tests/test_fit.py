@@ -223,8 +223,7 @@ def test_the_default_fit_refuses_to_only_interpolate_a_coarse_grid(puma) -> None
 def test_a_revolute_range_wider_than_one_turn_needs_a_periodic_basis(puma) -> None:
     joints = plan.paired_grid(puma.joint_ranges, 4, 3).clone()
     joints[:, 0] = joints[:, 0] * 4  # joint 1 over 460 degrees
-    with pytest.warns(UserWarning, match="wider than one turn"):
-        wide = puma.with_joint_ranges(puma.joint_ranges * 4)
+    wide = puma.with_joint_ranges(puma.joint_ranges * 4)
     F, F_I = measured(wide, joints)
     with pytest.raises(ValueError, match=r"ranges: joint 1 spans 460 deg, more than one turn"):
         CompositeIK.fit(joints, F, F_I, k=3, basis="lagrange")

@@ -24,7 +24,7 @@ LEARNER = {
     "ik", "ik.chain", "ik.chain_fit", "ik.compiled", "ik.context", "ik.criteria", "ik.driver",
     "ik.end_frames", "ik.fitting", "ik.judgement", "ik.learned", "ik.models", "ik.path",
     "ik.relation", "ik.results", "ik.saved", "ik.settings", "ik.starts", "ik.stats",
-    "ik.threads",
+    "ik.updates",
 }  # fmt: skip
 # Movement plans: torch and the learner's node layouts and grids only.
 PLAN = {"plan"}

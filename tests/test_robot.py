@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -215,11 +216,14 @@ def test_from_urdf_reads_what_xacro_writes_with_a_prismatic_joint(
     np.testing.assert_allclose(T[:3, 3].numpy(), expected, atol=1e-12, rtol=0)
 
 
-def test_a_range_wider_than_one_turn_is_warned_about_naming_the_joint() -> None:
-    with pytest.warns(UserWarning, match=r"wider than one turn for joint 2 \(720 deg\)"):
-        Robot.from_dh([(0.1, 0, 0, 0)] * 2, [[-1.0, 1.0], [-2 * math.pi, 2 * math.pi]])
-    with pytest.warns(UserWarning, match=r"joint 1 \(720 deg\), joint 2 \(720 deg\)"):
-        robots.load("ur5", "limits")
+def test_a_range_wider_than_one_turn_is_a_real_arms() -> None:
+    """Wrists turn +/-360 deg (a Yaskawa GP8's T axis, a UR5's every joint): no warning."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        arm = Robot.from_dh([(0.1, 0, 0, 0)] * 2, [[-1.0, 1.0], [-2 * math.pi, 2 * math.pi]])
+        ur5 = robots.load("ur5", "limits")
+    assert float(arm.joint_ranges[1, 1]) == 2 * math.pi
+    assert bool((ur5.joint_ranges[:2, 1] - ur5.joint_ranges[:2, 0] > 2 * math.pi).all())
 
 
 def test_iiwa_urdf_equals_its_standard_dh_table(generator) -> None:

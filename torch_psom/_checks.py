@@ -221,8 +221,11 @@ def check_frames(name: str, T: object, count: int | None = None) -> Tensor:
     return T
 
 
-def check_cuts(k: int | None, cuts: Sequence[int] | None, n: int) -> tuple[int, ...]:
-    """The links cut: ``k`` (one cut) or ``cuts`` (strictly increasing, in ``1..n-1``)."""
+def check_cuts(
+    k: int | None, cuts: Sequence[int] | None, n: int, name: str = "cuts"
+) -> tuple[int, ...]:
+    """The links cut: ``k`` (one cut) or ``cuts`` (strictly increasing, in ``1..n-1``; named
+    ``name`` in messages)."""
     if (k is None) == (cuts is None):
         raise ValueError("k, cuts: expected one of them (k for one cut, cuts for several)")
     if k is not None:
@@ -232,11 +235,11 @@ def check_cuts(k: int | None, cuts: Sequence[int] | None, n: int) -> tuple[int, 
         return (k,)
     chosen = tuple(cuts)  # type: ignore[arg-type]
     for value in chosen:
-        check_positive_int("cuts", value)
+        check_positive_int(name, value)
     increasing = all(a < b for a, b in itertools.pairwise(chosen))
     if not chosen or not increasing or chosen[0] < 1 or chosen[-1] > n - 1:
         raise ValueError(
-            f"cuts: expected strictly increasing links in 1..{n - 1} for {n} joints, got {chosen}"
+            f"{name}: expected strictly increasing links in 1..{n - 1} for {n} joints, got {chosen}"
         )
     return chosen
 

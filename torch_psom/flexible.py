@@ -22,7 +22,6 @@ The learner never sees this model: it is the arm that a library user would measu
 from __future__ import annotations
 
 import math
-import warnings
 import xml.etree.ElementTree as ElementTree
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -84,12 +83,10 @@ class FlexibleRobot(Robot):
         gravity: Sequence[float] | Tensor = (0.0, 0.0, -STANDARD_GRAVITY),
         name: str | None = None,
     ) -> None:
-        with warnings.catch_warnings():  # the rigid arm has warned of its ranges already
-            warnings.simplefilter("ignore")
-            super().__init__(
-                robot.chain, robot.joint_ranges, robot.link_names,
-                name or f"{robot.name} (flexible)", robot.dh,
-            )  # fmt: skip
+        super().__init__(
+            robot.chain, robot.joint_ranges, robot.link_names,
+            name or f"{robot.name} (flexible)", robot.dh,
+        )  # fmt: skip
         self.rigid: Robot = robot.rigid if isinstance(robot, FlexibleRobot) else robot
         dtype, device = self.dtype, self.device
         k = torch.as_tensor(stiffness, dtype=dtype, device=device)

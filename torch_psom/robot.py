@@ -143,9 +143,9 @@ class Robot:
         name: a label for printing and figures.
         dh: the DH table the chain was built from (:meth:`from_dh` sets it), or None.
 
-    A revolute range wider than one turn is warned about with the joint named: the pose repeats
-    every turn, so such a range holds the same poses several times and a plan over it samples
-    them again and again.
+    A revolute range may be wider than one turn, as real wrists' are (a Yaskawa GP8's T axis
+    turns +/-360 deg): the pose repeats every turn, and the solutions a turn apart are all the
+    arm's.
 
     Use :meth:`from_dh`, :meth:`from_urdf`, :meth:`from_mjcf` or :func:`torch_psom.robots.load`.
     """
@@ -175,18 +175,6 @@ class Robot:
         self.joint_types = [
             f.joint.joint_type for f in chain._serial_frames if f.joint.joint_type != "fixed"
         ]
-        spans = torch.rad2deg(ranges[:, 1] - ranges[:, 0]).tolist()
-        wide = [
-            f"joint {i + 1} ({span:.0f} deg)"
-            for i, (kind, span) in enumerate(zip(self.joint_types, spans, strict=True))
-            if kind == "revolute" and span > 360.0 + 1e-9
-        ]
-        if wide:
-            warn(
-                f"{name}: joint_ranges wider than one turn for {', '.join(wide)}; the pose "
-                "repeats every 360 deg, so learn and solve over at most one turn "
-                "(Robot.with_joint_ranges)"
-            )
 
     # ------------------------------------------------------------------ construction
     @classmethod

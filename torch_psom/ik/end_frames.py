@@ -21,7 +21,6 @@ from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.chain_fit import ChainFit, fit_chain, refit_chain
 from torch_psom.ik.fitting import ModelParts, Options, Update, fit_parts, prepare_fit
 from torch_psom.ik.relation import Relation, part_inputs, virtual_outputs
-from torch_psom.ik.threads import running_on, threads_for
 from torch_psom.pose import frame_to_vector, invert_frames
 
 
@@ -104,6 +103,7 @@ def chain_reports(
 def fit_end_frames(
     joints: Tensor,
     F: Tensor,
+    split: Sequence[int],
     groups: Sequence[int] | None,
     ranges: Tensor | Sequence[Sequence[float]] | None,
     joint_types: Sequence[str] | None,
@@ -112,25 +112,22 @@ def fit_end_frames(
 ) -> ModelParts:
     """The parts of a composite model learned from end frames ``F (M, 4, 4)`` alone: the chain
     (:func:`~torch_psom.ik.chain_fit.fit_chain`, a factor per joint, or per group of joints
-    between ``groups``), then its virtual robots, split at ``groups`` (one cut in the middle if
-    None), fitted to the chain's own outputs (:func:`virtual_samples`;
-    :func:`~torch_psom.ik.fitting.fit_parts`, which chooses their basis: exact for a rigid
-    chain)."""
+    ending at the links ``groups``), then its virtual robots, split at ``split``, fitted to the
+    chain's own outputs (:func:`virtual_samples`; :func:`~torch_psom.ik.fitting.fit_parts`,
+    which chooses their basis: exact for a rigid chain)."""
     n = joints.shape[1]
     types, table, fit_options, settings, values = prepare_fit(
         joints, [F], ranges, joint_types, context, options
     )
     factors = [slice(a, b) for a, b in itertools.pairwise([0, *(groups or range(1, n)), n])]
     weight = settings["position_weight"]
-    split = tuple(groups) if groups else (n // 2,)
     spans = None if values is None else torch.stack([values.amin(0), values.amax(0)], -1)
     columns = [slice(a, b) for a, b in itertools.pairwise((0, *split, n))]
-    with running_on(threads_for(joints.shape[0], settings["threads"])):
-        chain, fitted = fit_chain(joints, F, factors, types, table, values, fit_options, weight)
-        rows, row_context, outputs = virtual_samples(chain, split, table, spans)
-        psoms, reports, _ = fit_parts(  # the chain's own outputs: no movement to judge
-            rows, outputs, columns, table, types, weight, Options(outliers="ignore"), row_context
-        )
+    chain, fitted = fit_chain(joints, F, factors, types, table, values, fit_options, weight)
+    rows, row_context, outputs = virtual_samples(chain, split, table, spans)
+    psoms, reports, _ = fit_parts(  # the chain's own outputs: no movement to judge
+        rows, outputs, columns, table, types, weight, Options(outliers="ignore"), row_context
+    )
     reports = chain_reports(reports, chain, fitted, float(joints.shape[0]))
     contexts = 0 if values is None else values.shape[1]
     return ModelParts(psoms, reports, None, types, contexts, settings, chain)

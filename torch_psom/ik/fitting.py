@@ -43,7 +43,6 @@ from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.context import check_context
 from torch_psom.ik.relation import Relation, part_inputs, virtual_outputs
 from torch_psom.ik.settings import Settings, check_settings
-from torch_psom.ik.threads import running_on, threads_for
 from torch_psom.pose import frame_to_vector, pose_weights
 from torch_psom.psom import PSOM
 
@@ -115,6 +114,18 @@ def check_measurements(
             checked[name] = check_frames(name, T, M)
         check_like(name, checked[name], joints, "joints")
     return joints, checked
+
+
+def in_float64(
+    joints: Tensor, frames: Mapping[str, Tensor], context: Tensor | None
+) -> tuple[Tensor, dict[str, Tensor], Tensor | None]:
+    """A checked log (:func:`check_measurements`) in float64, the dtype every fit computes in
+    (:mod:`torch_psom.fit.precision`): its joints, frames and context (if a tensor, of the
+    joints' dtype and device)."""
+    if isinstance(context, Tensor):
+        check_like("context", context, joints, "joints")
+    wide = {name: T.double() for name, T in frames.items()}
+    return joints.double(), wide, context.double() if isinstance(context, Tensor) else context
 
 
 def learned_ranges(joints: Tensor, ranges: Tensor | Sequence[Sequence[float]] | None) -> Tensor:
@@ -261,8 +272,8 @@ def prepare_fit(
     """Check a fit's arguments (joints ``(M, n)``, the frames it fits ``(M, 4, 4)`` each) and
     warn of units that look wrong (:func:`warn_of_units`)."""
     types = check_joint_types(joint_types, joints.shape[1])
-    warn_of_units(joints, types, frames)
     table = learned_ranges(joints, ranges)
+    warn_of_units(joints, types, frames, table if ranges is not None else None)
     fit_options, given = split_options(options)
     return Prepared(
         types, table, fit_options, check_settings(given), check_fit_context(context, joints)
@@ -271,21 +282,29 @@ def prepare_fit(
 
 # Positions this far from the base (metres) are no arm's: frames in millimetres, most likely.
 FAR_POSITION_M = 100.0
+# No arm's joint turns this many turns (datasheets stop at +/-360 deg, two turns; a joint read
+# in degrees spans that many "radians" once it moves 20 degrees).
+DEGREES_TURNS = 3
 
 
-def warn_of_units(joints: Tensor, types: Sequence[str], frames: Sequence[Tensor]) -> None:
+def warn_of_units(
+    joints: Tensor, types: Sequence[str], frames: Sequence[Tensor], ranges: Tensor | None = None
+) -> None:
     """Warn where the movements look measured in other units than the fit takes (radians,
-    metres): a revolute joint spanning more than a turn (degrees?), a prismatic one or a
-    frame's position over ``FAR_POSITION_M`` (millimetres?)."""
-    spans = (joints.amax(0) - joints.amin(0)).tolist() if joints.shape[0] else [0.0] * len(types)
+    metres): a revolute joint (or its given range, ``ranges (n, 2)``) spanning more than
+    ``DEGREES_TURNS`` turns, which no arm's joint does (degrees?), a prismatic one or a frame's
+    position over ``FAR_POSITION_M`` (millimetres?)."""
+    table = ranges if ranges is not None else torch.stack([joints.amin(0), joints.amax(0)], -1)
+    spans = (table[:, 1] - table[:, 0]).tolist()
     kinds = list(enumerate(zip(types, spans, strict=True)))
-    turns = [j for j, (t, v) in kinds if t == "revolute" and v > 2 * math.pi + 1e-6]
+    turns = [j for j, (t, v) in kinds if t == "revolute" and v > DEGREES_TURNS * 2 * math.pi]
     if turns:
         widest = max(spans[j] for j in turns)
+        given = "the ranges given for" if ranges is not None else ""
         warn(
-            f"joints: {_joints_named(turns)} span(s) up to {widest:.4g} rad "
-            f"({math.degrees(widest):.0f} deg), more than a turn: joints are in radians "
-            "(were degrees given?); the pose repeats every turn"
+            f"joints: {given}{' ' if given else ''}{_joints_named(turns)} span(s) up to "
+            f"{widest:.4g} rad ({widest / (2 * math.pi):.0f} turns), more than any arm's joint "
+            "turns: joints are in radians (were degrees given?)"
         )
     long = [j for j, (t, v) in kinds if t == "prismatic" and v > FAR_POSITION_M]
     if long:
@@ -383,11 +402,9 @@ def fit_model(
     types, table, fit_options, settings, values = prepare_fit(
         joints, outputs, ranges, joint_types, context, options
     )
-    with running_on(threads_for(joints.shape[0], settings["threads"])):
-        psoms, reports, factors = fit_parts(
-            joints, outputs, columns, table, types, settings["position_weight"], fit_options,
-            values,
-        )  # fmt: skip
+    psoms, reports, factors = fit_parts(
+        joints, outputs, columns, table, types, settings["position_weight"], fit_options, values
+    )
     contexts = 0 if values is None else values.shape[1]
     return ModelParts(psoms, reports, factors, types, contexts, settings)
 

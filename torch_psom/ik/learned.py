@@ -36,20 +36,18 @@ from torch_psom.ik.compiled import ITERATIONS, CompiledSolve
 from torch_psom.ik.context import ContextSetups, check_context, check_contexts
 from torch_psom.ik.criteria import reach_defect
 from torch_psom.ik.driver import Setup, solve_batch, target_joints
-from torch_psom.ik.end_frames import update_end_frames
 from torch_psom.ik.fitting import (
     ModelParts,
     Update,
     check_factors,
     checked_movements,
     part_outputs,
-    update_parts,
 )
 from torch_psom.ik.path import PathResult, solve_path
 from torch_psom.ik.relation import Relation, build
 from torch_psom.ik.results import IKResult, Validation
 from torch_psom.ik.settings import Settings, check_settings, default_starts
-from torch_psom.ik.threads import running_on, threads_for
+from torch_psom.ik.updates import updated
 from torch_psom.logs import SolveLog, write_solve
 from torch_psom.pose import frame_errors
 from torch_psom.psom import PSOM
@@ -92,7 +90,6 @@ class LearnedIK(nn.Module):
         self._given_starts = checked["starts"]
         self.max_iterations = checked["max_iterations"]
         self._given_tolerance = checked["residual_tolerance"]
-        self.threads = checked["threads"]
         self.parts = nn.ModuleList(psoms)
         ref = psoms[0].weights
         if reports is not None and len(reports) != len(psoms):
@@ -156,7 +153,6 @@ class LearnedIK(nn.Module):
         return Settings(
             position_weight=self.position_weight, starts=self._given_starts,
             max_iterations=self.max_iterations, residual_tolerance=self._given_tolerance,
-            threads=self.threads,
         )  # fmt: skip
 
     def _cached(self, name: str, compute: Callable[[], Any]) -> Any:
@@ -298,8 +294,7 @@ class LearnedIK(nn.Module):
         begin = joints.get("initial", joints.get("posture"))  # a posture is a start too
         log = SolveLog() if writer is not None and trace else None
         weighted = None if prefer is None else (prefer, float(posture_weight))
-        with running_on(threads_for(flat.shape[0], self.threads)):
-            out = self._solve_flat(flat, values, log, begin, weighted)
+        out = self._solve_flat(flat, values, log, begin, weighted)
         if writer is not None:
             judged = None if fk is None else (flat, fk(out.joints))
             write_solve(writer, tag, out, global_step, judged)
@@ -483,7 +478,8 @@ class LearnedIK(nn.Module):
         learned from the end frame alone refits its chain to the new movements and its old
         information (:func:`~torch_psom.ik.end_frames.update_end_frames`: the union's fit to
         first order in the change), then its virtual robots to the chain. The new state is
-        computed whole first: an update that raises leaves the model as it was.
+        computed whole first (:mod:`~torch_psom.ik.updates`, in float64 as fits are): an update
+        that raises leaves the model as it was.
 
         Args:
             joints: ``(M, n)`` joint values, inside the learned ranges.
@@ -501,18 +497,12 @@ class LearnedIK(nn.Module):
         if not (isinstance(forget, (int, float)) and 0.0 <= forget <= 1.0):
             raise ValueError(f"forget: expected a number in [0, 1], got {forget!r}")
         joints, F, F_I, values = self._movements(joints, end_poses, mid_poses, context)
-        relation = self.relation
-        if self.chain is not None:
-            ranges = self.context_ranges if self.contexts else None
-            update = update_end_frames(
-                relation, self.reports, self.chain, self.joint_types, ranges, joints, F, values,
-                float(forget),
-            )  # fmt: skip
-        else:
-            update = update_parts(
-                relation, self.factors, self.reports, joints, part_outputs(self.right, F, F_I),
-                values, float(forget),
-            )  # fmt: skip
+        update = updated(
+            self.psoms, self.factors, self.reports, self.chain, contexts=self.contexts,
+            position_weight=self.position_weight, right=self.right,
+            joint_types=self.joint_types, joints=joints, F=F, F_I=F_I, context=values,
+            forget=float(forget),
+        )  # fmt: skip
         self._take(update)
         return self
 
@@ -554,7 +544,6 @@ class LearnedIK(nn.Module):
         self._given_starts = None if state["starts"] is None else int(state["starts"])
         self.max_iterations = int(state["max_iterations"])
         self._given_tolerance = state["residual_tolerance"]
-        self.threads = state.get("threads")
         self.joint_types = list(state.get("joint_types", self.joint_types))
         if int(state.get("contexts", 0)) != self.contexts:
             raise ValueError(

@@ -15,7 +15,7 @@ from torch_psom._checks import check_cuts, check_like
 from torch_psom.fit import FitReport, Undetermined
 from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.end_frames import fit_end_frames
-from torch_psom.ik.fitting import FitAndSettings, check_measurements, fit_model
+from torch_psom.ik.fitting import FitAndSettings, check_measurements, fit_model, in_float64
 from torch_psom.ik.learned import LearnedIK
 from torch_psom.ik.relation import virtual_outputs
 from torch_psom.ik.settings import Settings
@@ -107,7 +107,8 @@ class ClassicIK(LearnedIK):
                 frame alone with :meth:`CompositeIK.fit`), bad shapes and frames.
         """
         joints, frames = check_measurements(joints, {"end_poses": end_poses})
-        n = joints.shape[1]
+        dtype, n = joints.dtype, joints.shape[1]
+        joints, frames, context = in_float64(joints, frames, context)
         try:
             parts = fit_model(
                 joints, [frames["end_poses"]], [slice(0, n)], ranges, joint_types, context,
@@ -119,7 +120,7 @@ class ClassicIK(LearnedIK):
                 "the arm as a chain of its joints: learn from the end frame alone with "
                 "CompositeIK.fit(joints, end_poses)"
             ) from None
-        return cls.from_parts(parts)
+        return cls.from_parts(parts).to(dtype)
 
 
 class CompositeIK(LearnedIK):
@@ -197,6 +198,7 @@ class CompositeIK(LearnedIK):
         k: int | None = None,
         *,
         cuts: Sequence[int] | None = None,
+        groups: Sequence[int] | None = None,
         ranges: Tensor | Sequence[Sequence[float]] | None = None,
         joint_types: Sequence[str] | None = None,
         context: Tensor | None = None,
@@ -208,10 +210,10 @@ class CompositeIK(LearnedIK):
 
         With ``F_I`` each virtual robot is fitted to its measured output. Without it
         (:mod:`torch_psom.ik.end_frames`) the cut frames are latent: the end frame is learned as a
-        product of factors, one per joint (or per group of joints between ``cuts``), by
-        alternating least squares and a Levenberg-Marquardt polish; a factor per joint of the
-        default basis is a rigid chain (a twist per joint), exact for a rigid arm from a few
-        tens of movements of any kind. The virtual robots (split at ``cuts``, or at ``n // 2``)
+        product of factors, one per joint (or per group of joints, ``groups``), by alternating
+        least squares and a Levenberg-Marquardt polish; a factor per joint of the default basis
+        is a rigid chain (a twist per joint), exact for a rigid arm from a few tens of
+        movements of any kind. The virtual robots (split at ``k``/``cuts``, or at ``n // 2``)
         are then fitted to that chain's own outputs, and :attr:`fit_reports` record the chain's
         residual, iterations and how well the log determines it over the learned ranges.
 
@@ -221,8 +223,14 @@ class CompositeIK(LearnedIK):
             mid_poses: ``(M, 4, 4)`` the measured frames ``F_I`` of the point ``I`` on link
                 ``k``, or ``(M, c, 4, 4)`` for ``cuts``; None to learn from ``F`` alone.
             k: the link cut, ``1 <= k <= n - 1``; or ``cuts=(k_1, ..., k_c)``. Without
-                ``F_I``: the groups of joints the factors take (a factor per joint if None).
+                ``F_I`` it places the virtual robots only (``n // 2`` if None).
             cuts: strictly increasing links to cut at.
+            groups: without ``F_I``, the links at which the chain's factors end, strictly
+                increasing (``(3,)``: one factor of joints 1-3, one of 4-6): factors over
+                groups of joints hold what a chain of one-joint factors cannot (a coupling of
+                the joints), at the price of many more unknowns; None: a factor per joint, a
+                rigid chain with the default basis. The cuts must end a group (without
+                ``k``/``cuts``, the virtual robots are split at the groups).
             ranges: ``(n, 2)`` the learned ranges; the joints' spans if None.
             joint_types: ``"revolute"``/``"prismatic"`` per joint; all revolute if None.
             context: ``(M,)`` or ``(M, p)`` inputs that are not joints but change the arm's
@@ -255,17 +263,32 @@ class CompositeIK(LearnedIK):
         """
         if mid_poses is None:
             joints, frames = check_measurements(joints, {"end_poses": end_poses})
-            n = joints.shape[1]
-            groups = None if k is None and cuts is None else check_cuts(k, cuts, n)
-            return cls.from_parts(
-                fit_end_frames(
-                    joints, frames["end_poses"], groups, ranges, joint_types, context, options
+            dtype, n = joints.dtype, joints.shape[1]
+            joints, frames, context = in_float64(joints, frames, context)
+            grouped = None if groups is None else check_cuts(None, groups, n, name="groups")
+            split = (
+                check_cuts(k, cuts, n) if k is not None or cuts is not None
+                else grouped or (n // 2,)
+            )  # fmt: skip
+            if grouped is not None and not set(split) <= set(grouped):
+                raise ValueError(
+                    f"cuts: a chain of factors over the groups {grouped} is cut only where a "
+                    f"factor ends; got {split}"
                 )
+            parts = fit_end_frames(
+                joints, frames["end_poses"], split, grouped, ranges, joint_types, context, options
+            )
+            return cls.from_parts(parts).to(dtype)
+        if groups is not None:
+            raise ValueError(
+                "groups: only for a fit from the end frame alone (the factors of its chain); "
+                "with F_I each virtual robot is fitted to its measured output"
             )
         joints, frames = check_measurements(
             joints, {"end_poses": end_poses, "mid_poses": mid_poses}
         )
-        n = joints.shape[1]
+        dtype, n = joints.dtype, joints.shape[1]
+        joints, frames, context = in_float64(joints, frames, context)
         chosen = check_cuts(k, cuts, n)
         F, F_I = frames["end_poses"], frames["mid_poses"]
         if F_I.ndim == 3:
@@ -278,4 +301,4 @@ class CompositeIK(LearnedIK):
         outputs = virtual_outputs(F, F_I)
         return cls.from_parts(
             fit_model(joints, outputs, columns, ranges, joint_types, context, options)
-        )
+        ).to(dtype)

@@ -38,20 +38,23 @@ class Settings(TypedDict, total=False):
         residual_tolerance: a fixed residual below which a target counts as reached. Default
             None: per target, the residual the model's own non-rigidity explains (see
             :meth:`~torch_psom.ik.learned.LearnedIK.reached`).
-        threads: intra-op threads of a solve or a fit. Default None: one below 256 targets
-            (movements), else torch's threads, at most the cores other programs leave idle
-            (:func:`~torch_psom.ik.threads.threads_for`).
     """
 
     position_weight: float
     starts: int | None
     max_iterations: int
     residual_tolerance: float | None
-    threads: int | None
 
 
 def check_settings(settings: Mapping[str, Any]) -> Settings:
     """Every setting, checked, the defaults filled in; unknown keys are a ``TypeError``."""
+    if "threads" in settings:
+        raise TypeError(
+            "threads: no longer a setting: the library never changes torch's process-wide "
+            "thread count (in torch 2.13 any torch.set_num_threads breaks batched LU solves "
+            "for the rest of the process); to run on one thread, start Python with "
+            "OMP_NUM_THREADS=1"
+        )
     unknown = sorted(set(settings) - set(Settings.__annotations__))
     if unknown:
         raise TypeError(
@@ -75,9 +78,6 @@ def check_settings(settings: Mapping[str, Any]) -> Settings:
             "max_iterations", settings.get("max_iterations", MAX_ITERATIONS)
         ),
         residual_tolerance=None if tolerance is None else float(tolerance),
-        threads=None
-        if settings.get("threads") is None
-        else check_positive_int("threads", settings["threads"]),
     )
 
 

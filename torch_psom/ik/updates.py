@@ -1,0 +1,77 @@
+"""The update of a fitted model (:meth:`~torch_psom.ik.learned.LearnedIK.update`): its state
+with new movements folded in, computed whole (and in float64, the dtype every fit computes in:
+:mod:`torch_psom.fit.precision`) before the model takes it, in its own dtype.
+
+A model fitted with its cut frames measured folds the movements into each PSOM's least-squares
+factor (:func:`~torch_psom.ik.fitting.update_parts`); one learned from the end frame alone
+refits its chain and then its virtual robots (:func:`~torch_psom.ik.end_frames.
+update_end_frames`).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from torch_psom.fit import FitReport
+from torch_psom.ik.chain import LatentChain
+from torch_psom.ik.end_frames import update_end_frames
+from torch_psom.ik.fitting import Update, part_outputs, update_parts
+from torch_psom.ik.relation import build
+from torch_psom.psom import PSOM
+
+
+def updated(
+    psoms: Sequence[PSOM],
+    factors: Sequence[Tensor],
+    reports: Sequence[FitReport],
+    chain: LatentChain | None,
+    *,
+    contexts: int,
+    position_weight: float,
+    right: bool,
+    joint_types: Sequence[str],
+    joints: Tensor,
+    F: Tensor,
+    F_I: Tensor | None,
+    context: Tensor | None,
+    forget: float,
+) -> Update:
+    """The state of a model (its PSOMs, factors, reports and chain; ``contexts`` context inputs,
+    its ``position_weight``, ``right``: a CompositeIK's relation) after checked movements
+    ``joints (M, n)``, ``F (M, 4, 4)``, ``F_I (M, c, 4, 4)`` (or None) and ``context (M, p)``
+    are folded in with ``forget``, in the model's dtype. Nothing is changed.
+
+    Raises:
+        ValueError: the movements (with what ``forget`` leaves of the old information) do not
+            determine the model, or it keeps no factor to fold into."""
+    dtype = psoms[0].weights.dtype
+
+    def wide(t: Tensor | None) -> Tensor | None:
+        return None if t is None else t.double()
+
+    if dtype != torch.float64:
+        psoms = [copy.deepcopy(p).double() for p in psoms]
+        factors = [f.double() for f in factors]
+        chain = None if chain is None else copy.deepcopy(chain).double()
+    relation = build(psoms, contexts, position_weight, right)
+    joints, F = joints.double(), F.double()
+    F_I, context = wide(F_I), wide(context)
+    if chain is not None:
+        ranges = torch.stack(psoms[0].bounds(), -1)[psoms[0].dim - contexts :] if contexts else None
+        update = update_end_frames(
+            relation, reports, chain, joint_types, ranges, joints, F, context, forget
+        )
+    else:
+        update = update_parts(
+            relation, factors, reports, joints, part_outputs(right, F, F_I), context, forget
+        )
+    return Update(
+        [w.to(dtype) for w in update.weights],
+        [f.to(dtype) for f in update.factors],
+        update.reports,
+        None if update.chain is None else update.chain.to(dtype),
+    )
