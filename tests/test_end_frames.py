@@ -205,11 +205,11 @@ def test_an_update_follows_an_arm_that_drifted_all_or_nothing(puma, puma_30) -> 
     # Fewer movements than the chain's unknowns with nothing of the old kept: refused, unchanged.
     model = copy.deepcopy(puma_30)
     chain = model.chain
-    state = [chain.twists, chain.home, chain.information]
+    state = [chain.links, chain.information]
     before = [t.clone() for t in [p.weights for p in model.psoms] + state]
     with pytest.raises(ValueError, match="do not determine the chain"):
         model.update(joints[:3], F[:3], forget=0.0)
-    after = [p.weights for p in model.psoms] + [chain.twists, chain.home, chain.information]
+    after = [p.weights for p in model.psoms] + [chain.links, chain.information]
     assert all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
     assert model.fit_reports[0].movements == 30
     # forget=1: the old movements weigh as the new ones; the arm is neither one nor the other.
@@ -223,7 +223,7 @@ def test_saved_validated_and_compiled_like_any_model(
 ) -> None:
     _, targets = draw_targets(puma, 30)
     loaded = CompositeIK.load(puma_30.save(tmp_path / "arm.pt"))
-    assert loaded.chain is not None and torch.equal(loaded.chain.twists, puma_30.chain.twists)
+    assert loaded.chain is not None and torch.equal(loaded.chain.links, puma_30.chain.links)
     a, b = puma_30.solve(targets), loaded.solve(targets)
     assert torch.equal(a.joints, b.joints) and torch.equal(a.converged, b.converged)
     loaded.update(*random_log(puma, 20, seed=17))  # the chain came back: updates work

@@ -11,7 +11,8 @@ Versions: 1 held per PSOM its Lagrange nodes, reference vectors (pose and joints
 and the model's cuts, joint types and settings; 3 adds the number of context inputs (the last
 axes of every PSOM), which a reader of version 2 would take for joints; 4 adds the chain of a
 model learned from the end frame alone (which a reader of version 3 would drop, and then
-could not update the model). This version reads all four.
+could not update the model); 5 holds a rigid chain as its fixed frames between unit joint axes
+(a reader of version 4 would look for twists). This version reads all five.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import torch
 from torch import Tensor
 
 FORMAT = "torch-psom model"
-VERSION = 4
+VERSION = 5
 
 
 def write(path: str | os.PathLike[str], kind: str, body: dict[str, Any]) -> Path:

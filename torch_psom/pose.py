@@ -187,6 +187,16 @@ def rotation_matrix(rotvec: Tensor) -> Tensor:
     return eye + a * K + b * (K @ K)
 
 
+def so3_right_jacobian(rotvec: Tensor) -> Tensor:
+    """The right Jacobian of ``SO(3)``, ``(..., 3, 3)`` at rotation vectors ``(..., 3)``:
+    ``d Exp(w + dw) = Exp(w) [J_r(w) dw]_x``, ``J_r = I - (1 - cos t) / t^2 [w]_x + (t - sin t)
+    / t^3 [w]_x^2``."""
+    _, b, c = _exp_coefficients(rotvec.square().sum(-1)[..., None, None])
+    K = skew(rotvec)
+    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)
+    return eye - b * K + c * (K @ K)
+
+
 def rotation_vector(R: Tensor) -> Tensor:
     """The inverse of :func:`rotation_matrix`: rotation matrices ``(..., 3, 3)`` -> their
     rotation vectors ``(..., 3)`` (angle at most pi), through the unit quaternion (Shepperd's

@@ -1,13 +1,18 @@
 """The chain a model learned from the end frame alone holds: its learned forward map.
 
 ``F(theta) = M_1(theta_1) ... M_f(theta_f)``, a product of factors along the joints, is either
-a rigid chain, the product of exponentials ``exp(xi_1 (theta_1 - c_1)) ... exp(xi_n (theta_n -
-c_n)) M_0`` (a twist per joint and the home frame), or a chain of factor PSOMs, each mapping its
-joints (and the context inputs) to the top rows of a homogeneous matrix. Both are evaluated at
-any joints, give the latent frame at a cut, and their fit residual with its Jacobian in
-compressed form (the triangular factor of ``[J r]``: the cost, gradient and normal equations in
-as many rows as parameters, however long the log), which :mod:`torch_psom.ik.chain_fit` fits and
-updates with.
+a rigid chain (:class:`RigidChain`): a fixed frame before every joint and after the last, each
+joint turning about (or sliding along) its own ``z`` axis,
+
+    F = G_1 Z_1(theta_1 - c_1) G_2 Z_2(theta_2 - c_2) ... G_n Z_n(theta_n - c_n) G_(n+1),
+
+which is what a rigid revolute joint is (a unit rotation axis through a point; a prismatic
+joint a unit direction: no scale or pitch to drift into), as a URDF describes an arm; or a chain
+of factor PSOMs (:class:`FactorChain`), each mapping its joints (and the context inputs) to the
+top rows of a homogeneous matrix. Both are evaluated at any joints, give the latent frame at a
+cut, and their fit residual with its Jacobian (analytic) in compressed form (the triangular
+factor of ``[J r]``: the cost, gradient and normal equations in as many rows as parameters,
+however long the log), which :mod:`torch_psom.ik.chain_fit` fits and updates with.
 """
 
 from __future__ import annotations
@@ -19,8 +24,9 @@ import torch
 from torch import Tensor, nn
 
 from torch_psom.fit import triangular_factor
+from torch_psom.fit.precision import GAUGE
 from torch_psom.ik.relation import part_inputs
-from torch_psom.pose import twist_frames
+from torch_psom.pose import invert_frames, rotation_matrix, skew, so3_right_jacobian
 from torch_psom.psom import PSOM
 
 # Rows of a chunk whose Jacobian is formed at once.
@@ -146,67 +152,60 @@ def compress(chunks: Iterable[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
     return factor[..., -1], factor[..., :-1]
 
 
-def rigid_frames(x: Tensor, joints: Tensor, centre: Tensor, home: Tensor) -> Tensor:
-    """The product of exponentials at parameters ``x (6 n + 6,)`` (a twist per joint, then a
-    motion of the home frame): ``(m, 4, 4)`` at ``joints (m, n)``."""
-    n = joints.shape[1]
-    twists = x[: 6 * n].reshape(n, 6)
-    T = twist_frames(twists[0], joints[:, 0] - centre[0])
-    for i in range(1, n):
-        T = T @ twist_frames(twists[i], joints[:, i] - centre[i])
-    return T @ twist_frames(x[6 * n :], x.new_ones(())) @ home
+def joint_motions(theta: Tensor, revolute: Tensor) -> Tensor:
+    """Each joint's own motion ``Z (..., n, 4, 4)`` at ``theta (..., n)``: a rotation about
+    ``z`` where ``revolute (n,)`` is True, a translation along ``z`` elsewhere."""
+    c, s = torch.cos(theta), torch.sin(theta)
+    one, zero = torch.ones_like(theta), torch.zeros_like(theta)
+    c, s = torch.where(revolute, c, one), torch.where(revolute, s, zero)
+    z = torch.where(revolute, zero, theta)
+    rows = [c, -s, zero, zero, s, c, zero, zero, zero, zero, one, z, zero, zero, zero, one]
+    return torch.stack(rows, -1).unflatten(-1, (4, 4))
+
+
+def moved_links(links: Tensor, x: Tensor) -> Tensor:
+    """The fixed frames ``G (n + 1, 4, 4)`` moved by parameters ``x (n + 1, 6)``: each rotation
+    turned by ``Exp(w)`` in its own axes, each origin shifted by ``dp`` (``x = (w, dp)``)."""
+    G = links.clone()
+    G[:, :3, :3] = links[:, :3, :3] @ rotation_matrix(x[:, :3])
+    G[:, :3, 3] = links[:, :3, 3] + x[:, 3:]
+    return G
+
+
+def axis_frames(axis: Tensor, origin: Tensor) -> Tensor:
+    """Frames ``(..., 4, 4)`` whose ``z`` axis is along ``axis (..., 3)`` (any length) and whose
+    origin is ``origin (..., 3)``; their ``x`` axis is the one of the base axes most
+    perpendicular to ``axis``, made perpendicular."""
+    z = torch.nn.functional.normalize(axis, dim=-1)
+    eye = torch.eye(3, dtype=axis.dtype, device=axis.device)
+    seed = eye[z.abs().argmin(-1)]  # (..., 3): the base axis least along z
+    x = torch.nn.functional.normalize(seed - (seed * z).sum(-1, keepdim=True) * z, dim=-1)
+    y = torch.linalg.cross(z, x, dim=-1)
+    T = torch.eye(4, dtype=axis.dtype, device=axis.device).expand(*axis.shape[:-1], 4, 4).clone()
+    T[..., :3, 0], T[..., :3, 1], T[..., :3, 2], T[..., :3, 3] = x, y, z, origin
+    return T
 
 
 class LatentChain(nn.Module):
-    """The learned forward map of a model fitted from the end frame alone, and the information
-    an update folds new movements into.
+    """What both kinds of learned chain share: the joints of each factor, the weight of squared
+    metres in their fit, the information an update folds new movements into (the triangular
+    factor ``(P + 1, P + 1)`` of ``[J r]`` at the fit), and their residuals.
 
-    Either ``"rigid"``: a twist per joint and the home frame, ``F = exp(xi_1 (theta_1 - c_1))
-    ... exp(xi_n (theta_n - c_n)) M_0`` (buffers ``twists (n, 6)``, ``home (4, 4)``, ``centre
-    (n,)``); or ``"factors"``: factor PSOMs with 12 outputs over groups of joints (and the
-    context), ``F = M_1 ... M_f``.
-
-    Args:
-        kind: ``"rigid"`` or ``"factors"``.
-        columns: the joints of each factor (one per joint for ``"rigid"``).
-        contexts: the number of context inputs (factors only).
-        position_weight: the weight of squared metres in the fit.
-        information: ``(P + 1, P + 1)`` the triangular factor of ``[J r]`` at the fit.
-        twists, home, centre: the rigid chain's (``"rigid"``).
-        factors: the factor PSOMs (``"factors"``).
+    Subclasses: :class:`RigidChain`, :class:`FactorChain`. They set :attr:`kind` and implement
+    :meth:`flat`, :meth:`assign`, :meth:`frames_at`, :meth:`cut_frames`, :meth:`chunks` and
+    :attr:`unknowns`.
     """
 
-    twists: Tensor
-    home: Tensor
-    centre: Tensor
+    kind = ""
     information: Tensor
 
     def __init__(
-        self,
-        kind: str,
-        columns: Sequence[slice],
-        contexts: int,
-        position_weight: float,
-        information: Tensor,
-        *,
-        twists: Tensor | None = None,
-        home: Tensor | None = None,
-        centre: Tensor | None = None,
-        factors: Sequence[PSOM] = (),
+        self, columns: Sequence[slice], contexts: int, position_weight: float, information: Tensor
     ) -> None:
         super().__init__()
-        if kind not in ("rigid", "factors"):
-            raise ValueError(f"kind: expected 'rigid' or 'factors', got {kind!r}")
-        self.kind = kind
         self.columns = list(columns)
         self.contexts = contexts
         self.position_weight = position_weight
-        self.factors = nn.ModuleList(factors)
-        ref = information
-        empty = ref.new_zeros(0)
-        self.register_buffer("twists", empty if twists is None else twists.detach().clone())
-        self.register_buffer("home", empty if home is None else home.detach().clone())
-        self.register_buffer("centre", empty if centre is None else centre.detach().clone())
         self.register_buffer("information", information.detach().clone())
 
     def get_extra_state(self) -> dict[str, object]:
@@ -221,94 +220,40 @@ class LatentChain(nn.Module):
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`get_extra_state` returned."""
-        self.kind = str(state["kind"])
         self.columns = [slice(int(a), int(b)) for a, b in state["columns"]]
         self.contexts = int(state["contexts"])
         self.position_weight = float(state["position_weight"])
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
         # The buffers are as large as the chain: take the saved sizes, in this chain's dtype.
-        for name in ("twists", "home", "centre", "information"):
+        for name, mine in self.named_buffers(recurse=False):
             key = prefix + name
             if key in state_dict:
-                mine = getattr(self, name)
                 setattr(self, name, mine.new_empty(state_dict[key].shape))
         super()._load_from_state_dict(state_dict, prefix, *args)
 
     @property
-    def psoms(self) -> list[PSOM]:
-        """The factor PSOMs (``"factors"``; empty for a rigid chain)."""
-        return list(self.factors)  # type: ignore[arg-type]
-
-    @property
     def unknowns(self) -> int:
-        """The chain's parameters beyond its gauge: ``6 n + 6`` for a rigid chain (a twist per
-        joint, the home frame's motion), for factors their coefficients less the constant
-        transform between neighbours (12 each)."""
-        if self.kind == "rigid":
-            return self.twists.numel() + 6
-        return 12 * sum(p.size for p in self.psoms) - 12 * (len(self.psoms) - 1)
+        """The chain's parameters beyond its gauge."""
+        raise NotImplementedError
 
     def flat(self) -> Tensor:
-        """The parameters as one vector ``(P,)``: the twists and a zero motion of the home
-        frame, or every factor's coefficients."""
-        if self.kind == "rigid":
-            return torch.cat([self.twists.flatten(), self.twists.new_zeros(6)])
-        return torch.cat([p.weights.flatten() for p in self.psoms])
+        """The parameters as one vector ``(P,)``, at the chain as it is."""
+        raise NotImplementedError
 
     def assign(self, x: Tensor, information: Tensor | None = None) -> None:
-        """Set the parameters ``x (P,)`` (as :meth:`flat` orders them; a rigid chain's home
-        motion is applied to its home frame), in place, and (if given) the information at
-        them, the triangular factor of ``[J r]`` at :meth:`flat`."""
-        if self.kind == "rigid":
-            n = self.twists.shape[0]
-            self.home.copy_(twist_frames(x[6 * n :], x.new_ones(())) @ self.home)
-            self.twists.copy_(x[: 6 * n].reshape(n, 6))
-        else:
-            for p, w in zip(self.psoms, x.split([p.weights.numel() for p in self.psoms]),
-                            strict=True):  # fmt: skip
-                p.assign(w.reshape(p.weights.shape))
-        if information is not None:
-            self.information = information.detach().clone()
-
-    def _designs(self, joints: Tensor, context: Tensor | None) -> list[Tensor]:
-        return [
-            p.design(part_inputs(joints, c, context))
-            for p, c in zip(self.psoms, self.columns, strict=True)
-        ]
+        """Set the parameters ``x (P,)`` (as :meth:`flat` orders them), in place, and (if
+        given) the information at them, the triangular factor of ``[J r]`` at the new
+        :meth:`flat`."""
+        raise NotImplementedError
 
     def frames_at(self, x: Tensor, joints: Tensor, context: Tensor | None) -> Tensor:
         """``F`` at parameters ``x (P,)``: ``(M, 4, 4)`` at ``joints (M, n)``."""
-        if self.kind == "rigid":
-            return rigid_frames(x, joints, self.centre, self.home)
-        factors = Factors(self._designs(joints, context), column_weights(1.0, x))
-        Ms = factors.matrices(factors.split(x[None]), slice(None))
-        out = Ms[0]
-        for M in Ms[1:]:
-            out = out @ M
-        return out[0]
-
-    def frames(self, joints: Tensor, context: Tensor | None = None) -> Tensor:
-        """The learned end frames ``(M, 4, 4)`` at ``joints (M, n)`` (and ``context (M, p)``)."""
-        return self.frames_at(self.flat(), joints, context)
+        raise NotImplementedError
 
     def cut_frames(self, joints: Tensor, context: Tensor | None, cut: int) -> Tensor:
-        """The latent frame ``F_I (M, 4, 4)`` of a point on link ``cut``: the product of the
-        factors (or exponentials) of joints ``1..cut``; ``cut`` ends a factor."""
-        if self.kind == "rigid":
-            T = twist_frames(self.twists[0], joints[:, 0] - self.centre[0])
-            for i in range(1, cut):
-                T = T @ twist_frames(self.twists[i], joints[:, i] - self.centre[i])
-            return T
-        ends = [c.stop for c in self.columns]
-        if cut not in ends:
-            raise ValueError(f"cut: expected the end of a factor {ends}, got {cut}")
-        out = None
-        for p, c in zip(self.psoms[: ends.index(cut) + 1], self.columns, strict=False):
-            M = homogeneous(p(part_inputs(joints, c, context)).unflatten(-1, (3, 4)))
-            out = M if out is None else out @ M
-        assert out is not None
-        return out
+        """The latent frame ``F_I (M, 4, 4)`` of a point on link ``cut``."""
+        raise NotImplementedError
 
     def chunks(
         self, x: Tensor, joints: Tensor, context: Tensor | None, F: Tensor
@@ -316,20 +261,11 @@ class LatentChain(nn.Module):
         """The weighted residual of ``F (M, 4, 4)`` and its Jacobian at parameters ``x (b,
         P)``, movements ``ROWS`` at a time: ``(b, 12 m, P)`` and ``(b, 12 m)`` (row-major: a
         movement's 12 entries together)."""
-        weights = column_weights(self.position_weight, x)
-        if self.kind == "factors":
-            yield from Factors(self._designs(joints, context), weights).chunks(x, F)
-            return
-        for start in range(0, joints.shape[0], ROWS):
-            rows = slice(start, start + ROWS)
+        raise NotImplementedError
 
-            def rows_residual(v: Tensor, rows: slice = rows) -> Tensor:
-                T = rigid_frames(v, joints[rows], self.centre, self.home)
-                return ((T - F[rows])[:, :3, :] * weights).flatten()
-
-            pairs = [torch.func.jacfwd(lambda v: (rows_residual(v),) * 2, has_aux=True)(xb)
-                     for xb in x]  # fmt: skip
-            yield torch.stack([J for J, _ in pairs]), torch.stack([r for _, r in pairs])
+    def frames(self, joints: Tensor, context: Tensor | None = None) -> Tensor:
+        """The learned end frames ``(M, 4, 4)`` at ``joints (M, n)`` (and ``context (M, p)``)."""
+        return self.frames_at(self.flat(), joints, context)
 
     def residual(
         self, x: Tensor, joints: Tensor, context: Tensor | None, F: Tensor
@@ -345,13 +281,261 @@ class LatentChain(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """Each movement's weighted residual ``(M, 12)`` at parameters ``x (P,)`` and its
         leverage ``(M,)`` under ``information`` (the triangular factor ``(P + 1, P + 1)`` of
-        the fit's ``[J r]``): the mean over its 12 entries of ``J_i (J^T J)^-1 J_i^T``."""
+        the fit's ``[J r]``): the mean over its 12 entries of ``J_i (J^T J)^+ J_i^T``, the
+        pseudo-inverse taken in the range of ``J`` (its gauge directions, which no movement
+        determines, left out: the leverages sum to the rank)."""
         P = x.shape[0]
         R = information[:P, :P]
+        e, V = torch.linalg.eigh(R.mT @ R)
+        keep = e > GAUGE * e.max()
+        whiten = V[:, keep] * e[keep].rsqrt()  # (P, rank): (J^T J)^+ = whiten whiten^T
         residuals, leverages = [], []
         for J, r in self.chunks(x[None], joints, context, F):
-            # ||J_i R^-1||^2 by rows: solve R^T Y = J_i^T.
-            Y = torch.linalg.solve_triangular(R.mT, J[0].mT, upper=False)  # (P, 12 m)
-            leverages.append(Y.square().sum(0).unflatten(0, (-1, 12)).mean(-1))
+            leverages.append((J[0] @ whiten).square().sum(-1).unflatten(0, (-1, 12)).mean(-1))
             residuals.append(r[0].unflatten(0, (-1, 12)))
         return torch.cat(residuals), torch.cat(leverages)
+
+
+class RigidChain(LatentChain):
+    """A rigid serial chain: ``F = G_1 Z_1(theta_1 - c_1) ... G_n Z_n(theta_n - c_n) G_(n+1)``,
+    ``G`` the fixed frame before each joint (``links (n + 1, 4, 4)``, the last one the tool),
+    ``Z`` the joint's rotation about its ``z`` axis (or translation along it, for a prismatic
+    joint), ``c`` the centre of the learned ranges (``centre (n,)``).
+
+    Its parameters are motions of the fixed frames from the chain as it is (``(n + 1) x 6``: a
+    rotation vector in each frame's own axes, a shift of its origin; zero at the chain), whose
+    Jacobian is analytic. A rotation about a joint's axis and a shift along it move between the
+    frames before and after the joint without changing ``F``: a gauge of two directions per
+    revolute joint (four per prismatic one), ``4 n_R + 2 n_P + 6`` unknowns beyond it.
+
+    Args:
+        links: ``(n + 1, 4, 4)`` the fixed frames.
+        centre: ``(n,)`` the joint values the frames are at.
+        joint_types: ``"revolute"`` or ``"prismatic"`` per joint.
+        position_weight: the weight of squared metres in the fit.
+        information: ``(P + 1, P + 1)`` the triangular factor of ``[J r]`` at the fit.
+    """
+
+    kind = "rigid"
+    links: Tensor
+    centre: Tensor
+
+    def __init__(
+        self,
+        links: Tensor,
+        centre: Tensor,
+        joint_types: Sequence[str],
+        position_weight: float,
+        information: Tensor,
+    ) -> None:
+        n = centre.shape[0]
+        super().__init__([slice(i, i + 1) for i in range(n)], 0, position_weight, information)
+        self.joint_types = list(joint_types)
+        self.register_buffer("links", links.detach().clone())
+        self.register_buffer("centre", centre.detach().clone())
+
+    @classmethod
+    def from_twists(
+        cls,
+        twists: Tensor,
+        home: Tensor,
+        centre: Tensor,
+        joint_types: Sequence[str],
+        position_weight: float,
+        information: Tensor,
+    ) -> RigidChain:
+        """The chain ``exp(xi_1 (theta_1 - c_1)) ... exp(xi_n (theta_n - c_n)) M_0`` of twists
+        ``(n, 6)`` and a home frame ``(4, 4)``, held to a revolute joint's unit axis through a
+        point (its ``w`` normalised, its pitch dropped) or a prismatic joint's unit direction:
+        with ``exp(xi t) = A Z(t) A^-1`` (``A`` the joint's axis frame), ``G_1 = A_1``, ``G_i =
+        A_(i-1)^-1 A_i``, ``G_(n+1) = A_n^-1 M_0``."""
+        w, v = twists[:, :3], twists[:, 3:]
+        revolute = torch.tensor([t == "revolute" for t in joint_types], device=twists.device)
+        square = w.square().sum(-1, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)
+        point = torch.where(revolute[:, None], torch.linalg.cross(w, v, dim=-1) / square, 0.0)
+        axis = torch.where(revolute[:, None], w, v)
+        frames = axis_frames(axis, point)  # (n, 4, 4)
+        inverse = invert_frames(frames)
+        links = torch.cat([frames[:1], inverse[:-1] @ frames[1:], (inverse[-1] @ home)[None]])
+        return cls(links, centre, joint_types, position_weight, information)
+
+    def get_extra_state(self) -> dict[str, object]:
+        """The base's, and the joint types."""
+        return {**super().get_extra_state(), "joint_types": list(self.joint_types)}
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`get_extra_state` returned."""
+        super().set_extra_state(state)
+        self.joint_types = [str(t) for t in state["joint_types"]]
+
+    @property
+    def revolute(self) -> Tensor:
+        """``(n,)`` bool: which joints are revolute."""
+        types = [t == "revolute" for t in self.joint_types]
+        return torch.tensor(types, dtype=torch.bool, device=self.centre.device)
+
+    @property
+    def unknowns(self) -> int:
+        """``4 n_R + 2 n_P + 6``: a line per revolute joint, a direction per prismatic one,
+        the tool frame."""
+        revolute = sum(t == "revolute" for t in self.joint_types)
+        return 4 * revolute + 2 * (len(self.joint_types) - revolute) + 6
+
+    def flat(self) -> Tensor:
+        """Zero motions of the fixed frames: ``(6 (n + 1),)``."""
+        return self.links.new_zeros(self.links.shape[0] * 6)
+
+    def assign(self, x: Tensor, information: Tensor | None = None) -> None:
+        """Move the fixed frames by ``x (6 (n + 1),)``, in place (:func:`moved_links`)."""
+        self.links = moved_links(self.links, x.reshape(-1, 6))
+        if information is not None:
+            self.information = information.detach().clone()
+
+    def _motions(self, joints: Tensor) -> Tensor:
+        """``Z (M, n, 4, 4)`` at ``joints (M, n)``."""
+        return joint_motions(joints - self.centre, self.revolute)
+
+    def _links(self, G: Tensor, joints: Tensor) -> list[Tensor]:
+        """``G_1 Z_1, ..., G_n Z_n, G_(n+1)`` at ``joints (M, n)``: ``(M, 4, 4)`` each."""
+        Z = self._motions(joints)
+        out = [G[i] @ Z[:, i] for i in range(Z.shape[1])]
+        return [*out, G[-1].expand_as(out[0])]
+
+    def frames_at(self, x: Tensor, joints: Tensor, context: Tensor | None) -> Tensor:
+        """``F (M, 4, 4)`` at parameters ``x`` and ``joints (M, n)``."""
+        out = None
+        for L in self._links(moved_links(self.links, x.reshape(-1, 6)), joints):
+            out = L if out is None else out @ L
+        assert out is not None
+        return out
+
+    def cut_frames(self, joints: Tensor, context: Tensor | None, cut: int) -> Tensor:
+        """``G_1 Z_1 ... G_k Z_k`` at ``joints (M, n)``: the frame of link ``k = cut``."""
+        out = None
+        for L in self._links(self.links, joints)[:cut]:
+            out = L if out is None else out @ L
+        assert out is not None
+        return out
+
+    def chunks(
+        self, x: Tensor, joints: Tensor, context: Tensor | None, F: Tensor
+    ) -> Iterator[tuple[Tensor, Tensor]]:
+        """The weighted residual and its analytic Jacobian (see :class:`LatentChain`). With
+        ``F = A_i G_i B_i`` (``A_i``, ``B_i`` the products before and after ``G_i``), a shift
+        ``dp`` of ``G_i``'s origin moves ``F``'s translation by ``A_i^R dp``, and a rotation
+        ``w`` in its axes moves column ``c`` of ``F``'s top rows by ``-Q_i [B_c]_x J_r(w) dw``
+        (``Q_i`` the rotation of ``A_i G_i``, ``B_c`` column ``c`` of ``B_i``'s top rows,
+        ``J_r`` the right Jacobian of ``SO(3)``)."""
+        weights = column_weights(self.position_weight, x)
+        for start in range(0, joints.shape[0], ROWS):
+            rows = slice(start, start + ROWS)
+            pairs = [self._jacobian(xb.reshape(-1, 6), joints[rows], F[rows], weights)
+                     for xb in x]  # fmt: skip
+            yield torch.stack([J for J, _ in pairs]), torch.stack([r for _, r in pairs])
+
+    def _jacobian(
+        self, x: Tensor, joints: Tensor, F: Tensor, weights: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """``J (12 m, 6 (n + 1))`` and ``r (12 m,)`` at motions ``x (n + 1, 6)``."""
+        G = moved_links(self.links, x)
+        before, after = products(self._links(G, joints))  # (m, 4, 4) each, n + 1 of them
+        Z = self._motions(joints)
+        eye = torch.eye(4, dtype=G.dtype, device=G.device).expand_as(before[0])
+        m = joints.shape[0]
+        blocks = []
+        for i in range(G.shape[0]):
+            A = before[i]  # (m, 4, 4)
+            B = (Z[:, i] @ after[i] if i < Z.shape[1] else eye)[:, :3, :]  # (m, 3, 4)
+            Q = A[:, :3, :3] @ G[i, :3, :3]  # (m, 3, 3)
+            # d F_top[:, c] / d w = -Q [B_c]_x J_r(w): (m, 4, 3, 3) by column c.
+            turn = -Q[:, None] @ skew(B.mT) @ so3_right_jacobian(x[i, :3])
+            shift = F.new_zeros(m, 4, 3, 3)
+            shift[:, 3] = A[:, :3, :3]
+            block = torch.cat([turn, shift], -1) * weights[:, None, None]  # (m, 4, 3, 6)
+            blocks.append(block.transpose(1, 2).reshape(m * 12, 6))  # rows: 4 a + c
+        full = before[-1] @ G[-1]
+        r = ((full - F)[:, :3, :] * weights).flatten()  # (12 m,)
+        return torch.cat(blocks, -1), r
+
+
+class FactorChain(LatentChain):
+    """A chain of factor PSOMs with 12 outputs (the top rows of a homogeneous matrix) over
+    groups of joints (and the context): ``F = M_1 ... M_f``. Its parameters are every factor's
+    coefficients, determined up to a constant transform between neighbours (12 each).
+
+    Args:
+        factors: the factor PSOMs.
+        columns: the joints of each factor.
+        contexts: the number of context inputs every factor takes after its joints.
+        position_weight: the weight of squared metres in the fit.
+        information: ``(P + 1, P + 1)`` the triangular factor of ``[J r]`` at the fit.
+    """
+
+    kind = "factors"
+
+    def __init__(
+        self,
+        factors: Sequence[PSOM],
+        columns: Sequence[slice],
+        contexts: int,
+        position_weight: float,
+        information: Tensor,
+    ) -> None:
+        super().__init__(columns, contexts, position_weight, information)
+        self.factors = nn.ModuleList(factors)
+
+    @property
+    def psoms(self) -> list[PSOM]:
+        """The factor PSOMs."""
+        return list(self.factors)  # type: ignore[arg-type]
+
+    @property
+    def unknowns(self) -> int:
+        """The coefficients less the constant transform between neighbours (12 each)."""
+        return 12 * sum(p.size for p in self.psoms) - 12 * (len(self.psoms) - 1)
+
+    def flat(self) -> Tensor:
+        """Every factor's coefficients, ``(P,)``."""
+        return torch.cat([p.weights.flatten() for p in self.psoms])
+
+    def assign(self, x: Tensor, information: Tensor | None = None) -> None:
+        """Set every factor's coefficients from ``x (P,)``, in place."""
+        for p, w in zip(self.psoms, x.split([p.weights.numel() for p in self.psoms]),
+                        strict=True):  # fmt: skip
+            p.assign(w.reshape(p.weights.shape))
+        if information is not None:
+            self.information = information.detach().clone()
+
+    def _designs(self, joints: Tensor, context: Tensor | None) -> list[Tensor]:
+        return [
+            p.design(part_inputs(joints, c, context))
+            for p, c in zip(self.psoms, self.columns, strict=True)
+        ]
+
+    def frames_at(self, x: Tensor, joints: Tensor, context: Tensor | None) -> Tensor:
+        """``F (M, 4, 4)`` at coefficients ``x (P,)`` and ``joints (M, n)``."""
+        factors = Factors(self._designs(joints, context), column_weights(1.0, x))
+        Ms = factors.matrices(factors.split(x[None]), slice(None))
+        out = Ms[0]
+        for M in Ms[1:]:
+            out = out @ M
+        return out[0]
+
+    def cut_frames(self, joints: Tensor, context: Tensor | None, cut: int) -> Tensor:
+        """The product of the factors of joints ``1..cut``; ``cut`` ends a factor."""
+        ends = [c.stop for c in self.columns]
+        if cut not in ends:
+            raise ValueError(f"cut: expected the end of a factor {ends}, got {cut}")
+        out = None
+        for p, c in zip(self.psoms[: ends.index(cut) + 1], self.columns, strict=False):
+            M = homogeneous(p(part_inputs(joints, c, context)).unflatten(-1, (3, 4)))
+            out = M if out is None else out @ M
+        assert out is not None
+        return out
+
+    def chunks(
+        self, x: Tensor, joints: Tensor, context: Tensor | None, F: Tensor
+    ) -> Iterator[tuple[Tensor, Tensor]]:
+        """The weighted residual and its Jacobian (see :class:`LatentChain`)."""
+        weights = column_weights(self.position_weight, x)
+        yield from Factors(self._designs(joints, context), weights).chunks(x, F)

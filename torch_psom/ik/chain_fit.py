@@ -37,8 +37,10 @@ from torch import Tensor
 from torch_psom.basis import nodes
 from torch_psom.fit import FarRow, basis_of, farthest_row, screen, triangular_factor
 from torch_psom.ik.chain import (
+    FactorChain,
     Factors,
     LatentChain,
+    RigidChain,
     column_weights,
     compress,
     homogeneous,
@@ -357,13 +359,13 @@ def fit_chain(
         and options.basis.degree_one
     )
     empty = joints.new_zeros(0, 0)
+    chain: LatentChain
     if rigid:
         twists, home = _to_rigid(psoms, centre)
-        chain = LatentChain("rigid", groups, 0, position_weight, empty, twists=twists, home=home,
-                            centre=centre)  # fmt: skip
+        chain = RigidChain.from_twists(twists, home, centre, types, position_weight, empty)
     else:
-        chain = LatentChain("factors", groups, 0 if context is None else context.shape[1],
-                            position_weight, empty, factors=psoms)  # fmt: skip
+        contexts = 0 if context is None else context.shape[1]
+        chain = FactorChain(psoms, groups, contexts, position_weight, empty)
     log = (joints, context, F)
     solved: list[LMResult] = []
 
@@ -387,6 +389,8 @@ def fit_chain(
         iterations += sum(int(r.iterations[0]) for r in solved)
         status = int(solved[-1].status[0])
     kept = rows_of(rows, *log)
+    chain.assign(x)  # the information at the chain as fitted (a rigid chain's frames moved)
+    x = chain.flat()
     held = information(x, rows)
     count = rows.shape[0]
     judged = judge_chain(chain, x, held, count, *kept, sample, sample_context, types)
@@ -421,6 +425,11 @@ def refit_chain(
     x0 = chain.flat()
     P = x0.shape[0]
     old = chain.information
+    if old.shape != (P + 1, P + 1):
+        raise ValueError(
+            "update: the chain keeps no information of its fit to fold new movements into (a "
+            "model saved by format version 4 holds it of the twists it had): refit it on the log"
+        )
     root = forget**0.5
     prior_J = root * old[:, :P]  # (P + 1, P): R over a zero row
     prior_r = root * old[:, P]  # z; rho

@@ -17,7 +17,7 @@ from torch import Tensor
 from torch_psom.basis import nodes
 from torch_psom.fit import FitReport
 from torch_psom.grid import grid_points, paired_points
-from torch_psom.ik.chain import LatentChain
+from torch_psom.ik.chain import FactorChain, LatentChain
 from torch_psom.ik.chain_fit import ChainFit, fit_chain, refit_chain
 from torch_psom.ik.fitting import ModelParts, Options, Update, fit_parts, prepare_fit
 from torch_psom.ik.relation import Relation, part_inputs, virtual_outputs
@@ -26,7 +26,7 @@ from torch_psom.pose import frame_to_vector, invert_frames
 
 def _degree(chain: LatentChain) -> int:
     """The highest degree along a joint of the chain's factors (1 for a rigid chain)."""
-    if chain.kind == "rigid":
+    if not isinstance(chain, FactorChain):
         return 1
     degrees = [
         getattr(b, "degree", b.size - 1)
@@ -77,7 +77,7 @@ def chain_reports(
     """The virtual robots' reports (their fits to the chain's outputs) with the chain's fit
     to ``count`` movements: what a report of a model learned from the end frame says."""
     described = (
-        f"the end frames: a rigid chain of {len(chain.columns)} joints (product of exponentials)"
+        f"the end frames: a rigid chain of {len(chain.columns)} joints (a unit axis each)"
         if chain.kind == "rigid"
         else f"the end frames: a chain of {len(chain.columns)} factor(s)"
     )

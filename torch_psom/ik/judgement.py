@@ -89,22 +89,26 @@ def judge_chain(
     model = chain.frames_at(x, sample, sample_context)
     J = chain.residual(x[None], sample, sample_context, model)[1][0]
     seen = coverage(R.mT @ R / count, J.mT @ J / sample.shape[0])
-    # Which parameters the worst direction moves: per joint (a twist) or per factor.
-    sizes = (
-        [6] * (len(chain.columns) + 1)
-        if chain.kind == "rigid"
-        else [q.weights.numel() for q in chain.psoms]
-    )
-    energy = torch.stack([b.square().sum() for b in seen.direction.split(sizes)])
-    parts = [
-        f"joint{'s' if g.stop - g.start > 1 else ''} "
-        + ", ".join(str(j + 1) for j in range(g.start, g.stop))
-        for g in chain.columns
-    ] + (["the end frame"] if chain.kind == "rigid" else [])
-    named = _listed([parts[i] for i in torch.nonzero(energy >= 0.25 * energy.max())[:, 0]])
     step = 1e-6 / max(float(seen.direction.abs().max()), 1e-300)
-    moved = chain.frames_at(x + step * seen.direction, sample, sample_context)
-    worst = _named(sample[int((moved - model)[:, :3, :].flatten(1).norm(dim=-1).argmax())], types)
+
+    def shown(points: Tensor, values: Tensor | None) -> Tensor:
+        """How far the worst direction moves the end frame at ``points (S, n)``: ``(S,)``."""
+        moved = chain.frames_at(x + step * seen.direction, points, values)
+        return (moved - chain.frames_at(x, points, values))[:, :3, :].flatten(1).norm(dim=-1)
+
+    worst = _named(sample[int(shown(sample, sample_context).argmax())], types)
+    # The joints that show it: each moved over its range alone, the others as in the log.
+    spread = sample[torch.arange(joints.shape[0], device=joints.device) % sample.shape[0]]
+    by_joint = []
+    for j in range(joints.shape[1]):
+        alone = joints.clone()
+        alone[:, j] = spread[:, j]
+        by_joint.append(shown(alone, context).mean())
+    effect = torch.stack(by_joint)
+    culprits = torch.nonzero(effect >= 0.25 * effect.max())[:, 0].tolist()
+    named = _listed([f"joint {j + 1}" for j in culprits]) if float(effect.max()) > 0 else (
+        "the joints' combinations"
+    )  # fmt: skip
     movements = f"{count:.0f} movements" if count != 1 else "1 movement"
     if not seen.determined:
         raise ValueError(

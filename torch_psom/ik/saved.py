@@ -1,14 +1,17 @@
 """A model's saved form (the body :mod:`torch_psom.io` writes, versioned, checksummed): built
 from a model, and parsed back into one, older versions migrated.
 
-Version 4 holds per PSOM its bases' configurations (:meth:`~torch_psom.basis.Basis.config`),
+Version 5 holds per PSOM its bases' configurations (:meth:`~torch_psom.basis.Basis.config`),
 its reference vectors and its least-squares factor, the model's state
 (:meth:`~torch_psom.ik.learned.LearnedIK.get_extra_state`: settings, joint types, the number
 of context inputs, fit reports), and the chain of a model learned from the end frame alone
-(:class:`~torch_psom.ik.chain.LatentChain`: its kind, buffers and factor PSOMs), or None.
-Version 3 is version 4 without a chain; version 2 is version 3 without context inputs;
-version 1 held per PSOM its Lagrange nodes, reference vectors (pose, then the joints) and
-``local``, and the settings.
+(:class:`~torch_psom.ik.chain.LatentChain`: its kind and extra state, its buffers, a factor
+chain's PSOMs), or None. Version 4 held a rigid chain as twists and a home frame: it loads as
+the chain of unit axes nearest it (:meth:`~torch_psom.ik.chain.RigidChain.from_twists`), its
+virtual robots (what a solve reads) as saved, without the information an update folds into
+(that was of the twists). Version 3 is version 4 without a chain; version 2 is version 3
+without context inputs; version 1 held per PSOM its Lagrange nodes, reference vectors (pose,
+then the joints) and ``local``, and the settings.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from torch import Tensor
 from torch_psom._checks import check_joint_types
 from torch_psom.basis import basis_from_config
 from torch_psom.fit import FitReport
-from torch_psom.ik.chain import LatentChain
+from torch_psom.ik.chain import FactorChain, LatentChain, RigidChain
 from torch_psom.ik.fitting import ModelParts
 from torch_psom.ik.settings import Settings, check_settings
 from torch_psom.pose import POSE_DIM
@@ -57,26 +60,24 @@ def _psom_of(body: dict[str, Any]) -> PSOM:
 
 
 def _chain_body(chain: LatentChain) -> dict[str, Any]:
-    return {
-        **chain.get_extra_state(),
-        **{name: getattr(chain, name).detach().cpu()
-           for name in ("twists", "home", "centre", "information")},
-        "factors": [_psom_body(p) for p in chain.psoms],
-    }  # fmt: skip
+    buffers = {name: t.detach().cpu() for name, t in chain.named_buffers(recurse=False)}
+    factors = chain.psoms if isinstance(chain, FactorChain) else []
+    return {**chain.get_extra_state(), **buffers, "factors": [_psom_body(p) for p in factors]}
 
 
-def _chain_of(body: dict[str, Any]) -> LatentChain:
-    return LatentChain(
-        body["kind"],
-        [slice(int(a), int(b)) for a, b in body["columns"]],
-        int(body["contexts"]),
-        float(body["position_weight"]),
-        body["information"],
-        twists=body["twists"],
-        home=body["home"],
-        centre=body["centre"],
-        factors=[_psom_of(f) for f in body["factors"]],
-    )
+def _chain_of(body: dict[str, Any], joint_types: Sequence[str]) -> LatentChain:
+    columns = [slice(int(a), int(b)) for a, b in body["columns"]]
+    weight = float(body["position_weight"])
+    if body["kind"] == "factors":
+        factors = [_psom_of(f) for f in body["factors"]]
+        return FactorChain(factors, columns, int(body["contexts"]), weight, body["information"])
+    if "links" in body:
+        return RigidChain(body["links"], body["centre"], body["joint_types"], weight,
+                          body["information"])  # fmt: skip
+    # Version 4: twists and a home frame; their information is of the twists.
+    none = body["home"].new_zeros(0, 0)
+    return RigidChain.from_twists(body["twists"], body["home"], body["centre"], joint_types,
+                                  weight, none)  # fmt: skip
 
 
 def parse(version: int, saved: dict[str, Any]) -> ModelParts:
@@ -101,5 +102,5 @@ def parse(version: int, saved: dict[str, Any]) -> ModelParts:
         check_joint_types(state["joint_types"], sum(p.dim - contexts for p in psoms)),
         contexts,
         check_settings({k: state[k] for k in Settings.__annotations__ if k in state}),
-        None if chain is None else _chain_of(chain),
+        None if chain is None else _chain_of(chain, state["joint_types"]),
     )

@@ -1,0 +1,49 @@
+"""Learning from the logs a real arm gives (a task or two, sensors' noise, the arm's own
+ranges), as a new user meets them: the chain a task log determines is a rigid chain of unit
+joint axes, and the model holds it exactly."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import pytest
+import torch
+
+from torch_psom import CompositeIK, robots
+from torch_psom.experiments import surface_task
+from torch_psom.pose import frame_errors
+from torch_psom.virtual import add_sensor_noise
+
+
+@pytest.fixture(scope="module")
+def wide_arm():  # a PUMA 560 off its nominal geometry, over its enlarged workspace
+    return robots.load("puma560", "enlarged").perturbed(seed=2)
+
+
+def task_log(arm, count: int, seed: int, sigma_mm: float = 0.03):
+    """``count`` movements of one surface task with ``sigma_mm`` sensors, and the true frames."""
+    joints = surface_task(arm, count, seed)
+    true = arm.fk(joints)
+    g = torch.Generator().manual_seed(seed)
+    return joints, add_sensor_noise(true, sigma_mm, sigma_mm / 500 * 180 / math.pi, g), true
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_a_one_task_log_gives_a_chain_of_unit_axes_which_the_model_holds(wide_arm, seed) -> None:
+    """Before, the "rigid" chain's twists drifted off a unit axis on such logs (|w| = 1 -+ 3e-4
+    here): a motion the degree-1 virtual robots cannot hold, so the model was up to 0.05 mm off
+    its own chain and its IK on the task's poses up to 0.8 mm off the arm (0.03 mm sensors)."""
+    joints, F, true = task_log(wide_arm, 150, seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # one task: its amplification is warned of
+        model = CompositeIK.fit(joints[:60], F[:60], ranges=wide_arm.joint_ranges)
+    chain = model.chain
+    assert chain is not None and chain.kind == "rigid"
+    # Each joint a rotation about a unit axis: the virtual robots hold the chain exactly.
+    anywhere = wide_arm.random_joints(300, torch.Generator().manual_seed(1))
+    apart = frame_errors(model.forward_frames(anywhere), chain.frames(anywhere))[0]
+    assert float(apart.max()) < 1e-6  # mm
+    held_out = model.solve(true[60:])
+    error = frame_errors(wide_arm.fk(held_out.joints), true[60:])[0]
+    assert bool(held_out.converged.all()) and float(error.max()) < 0.2
