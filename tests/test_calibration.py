@@ -10,7 +10,10 @@ import torch
 
 from torch_psom import plan, robots
 from torch_psom.calibration import calibrate
+from torch_psom.pose import POSITION_WEIGHT, frame_errors, frame_to_vector, pose_weights
 from torch_psom.robot import Robot, rotation_matrix
+from torch_psom.solve import Status
+from torch_psom.virtual import add_sensor_noise
 
 
 def frame(translation: tuple[float, float, float], rotvec: tuple[float, float, float]):
@@ -71,6 +74,77 @@ def test_a_base_turned_and_raised_about_z_is_absorbed(convention: str) -> None:
     check = nominal.random_joints(200, g)
     assert float((result.robot.fk(check) - truth.fk(check)).abs().max()) < 1e-10
     assert float((nominal.fk(check) - truth.fk(check))[:, :3, 3].norm(dim=-1).mean()) > 5e-3
+
+
+@pytest.mark.parametrize(("name", "seed"), [("puma560", 2), ("puma560", 3), ("ur5", 1)])
+def test_a_tilted_arm_is_recovered_within_the_default_iterations(
+    name: str, seed: int, recwarn: pytest.WarningsRecorder
+) -> None:
+    # Every offset of the true arm is off by a random rigid motion, which tilts the parallel
+    # axes (the PUMA's joints 2 and 3, the UR5's 2, 3 and 4): DH holds such a tilt only with
+    # the common normal metres away, far from the nominal table.
+    nominal = robots.load(name)
+    truth = nominal.perturbed(seed=seed)
+    g = torch.Generator().manual_seed(4)
+    joints = truth.random_joints(30, g)
+    result = calibrate(nominal, joints, truth.fk(joints))
+    assert result.converged and int(result.result.status[0]) != Status.MAX_ITERATIONS
+    assert int(result.result.iterations[0]) <= 20
+    check = truth.random_joints(200, g)
+    assert float(frame_errors(result.robot.fk(check), truth.fk(check))[0].max()) < 1e-8  # mm
+    assert not [w for w in recwarn if "calibrate" in str(w.message)]
+
+
+@pytest.mark.parametrize("convention", ["standard", "modified"])
+def test_tilted_parallel_axes_are_written_as_dh_in_either_convention(convention: str) -> None:
+    # Three parallel axes in a row, and a prismatic joint among them in the standard table.
+    rows = torch.tensor(
+        [[0.0, 0.0, 0.3, 0.0], [0.05, -math.pi / 2, 0.0, 0.2], [0.4, 0.0, 0.1, -0.3],
+         [0.35, 0.0, 0.0, 0.5], [0.0, math.pi / 2, 0.2, 0.0], [0.0, -math.pi / 2, 0.0, 0.1]],
+        dtype=torch.float64,
+    )  # fmt: skip
+    ranges = torch.tensor([[-2.0, 2.0]] * 4 + [[0.0, 0.2], [-2.0, 2.0]], dtype=torch.float64)
+    types = ["revolute"] * 4 + ["prismatic", "revolute"]
+    nominal = Robot.from_dh(rows, ranges, convention=convention, joint_types=types)
+    truth = nominal.perturbed(seed=3)
+    g = torch.Generator().manual_seed(5)
+    joints = nominal.random_joints(40, g)
+    result = calibrate(nominal, joints, truth.fk(joints))
+    assert result.converged
+    check = nominal.random_joints(200, g)
+    assert float(frame_errors(result.robot.fk(check), truth.fk(check))[0].max()) < 1e-8  # mm
+    # The tilts are in the table: common normals far from the arm.
+    assert float(result.table.rows[:, 2].abs().max()) > 10.0
+
+
+def test_a_noisy_log_ends_converged_below_the_true_arms_cost() -> None:
+    puma = robots.load("puma560")
+    truth = puma.perturbed(seed=2)
+    g = torch.Generator().manual_seed(0)
+    joints = truth.random_joints(100, g)
+    F = add_sensor_noise(truth.fk(joints), 0.1, math.degrees(0.1 / 500), g)
+    result = calibrate(puma, joints, F)
+    assert result.converged and int(result.result.status[0]) != Status.MAX_ITERATIONS
+    # The true arm is one of the tables the fit searches: the least-squares minimum is below
+    # its cost on the same noisy frames, by about the noise the parameters absorb.
+    p = pose_weights(POSITION_WEIGHT, dtype=F.dtype)
+    true_cost = 0.5 * ((frame_to_vector(truth.fk(joints)) - frame_to_vector(F)).square() * p).sum()
+    assert float(result.result.cost[0]) < float(true_cost)
+    assert float(result.position_mm.mean()) == pytest.approx(0.157, abs=0.02)
+
+
+def test_a_fit_stopped_by_its_iteration_limit_warns() -> None:
+    puma = robots.load("puma560")
+    truth = puma.perturbed(seed=1)
+    joints = truth.random_joints(30, torch.Generator().manual_seed(4))
+    with pytest.warns(
+        UserWarning,
+        match=r"calibrate: not converged after 2 iterations \(status MAX_ITERATIONS\), "
+        r"[0-9.e-]+ mm mean position residual .*pass max_iterations above 2",
+    ):
+        result = calibrate(puma, joints, truth.fk(joints), max_iterations=2)
+    assert not result.converged
+    assert int(result.result.status[0]) == Status.MAX_ITERATIONS
 
 
 def test_a_flexible_arm_leaves_what_a_rigid_model_cannot_hold() -> None:

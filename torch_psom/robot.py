@@ -114,6 +114,11 @@ class DHTable:
     def fk(self, joints: Tensor) -> Tensor:
         """The end frames ``(M, 4, 4)`` at ``joints: (M, n)`` as the product of the links' DH
         matrices, differentiable in the table's entries (calibration identifies them)."""
+        return chain_product(self.base, self.links(joints).unbind(1), self.tool)
+
+    def links(self, joints: Tensor) -> Tensor:
+        """The links' DH matrices ``(M, n, 4, 4)`` at ``joints: (M, n)``, the joints' motion
+        included, differentiable in the table's entries."""
         a, alpha, d, offset = self.rows.unbind(-1)
         prismatic = torch.tensor([t == "prismatic" for t in self.joint_types], device=joints.device)
         theta = offset + torch.where(prismatic, torch.zeros_like(joints), joints)  # (M, n)
@@ -124,10 +129,16 @@ class DHTable:
             fixed = dh_transform(a, alpha, torch.zeros_like(length), theta, "modified")
             column = fixed[..., 2] * length[..., None]  # (M, n, 4)
             links = fixed + torch.stack([torch.zeros_like(column)] * 3 + [column], -1)
-        T = self.base.expand(joints.shape[0], 4, 4)
-        for i in range(links.shape[1]):
-            T = T @ links[:, i]
-        return T @ self.tool
+        return links
+
+
+def chain_product(base: Tensor, links: Sequence[Tensor], tool: Tensor) -> Tensor:
+    """``base @ links[0] @ ... @ tool``: the end frames ``(M, 4, 4)`` of a ``(4, 4)`` base and
+    tool and ``(M, 4, 4)`` links."""
+    T = base.expand(links[0].shape[0], 4, 4)
+    for link in links:
+        T = T @ link
+    return T @ tool
 
 
 class Robot:
