@@ -468,43 +468,61 @@ def psom_table(device: torch.device, repeats: int) -> None:
 
 # Another torch program on the same cores: matrix products on torch's default threads.
 OTHER_PROGRAM = "import torch\na = torch.randn(800, 800)\nwhile True:\n    a = (a @ a).tanh()"
+# The one-thread configuration the README recommends on a shared machine: set before Python
+# starts (torch.set_num_threads in a running process breaks torch 2.13's batched LU).
+ONE_THREAD = {"OMP_NUM_THREADS": "1"}
 
 
-def contention_table(repeats: int) -> None:
-    """Issue 22's check: the PUMA's fit (512 movements) and solves with the default threads
-    (one below 256 targets, else the cores other programs leave idle) and with torch's
-    threads forced on, quiet and while another torch program runs on the same cores."""
+def contention_row(repeats: int) -> None:
+    """One row of the shared-machine table, in this process as its environment set it: the
+    PUMA's fit (512 movements), its solves at batch 1 (40 one by one), 100, 1000 and 10^4, and
+    pytorch-kinematics' early stop at 10^4, printed as numbers."""
     cpu = torch.device("cpu")
     robot = load("puma560")
     joints = paired_grid(robot.joint_ranges, 8, 3)
     F, F_I = VirtualSplit(robot, 3).measure(joints)
     model = CompositeIK.fit(joints, F, F_I, 3)
     _, targets = draw_targets(robot, 10_000, seed=1)
-    forced = torch.get_num_threads()
-    print(f"{'another torch program':22s} {'threads':>10s} {'fit (ms)':>9s} {'batch 1 (ms)':>13s} "
-          f"{'100 (/s)':>9s} {'1000 (/s)':>10s} {'10^4 (/s)':>10s}")  # fmt: skip
+    fit = median_seconds(partial(CompositeIK.fit, joints, F, F_I, 3), cpu, repeats)
+    rates = [
+        b / median_seconds(partial(model.solve, targets[:b]), cpu, repeats)
+        for b in (100, 1000, 10_000)
+    ]
+    pk = partial(pseudo_inverse_ik, robot, targets, **PK_CONFIGS["pk early stop"])
+    pk()  # its warm-up
+    pk_rate = 10_000 / median_seconds(pk, cpu, 1)
+    batch_1 = _one_by_one(model.solve, targets[:40])
+    print(torch.get_num_threads(), 1e3 * fit, 1e3 * batch_1, *rates, pk_rate)
+
+
+def contention_table(repeats: int) -> None:
+    """The shared-machine table: each configuration (torch's default threads, and
+    ``OMP_NUM_THREADS=1`` set before the process starts: the library never changes torch's
+    threads) in a fresh process, quiet and while another torch program runs on the same
+    cores, the rounds interleaved and the medians kept (a loaded machine's timings move by
+    several times from one minute to the next)."""
+    print(f"{'another torch program':22s} {'threads':>20s} {'fit (ms)':>9s} "
+          f"{'batch 1 (ms)':>13s} {'100 (/s)':>9s} {'1000 (/s)':>10s} {'10^4 (/s)':>10s} "
+          f"{'pk 10^4 (/s)':>13s}")  # fmt: skip
+    configurations = {"default": {}, "OMP_NUM_THREADS=1": ONE_THREAD}
     for busy in (False, True):
         other = subprocess.Popen([sys.executable, "-c", OTHER_PROGRAM]) if busy else None
         try:
             time.sleep(2.0 if busy else 0.0)  # its start-up done
-            for label, setting in (("default", None), (f"{forced} forced", forced)):
-                model.threads = setting
-                fit = partial(CompositeIK.fit, joints, F, F_I, 3, threads=setting)
-                rates = [
-                    b / median_seconds(partial(model.solve, targets[:b]), cpu, repeats)
-                    for b in (100, 1000, 10_000)
-                ]
-                print(f"{'running' if busy else 'none':22s} {label:>10s} "
-                      f"{1e3 * median_seconds(fit, cpu, repeats):9.1f} "
-                      f"{1e3 * _one_by_one(model.solve, targets[:40]):13.2f} "
-                      + " ".join(f"{r:9.0f}" for r in rates))  # fmt: skip
-                if setting is None:
-                    ours = rates[-1]
-            pk = partial(pseudo_inverse_ik, robot, targets, **PK_CONFIGS["pk early stop"])
-            pk()  # its warm-up
-            rate = 10_000 / median_seconds(pk, cpu, 1)
-            print(f"{'':22s} pytorch-kinematics early stop, batch 10^4: {rate:.0f} solves/s; "
-                  f"ours with the defaults {ours / rate:.1f}x")  # fmt: skip
+            rows: dict[str, list[list[float]]] = {name: [] for name in configurations}
+            for _ in range(3):
+                for name, env in configurations.items():
+                    out = subprocess.run(
+                        [sys.executable, __file__, "--contention-row", "--repeats", str(repeats)],
+                        env={**os.environ, **env}, capture_output=True, text=True, check=True,
+                    )  # fmt: skip
+                    rows[name].append([float(v) for v in out.stdout.split()])
+            for name, runs in rows.items():
+                threads, *figures = (statistics.median(c) for c in zip(*runs, strict=True))
+                label = f"{name} ({threads:.0f})"
+                rates = " ".join(f"{r:9.0f}" for r in figures[2:])
+                print(f"{'running' if busy else 'none':22s} {label:>20s} {figures[0]:9.1f} "
+                      f"{figures[1]:13.2f} {rates}")  # fmt: skip
         finally:
             if other is not None:
                 other.kill()
@@ -527,6 +545,7 @@ def main() -> None:
         action="store_true",
         help="the table with and without another torch program only",
     )
+    parser.add_argument("--contention-row", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.manual_seed(0)
     if args.memory:
@@ -536,6 +555,9 @@ def main() -> None:
     names = [args.device] if args.device else ["cpu"] + ["cuda"] * torch.cuda.is_available()
 
     print(f"$ {' '.join(sys.argv)}")
+    if args.contention_row:
+        contention_row(args.repeats)
+        return
     if args.contention:
         contention_table(args.repeats)
         return
