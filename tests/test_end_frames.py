@@ -135,10 +135,13 @@ def test_frames_no_rigid_chain_produces_are_said_in_the_residual(puma) -> None:
     joints, F = random_log(puma, 60, seed=10)
     moved = F.clone()
     moved[30:, :3, 3] += torch.tensor([0.02, 0.0, 0.0], dtype=F.dtype)  # the base moved 2 cm
-    with pytest.warns(UserWarning, match=r"frames that no rigid chain of these joints produces"):
-        model = CompositeIK.fit(joints, moved, ranges=puma.joint_ranges)
+    with pytest.raises(ValueError, match=r"frames that no rigid chain of these joints produce"):
+        CompositeIK.fit(joints, moved, ranges=puma.joint_ranges)
+    with pytest.warns(UserWarning, match=r"frames that no rigid chain .* Kept"):
+        model = CompositeIK.fit(joints, moved, ranges=puma.joint_ranges, unexplained="keep")
     report = model.fit_reports[0]
     assert "RMS at its own movements" in report.judgement and report.residual_rms > 1e-3
+    assert not model.explained and not bool(model.solve(moved[:5]).converged.any())
 
 
 def test_any_order_and_repeated_rows_give_the_same_chain(puma, puma_30) -> None:
@@ -212,10 +215,11 @@ def test_an_update_follows_an_arm_that_drifted_all_or_nothing(puma, puma_30) -> 
     after = [p.weights for p in model.psoms] + [chain.links, chain.information]
     assert all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
     assert model.fit_reports[0].movements == 30
-    # forget=1: the old movements weigh as the new ones; the arm is neither one nor the other.
-    with pytest.warns(UserWarning, match=r"forget=1 the old movements weigh"):
-        blended = copy.deepcopy(puma_30).update(joints, F, forget=1.0)
-    assert blended.fit_reports[0].movements == 70
+    # forget=1: the old movements weigh as the new ones; the arm is neither one nor the other:
+    # refused, naming forget, and nothing changed.
+    with pytest.raises(ValueError, match=r"forget=1 the old movements weigh .* Refused"):
+        model.update(joints, F, forget=1.0)
+    assert all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
 
 
 def test_saved_validated_and_compiled_like_any_model(

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from torch_psom import ClassicIK, CompositeIK, Robot, plan, robots
+from torch_psom import ClassicIK, CompositeIK, IKStatus, Robot, plan, robots
 from torch_psom.basis import nodes
 from torch_psom.experiments import draw_targets, learn
 from torch_psom.fit import Axis, BasisOptions, basis_of, range_information
@@ -40,9 +40,12 @@ def test_a_clean_log_fits_without_a_word(log) -> None:
     fit_quietly(joints, F, F_I, 3)
 
 
-def test_joints_in_degrees_are_warned_about(log) -> None:
+def test_joints_in_degrees_are_warned_about_and_the_fit_refused(log) -> None:
     joints, F, F_I = log
-    with pytest.warns(UserWarning, match=r"joints: joint 1, .* more than any arm's joint .* degr"):
+    with (
+        pytest.warns(UserWarning, match=r"joints: joint 1, .* more than any arm's joint .* degr"),
+        pytest.raises(ValueError, match=r"robot A's output varies .* Refused: the model would"),
+    ):
         CompositeIK.fit(torch.rad2deg(joints), F, F_I, 3)
 
 
@@ -72,9 +75,9 @@ def test_frames_in_millimetres_are_warned_about(log) -> None:
         CompositeIK.fit(joints, F, ranges=torch.stack([joints.amin(0), joints.amax(0)], -1))
 
 
-def test_end_and_mid_frames_swapped_are_warned_about(log) -> None:
+def test_end_and_mid_frames_swapped_are_refused_naming_the_likely_cause(log) -> None:
     joints, F, F_I = log
-    with pytest.warns(UserWarning, match=r"robot A's output varies .* F and F_I swapped"):
+    with pytest.raises(ValueError, match=r"robot A's output varies .* F and F_I swapped"):
         CompositeIK.fit(joints, F_I, F, 3)
 
 
@@ -138,11 +141,17 @@ def test_a_trajectory_log_is_not_trusted_between_its_paths(puma) -> None:
     where its leave-one-out error is 25 mm)."""
     joints = sweeps(puma, 30, 20)
     F = puma.fk(joints)
+    options = {"ranges": puma.joint_ranges, "basis": "lagrange", "nodes": 2}
+    with pytest.raises(ValueError, match=r"the arm's output varies .* 24.9 mm .* Refused"):
+        ClassicIK.fit(joints, F, **options)  # 2 nodes per joint cannot hold the arm
     with pytest.warns(UserWarning, match=r"67.3 times worse .* curves or tasks"):
-        model = ClassicIK.fit(joints, F, ranges=puma.joint_ranges, basis="lagrange", nodes=2)
+        model = ClassicIK.fit(joints, F, **options, unexplained="keep")
     assert model.fit_report is not None and model.fit_report.amplification > 10
+    assert not model.fit_report.explained
     _, targets = draw_targets(puma, 100)
     result = model.solve(targets)
+    assert not bool(result.converged.any())  # what its fit said reaches every answer
+    assert bool((result.status == IKStatus.UNFIT).any())
     error = (puma.fk(result.joints)[:, :3, 3] - targets[:, :3, 3]).norm(dim=-1)
     assert float(error.mean()) * 1000 > 10 * model.fit_report.chosen.loo_position_mm
     line = sweeps(puma, 6, 100)  # six lines: 42 dimensions of the 64 multilinear functions

@@ -10,9 +10,9 @@ import warnings
 import pytest
 import torch
 
-from torch_psom import CompositeIK, robots
+from torch_psom import CompositeIK, IKStatus, robots
 from torch_psom.experiments import surface_task
-from torch_psom.pose import frame_errors
+from torch_psom.pose import frame_errors, invert_frames
 from torch_psom.virtual import add_sensor_noise
 
 
@@ -47,3 +47,51 @@ def test_a_one_task_log_gives_a_chain_of_unit_axes_which_the_model_holds(wide_ar
     held_out = model.solve(true[60:])
     error = frame_errors(wide_arm.fk(held_out.joints), true[60:])[0]
     assert bool(held_out.converged.all()) and float(error.max()) < 0.2
+
+
+def _degrees(joints: torch.Tensor, F: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    return torch.rad2deg(joints), F
+
+
+def _transposed(joints: torch.Tensor, F: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    out = F.clone()
+    out[:, :3, :3] = F[:, :3, :3].mT
+    return joints, out
+
+
+def _inverted(joints: torch.Tensor, F: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    return joints, invert_frames(F)
+
+
+def _one_far_row(joints: torch.Tensor, F: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    out = F.clone()
+    out[7, :3, 3] += 0.015  # 15 mm off, kept below
+    return joints, out
+
+
+@pytest.mark.parametrize(
+    ("mistake", "options"),
+    [(_degrees, {}), (_transposed, {}), (_inverted, {}), (_one_far_row, {"outliers": "keep"})],
+    ids=["degrees", "transposed rotations", "inverted frames", "a far row kept"],
+)
+def test_a_fit_whose_residual_says_it_is_not_the_arm_is_refused_unless_kept(
+    puma, mistake, options
+) -> None:
+    """Before, these fitted with a warning and every target of the model came back converged
+    (degrees: the chain 542 mm off at its movements, the answers 803 mm off the arm)."""
+    joints, F = mistake(*_random_log(puma, 60))
+    ranges = None if mistake is _degrees else puma.joint_ranges
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the units, or the row named
+        with pytest.raises(ValueError, match=r"no rigid chain of these joints produces.*Refused"):
+            CompositeIK.fit(joints, F, ranges=ranges, **options)
+        kept = CompositeIK.fit(joints, F, ranges=ranges, unexplained="keep", **options)
+    assert not kept.explained and not any(r.explained for r in kept.fit_reports)
+    result = kept.solve(kept.forward_frames(joints[:20]))  # the model's own poses
+    assert not bool(result.converged.any())
+    assert bool((result.status == IKStatus.UNFIT).all())
+
+
+def _random_log(arm, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+    joints = arm.random_joints(count, torch.Generator().manual_seed(21))
+    return joints, arm.fk(joints)

@@ -86,6 +86,10 @@ class FitReport:
         outliers: the movements (rows of the log, or of the last update's) that disagreed
             with the rest far beyond the noise, left out unless the fit was told to keep them.
         outlier_residuals: their leave-one-out position residuals when found (mm).
+        explained: False where the fit's residual says the model is not the arm (a chain
+            leaving more at its movements than a rigid chain of these joints should, a part
+            whose output varies with more than its joints), kept only because the fit was
+            told to (``unexplained="keep"``); its solves then come back not converged.
     """
 
     label: str
@@ -103,6 +107,7 @@ class FitReport:
     updates: int = 0
     outliers: tuple[int, ...] = ()
     outlier_residuals: tuple[float, ...] = ()
+    explained: bool = True
 
     def with_outliers(self, named: Sequence[tuple[int, float]]) -> FitReport:
         """This report naming the movements a fit found far beyond the noise: ``(index,

@@ -154,6 +154,8 @@ class ChainFit:
             movements give (12 per frame).
         outliers, outlier_residuals: the movements that disagreed with the rest far beyond
             the noise, and their residuals when found (mm).
+        explained: the residual is one a rigid chain of these joints leaves (else the fit
+            was kept, ``unexplained="keep"``).
     """
 
     kind: str
@@ -168,6 +170,7 @@ class ChainFit:
     equations: int
     outliers: tuple[int, ...]
     outlier_residuals: tuple[float, ...]
+    explained: bool
 
 
 def _factor_psoms(
@@ -393,11 +396,14 @@ def fit_chain(
     x = chain.flat()
     held = information(x, rows)
     count = rows.shape[0]
-    judged = judge_chain(chain, x, held, count, *kept, sample, sample_context, types)
+    judged = judge_chain(
+        chain, x, held, count, *kept, sample, sample_context, types, options.unexplained
+    )
     chain.assign(x, held)
     return chain, ChainFit(
-        chain.kind, *judged[:3], iterations, _converged(status), *judged[3:], chain.unknowns,
+        chain.kind, *judged[:3], iterations, _converged(status), *judged[3:5], chain.unknowns,
         (6 if rigid else 12) * count, tuple(i for i, _ in named), tuple(mm for _, mm in named),
+        judged[5],
     )  # fmt: skip
 
 
@@ -411,17 +417,21 @@ def refit_chain(
     types: Sequence[str],
     ranges: Tensor,
     context_ranges: Tensor | None,
+    unexplained: str,
 ) -> tuple[LatentChain, ChainFit]:
     """A copy of ``chain`` refitted to movements ``joints (M, n)``, ``F (M, 4, 4)``
     (``context (M, p)``) and its old information (the triangular factor of the old fit's
     ``[J r]``, of ``held`` movements, scaled by ``forget``: for ``forget=1`` the union's fit
     to first order in the change), judged as a fit is over the learned ``ranges (n, 2)`` (and
     ``context_ranges (p, 2)``); the new movements that disagree with the rest far beyond the
-    noise left out. ``chain`` is not changed.
+    noise left out; ``unexplained``: what is done where the refitted chain leaves a residual no
+    rigid chain of these joints leaves (:func:`~torch_psom.ik.judgement.judge_chain`).
+    ``chain`` is not changed.
 
     Raises:
         ValueError: what the old information (scaled by ``forget``) and the new movements
-            leave undetermined (for ``forget=0``, the new movements alone), named."""
+            leave undetermined (for ``forget=0``, the new movements alone), named; a residual
+            no rigid chain leaves, with ``unexplained="refuse"``."""
     x0 = chain.flat()
     P = x0.shape[0]
     old = chain.information
@@ -466,15 +476,16 @@ def refit_chain(
         else ""
     )
     judged = judge_chain(
-        chain, x, combined, count, *rows_of(rows, *log), sample, sample_context, types, hint
-    )
+        chain, x, combined, count, *rows_of(rows, *log), sample, sample_context, types,
+        unexplained, hint,
+    )  # fmt: skip
     updated = copy.deepcopy(chain)
     updated.assign(x, combined)
     result = solved[-1]
     return updated, ChainFit(
         chain.kind, *judged[:3], int(result.iterations[0]), _converged(int(result.status[0])),
-        *judged[3:], chain.unknowns, (6 if chain.kind == "rigid" else 12) * int(count),
-        tuple(i for i, _ in named), tuple(mm for _, mm in named),
+        *judged[3:5], chain.unknowns, (6 if chain.kind == "rigid" else 12) * int(count),
+        tuple(i for i, _ in named), tuple(mm for _, mm in named), judged[5],
     )  # fmt: skip
 
 

@@ -95,6 +95,7 @@ def chain_reports(
             equations=fitted.equations,
             outliers=fitted.outliers,
             outlier_residuals=fitted.outlier_residuals,
+            explained=fitted.explained and report.explained,
         )
         for report in reports
     ]
@@ -126,8 +127,9 @@ def fit_end_frames(
     chain, fitted = fit_chain(joints, F, factors, types, table, values, fit_options, weight)
     rows, row_context, outputs = virtual_samples(chain, split, table, spans)
     psoms, reports, _ = fit_parts(  # the chain's own outputs: no movement to judge
-        rows, outputs, columns, table, types, weight, Options(outliers="ignore"), row_context
-    )
+        rows, outputs, columns, table, types, weight,
+        Options(outliers="ignore", unexplained=fit_options.unexplained), row_context, "chain",
+    )  # fmt: skip
     reports = chain_reports(reports, chain, fitted, float(joints.shape[0]))
     contexts = 0 if values is None else values.shape[1]
     return ModelParts(psoms, reports, None, types, contexts, settings, chain)
@@ -155,8 +157,9 @@ def update_end_frames(
             leave undetermined (for ``forget=0``, the new movements alone), named."""
     held = reports[0].movements if reports else 0.0
     ranges = torch.stack([relation.lower, relation.upper], -1)
+    kept = "keep" if not all(r.explained for r in reports) else "refuse"  # as the fit was
     updated, fitted = refit_chain(
-        chain, joints, F, context, forget, held, joint_types, ranges, context_ranges
+        chain, joints, F, context, forget, held, joint_types, ranges, context_ranges, kept
     )
     cuts = [part.columns.stop for part in relation.parts[:-1]]
     points, point_context, outputs = virtual_samples(updated, cuts, ranges, context_ranges)

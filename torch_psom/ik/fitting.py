@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from typing import Any, NamedTuple, TypedDict
 
 import torch
@@ -58,6 +59,7 @@ class FitOptions(TypedDict, total=False):
     ridge: float
     tolerance: float
     outliers: str
+    unexplained: str
 
 
 class FitAndSettings(FitOptions, Settings, total=False):
@@ -67,12 +69,15 @@ class FitAndSettings(FitOptions, Settings, total=False):
 
 class Options(NamedTuple):
     """A fit's options, checked: the basis (resolved, :class:`~torch_psom.fit.BasisOptions`),
-    the ridge, the tolerance that groups grid nodes, and what to do with bad rows."""
+    the ridge, the tolerance that groups grid nodes, what to do with bad rows, and with a fit
+    whose residual says it is not the arm (``"refuse"``, or ``"keep"`` it: its solves then
+    say so, :attr:`~torch_psom.ik.results.IKStatus.UNFIT`)."""
 
     basis: BasisOptions = BasisOptions()
     ridge: float = 0.0
     tolerance: float = 1e-6
     outliers: str = "drop"
+    unexplained: str = "refuse"
 
 
 def split_options(options: Mapping[str, Any]) -> tuple[Options, dict[str, Any]]:
@@ -89,8 +94,30 @@ def split_options(options: Mapping[str, Any]) -> tuple[Options, dict[str, Any]]:
         float(given.get("ridge", 0.0)),
         float(given.get("tolerance", 1e-6)),
         check_outliers(given.get("outliers", "drop")),
+        check_unexplained(given.get("unexplained", "refuse")),
     )
     return checked, {k: v for k, v in options.items() if k not in fit_keys}
+
+
+def check_unexplained(mode: object) -> str:
+    """``mode``, what a fit does where its residual says the model is not the arm:
+    ``"refuse"`` (a ``ValueError``) or ``"keep"`` (else a ``ValueError`` naming
+    ``unexplained``)."""
+    if mode not in ("refuse", "keep"):
+        raise ValueError(f"unexplained: expected 'refuse' or 'keep', got {mode!r}")
+    return str(mode)
+
+
+def unexplained_fit(message: str, mode: str) -> None:
+    """Refuse a fit whose residual says it is not the arm (``message`` says why), or, with
+    ``mode="keep"``, warn that its solves will say so."""
+    said = message if message.endswith(("?", ".", ")")) else message + "."
+    if mode == "refuse":
+        raise ValueError(
+            f"{said} Refused: the model would not be the arm (unexplained='keep' keeps it, and "
+            "its solves come back not converged, status UNFIT)"
+        )
+    warn(f"{said} Kept (unexplained='keep'): its solves come back not converged (UNFIT)")
 
 
 def check_measurements(
@@ -203,10 +230,12 @@ def fit_parts(
     position_weight: float,
     options: Options,
     context: Tensor | None,
+    source: str = "measured",
 ) -> tuple[list[PSOM], list[FitReport], list[Tensor]]:
     """Fit one PSOM per virtual robot: joints ``columns[j]`` (and ``context (M, p)``) -> pose
     vectors of ``outputs[j] (M, 4, 4)``, over the learned ``ranges (n, 2)``: the PSOMs, their
-    reports and their factors.
+    reports and their factors. ``source``: ``"measured"`` outputs (``F``, ``F_I``) or a
+    learned ``"chain"``'s, for messages.
 
     Movements that disagree with the rest far beyond the noise in any part (a joint misread, a
     frame the tracker lost) are left out (:func:`~torch_psom.fit.screen`;
@@ -245,8 +274,11 @@ def fit_parts(
 
     parts, _, named = screen(M, fitted, farthest, options.outliers, joints.device)
     reports = [f.report.with_outliers(named) for f in parts]
-    for report, c, name in zip(reports, columns, part_names(len(columns)), strict=True):
-        warn_of_unexplained(report, c, name, len(columns))
+    for j, (report, c) in enumerate(zip(reports, columns, strict=True)):
+        found = unexplained_part(report, c, part_names(len(columns))[j], len(columns), source)
+        if found:
+            unexplained_fit(found, options.unexplained)
+            reports[j] = replace(report, explained=False, judgement=found)
     return [f.psom for f in parts], reports, [f.factor for f in parts]
 
 
@@ -330,22 +362,32 @@ UNEXPLAINED_MM = 10.0
 UNEXPLAINED_ROTATION = 0.01
 
 
-def warn_of_unexplained(report: FitReport, columns: slice, name: str, parts: int) -> None:
-    """Warn where a part's fit leaves more than ``UNEXPLAINED_MM`` (leave-one-out): its
-    measured output varies with more than its joints ``columns`` (of ``parts`` parts) explain:
-    ``F`` and ``F_I`` swapped, a frame on another link, two base placements mixed."""
+def unexplained_part(report: FitReport, columns: slice, name: str, parts: int, source: str) -> str:
+    """Why a part's fit is not its virtual robot's, if it is not: a leave-one-out error above
+    ``UNEXPLAINED_MM`` (or ``UNEXPLAINED_ROTATION``) means its output varies with more than its
+    joints ``columns`` (of ``parts`` parts) explain: measured (``source``), ``F`` and ``F_I``
+    swapped, a frame on another link, two base placements mixed; a chain's, a basis too small
+    for the chain's outputs. Empty where it is."""
     chosen = report.chosen
     if not (chosen.loo_position_mm > UNEXPLAINED_MM or chosen.loo_rotation > UNEXPLAINED_ROTATION):
-        return  # nan (undefined) included
+        return ""  # nan (undefined) included
     joints = f"joints {columns.start + 1}..{columns.stop}"
-    hint = (
-        "is F_I the frame of a point on link k, moved by those joints alone (were F and F_I "
-        "swapped?), or is the basis too small for the arm?"
-        if parts > 1 and columns.start == 0
-        else "is the basis too small for the arm (more nodes, a higher degree), or do the "
-        "frames come from more than one arm or base placement?"
-    )
-    warn(
+    if source == "chain":
+        hint = (
+            "the virtual robots' basis does not hold the chain's outputs (a chain of factors "
+            "of a higher degree: fit it with fewer groups or a lower degree)"
+        )
+    elif parts > 1 and columns.start == 0:
+        hint = (
+            "is F_I the frame of a point on link k, moved by those joints alone (were F and "
+            "F_I swapped?), or is the basis too small for the arm?"
+        )
+    else:
+        hint = (
+            "is the basis too small for the arm (more nodes, a higher degree), or do the "
+            "frames come from more than one arm or base placement?"
+        )
+    return (
         f"fit: {name}'s output varies with more than {joints} explain: its leave-one-out error "
         f"is {chosen.loo_position_mm:.3g} mm and {chosen.loo_rotation:.3g} per rotation entry "
         f"({report.label}), far beyond a pose sensor's noise; {hint}"

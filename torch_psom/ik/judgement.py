@@ -4,9 +4,9 @@ end-frame fit (:mod:`torch_psom.ik.chain_fit`).
 The coverage (:func:`~torch_psom.fit.coverage.coverage`) of the chain's parameters by the log,
 against movements spread over the learned ranges: a direction the log leaves undetermined is
 refused, naming the joints it moves and where movements would add it; one whose errors grow
-more than ``WARN_AMPLIFICATION`` times beyond the movements is warned about, as is a chain that
+more than ``WARN_AMPLIFICATION`` times beyond the movements is warned about; a chain that
 leaves more than ``WARN_POSITION_MM`` / ``WARN_ORIENTATION_DEG`` at its own movements (frames
-no rigid chain of these joints produces).
+no rigid chain of these joints produces) is refused unless kept.
 """
 
 from __future__ import annotations
@@ -20,10 +20,11 @@ from torch import Tensor
 from torch_psom._checks import warn
 from torch_psom.fit.coverage import WARN_AMPLIFICATION, coverage
 from torch_psom.ik.chain import LatentChain
+from torch_psom.ik.fitting import unexplained_fit
 from torch_psom.pose import frame_errors, pose_vectors, pose_weights
 
 # A chain that leaves more than this at its own movements (RMS) is not a rigid chain of these
-# joints: warned about.
+# joints: refused unless kept.
 WARN_POSITION_MM = 0.5
 WARN_ORIENTATION_DEG = 0.05
 
@@ -67,16 +68,20 @@ def judge_chain(
     sample: Tensor,
     sample_context: Tensor | None,
     types: Sequence[str],
+    unexplained: str,
     hint: str = "",
-) -> tuple[float, float, float, float, str]:
+) -> tuple[float, float, float, float, str, bool]:
     """The chain at parameters ``x (P,)`` against its movements: the residual (weighted RMS,
     mm, deg), the amplification of the log whose ``information (P + 1, P + 1)`` (the
-    triangular factor of ``[J r]``) holds ``count`` movements, and what it leaves poorly
-    determined; warned about (``hint`` added to a large residual's message) where it matters.
-    Nothing is changed.
+    triangular factor of ``[J r]``) holds ``count`` movements, what it leaves poorly
+    determined (warned about where it matters), and whether the residual is one a rigid chain
+    of these joints leaves: where not, the fit is refused or kept as ``unexplained`` says
+    (:func:`~torch_psom.ik.fitting.unexplained_fit`; ``hint`` added to its message). Nothing
+    is changed.
 
     Raises:
-        ValueError: a direction of the chain the log does not determine, named."""
+        ValueError: a direction of the chain the log does not determine, named; a residual no
+            rigid chain of these joints leaves, with ``unexplained="refuse"``."""
     reached = chain.frames_at(x, joints, context)
     p = pose_weights(chain.position_weight, dtype=F.dtype, device=F.device)
     left = (p * (pose_vectors(reached) - pose_vectors(F)).square()).sum(-1)
@@ -124,13 +129,16 @@ def judge_chain(
             f"the movements (now {position_rms:.3g} mm RMS) can grow that much elsewhere; add "
             f"movements away from the log's tasks, for instance near joints {worst}"
         )
-    if position_rms > WARN_POSITION_MM or orientation_rms > WARN_ORIENTATION_DEG:
-        judgement = "; ".join(filter(None, [judgement, (
+    if judgement:
+        warn(f"fit from end frames: {judgement}")
+    explained = position_rms <= WARN_POSITION_MM and orientation_rms <= WARN_ORIENTATION_DEG
+    if not explained:
+        residual = (
             f"the chain leaves {position_rms:.3g} mm and {orientation_rms:.3g} deg RMS at its "
             "own movements: frames that no rigid chain of these joints produces (a base or "
             "tool moved during the log, a joint read in another convention, as a FANUC's J3 "
             f"against the horizon, which J3 + J2 undoes, a bent link?){hint}"
-        )]))  # fmt: skip
-    if judgement:
-        warn(f"fit from end frames: {judgement}")
-    return residual_rms, position_rms, orientation_rms, seen.amplification, judgement
+        )
+        unexplained_fit(f"fit from end frames: {residual}", unexplained)
+        judgement = "; ".join(filter(None, [judgement, residual]))
+    return residual_rms, position_rms, orientation_rms, seen.amplification, judgement, explained

@@ -205,6 +205,12 @@ class LearnedIK(nn.Module):
         )
         return setups.at(values)
 
+    @property
+    def explained(self) -> bool:
+        """Whether the fit's residuals are what the model can hold: False for a model kept with
+        ``unexplained="keep"`` (its solves are then never ``converged``)."""
+        return all(r.explained for r in self.reports)
+
     # ------------------------------------------------------------------ convergence
     def reach_defect(self) -> float:
         """How far the model's reach may differ from the arm's
@@ -273,7 +279,8 @@ class LearnedIK(nn.Module):
         Returns:
             :class:`~torch_psom.ik.results.IKResult`. A target out of reach gets the closest
             solution found, with ``converged=False`` (and status ``BEYOND_COVER`` where it is
-            far from every pair of stored poses); it is never an exception.
+            far from every pair of stored poses); it is never an exception. A model whose fit
+            said it is not the arm (kept, :attr:`explained` False) converges on no target.
         """
         ref = self.psoms[0].weights
         check_tensor("targets", targets, ("...", 4, 4), finite=False)  # check_frames: finite
@@ -295,6 +302,8 @@ class LearnedIK(nn.Module):
         log = SolveLog() if writer is not None and trace else None
         weighted = None if prefer is None else (prefer, float(posture_weight))
         out = self._solve_flat(flat, values, log, begin, weighted)
+        if not self.explained:
+            out = out.unfit()
         if writer is not None:
             judged = None if fk is None else (flat, fk(out.joints))
             write_solve(writer, tag, out, global_step, judged)

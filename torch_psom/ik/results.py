@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, fields
 from enum import IntEnum
 
@@ -26,6 +27,9 @@ class IKStatus(IntEnum):
     UNREACHABLE = 3  # the name of BEYOND_COVER before it said what it is; kept for old code
     OUT_OF_RANGE = 4  # the closest solution found presses on the learned ranges: the target
     # needs joints outside them, or (rarely) lies in a basin no start reached
+    UNFIT = 5  # the model reaches the target, but its own fit says it is not the arm (a
+    # residual at its movements no rigid chain of its joints leaves), kept with
+    # unexplained="keep": never converged
 
 
 @dataclass
@@ -36,7 +40,8 @@ class IKResult:
         joints: ``(..., n)`` joint values (radians; metres for prismatic joints), inside the
             learned ranges.
         converged: ``(...)`` bool: the learned model reaches the target, its residual within
-            ``tolerance``. It says nothing of how far the model is from the real arm: that is
+            ``tolerance``, and its fit did not say it is not the arm (``UNFIT``). It says
+            nothing of how far the model is from the real arm: that is
             :meth:`~torch_psom.ik.learned.LearnedIK.validate`'s measure.
         status: ``(...)`` long, an :class:`IKStatus` per target.
         position_mm: ``(...)`` distance between the model's end frame at ``joints`` and the
@@ -62,6 +67,16 @@ class IKResult:
     tolerance: Tensor
     iterations: Tensor
     restarted: Tensor
+
+    def unfit(self) -> IKResult:
+        """This result from a model whose fit says it is not the arm: the targets it reaches
+        not converged, status ``UNFIT``."""
+        reached = self.status == int(IKStatus.CONVERGED)
+        return dataclasses.replace(
+            self,
+            converged=torch.zeros_like(self.converged),
+            status=torch.where(reached, int(IKStatus.UNFIT), self.status),
+        )
 
     def rows(self, index: Tensor) -> IKResult:
         """The results of the targets ``index (r,)`` of a flat ``(B, ...)`` result."""
