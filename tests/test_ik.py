@@ -287,12 +287,25 @@ def test_validate_predicts_the_true_ik_error_of_a_coarse_model(puma) -> None:
     assert "300 movements, end frame: position (mm) mean" in report.summary()
 
 
-def test_validate_refuses_joints_outside_the_learned_ranges(puma, puma_27) -> None:
-    joints = puma.joint_ranges.mean(-1)[None].repeat(3, 1)
-    joints[1, 4] = puma.joint_ranges[4, 1] + 0.1
+def test_validate_judges_the_rows_inside_the_learned_ranges_and_names_the_others(
+    puma, puma_27
+) -> None:
+    """Before, 2 of 48 held-out rows 0.0014 rad outside the ranges refused the whole batch."""
+    joints = puma.random_joints(48, torch.Generator().manual_seed(6))
+    joints[[3, 17], 4] = puma_27.joint_ranges[4, 1] + 0.0014
     F, F_I = VirtualSplit(puma, 3).measure(joints)
-    with pytest.raises(ValueError, match=r"joints: row 1 has joint 5 = .* outside the learned"):
-        puma_27.validate(joints, F, F_I)
+    with pytest.warns(UserWarning, match=r"2 of the 48 movements lie outside .*\(rows 3, 17\)"):
+        check = puma_27.validate(joints, F, F_I)
+    assert check.outside.tolist() == [3, 17]
+    assert bool(check.position_mm[[3, 17]].isnan().all())
+    inside = torch.ones(48, dtype=torch.bool)
+    inside[[3, 17]] = False
+    assert bool(check.position_mm[inside].isfinite().all()) and check.position.max < 1e-9
+    assert "46 movements, end frame" in check.summary() and "2 movement(s) outside" in check.summary()
+    far = puma.joint_ranges.mean(-1)[None].repeat(3, 1)
+    far[:, 4] = puma.joint_ranges[4, 1] + 0.1
+    with pytest.raises(ValueError, match=r"joints: row 0 has joint 5 = .* outside the learned"):
+        puma_27.validate(far, *VirtualSplit(puma, 3).measure(far))  # nothing to judge
 
 
 # ---------------------------------------------------------------------------- logging

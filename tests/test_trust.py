@@ -184,6 +184,23 @@ def test_caches_follow_the_dtype(puma, puma_27) -> None:
     torch.testing.assert_close(after.joints, before.joints, rtol=0, atol=1e-6)
 
 
+def test_an_edit_of_a_psoms_weights_in_place_reaches_the_solve(puma, puma_27) -> None:
+    """Before, the model's caches (its relation, stored poses) were keyed on the PSOMs'
+    generation alone: an edit in place left the solve on the old weights."""
+    model = copy.deepcopy(puma_27)
+    _, targets = draw_targets(puma, 5)
+    middle = puma.joint_ranges.mean(-1)
+    before = model.forward_frames(middle)
+    model.solve(targets)  # caches filled
+    with torch.no_grad():
+        model.psom_a.weights.mul_(1.001)
+    fresh = copy.deepcopy(model)  # nothing cached
+    fresh._cache.clear()
+    assert not torch.equal(model.forward_frames(middle), before)
+    assert torch.equal(model.forward_frames(middle), fresh.forward_frames(middle))
+    assert torch.equal(model.solve(targets).joints, fresh.solve(targets).joints)
+
+
 def test_the_constructor_checks_reports_factors_and_joint_types(puma_27) -> None:
     a, b = puma_27.psoms
     with pytest.raises(ValueError, match=r"reports: expected one per PSOM \(2\), got 1"):

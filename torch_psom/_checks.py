@@ -96,6 +96,14 @@ def check_joint_ranges(
 RANGE_SLACK = 1e-9
 
 
+def outside_entries(values: Tensor, ranges: Tensor) -> Tensor:
+    """``(M, k)`` bool: the entries of ``values (M, k)`` outside ``ranges (k, 2)`` (by more than
+    ``RANGE_SLACK`` of each span)."""
+    lower, upper = ranges.unbind(-1)
+    slack = RANGE_SLACK * (upper - lower)
+    return (values < lower - slack) | (values > upper + slack)
+
+
 def check_inside(
     name: str,
     values: Tensor,
@@ -109,8 +117,7 @@ def check_inside(
     naming the first row and column outside (``what`` names a column: ``"joint"``), the range
     (``where``) and how many rows are outside; or, with ``refuse=False``, warn so."""
     lower, upper = ranges.unbind(-1)
-    slack = RANGE_SLACK * (upper - lower)
-    outside = (values < lower - slack) | (values > upper + slack)
+    outside = outside_entries(values, ranges)
     if bool(outside.any()):
         row, j = (int(v) for v in torch.nonzero(outside)[0])
         message = (

@@ -120,7 +120,7 @@ class PSOM(nn.Module):
         opens = torch.eye(m + 1, dtype=torch.bool, device=weights.device)[:, 1:, None]
         self.register_buffer("_opens", opens, persistent=False)
         self._generation = 0
-        self._anchor_cache: tuple[int, Tensor] | None = None
+        self._anchor_cache: tuple[tuple[int, int], Tensor] | None = None
         # The bases' constants stacked (None: they do not stack); rebuilt after .to() or a load.
         self._stacked: Stacked | None = None
         self._stacked_known = False
@@ -140,12 +140,12 @@ class PSOM(nn.Module):
         self._stacked_known = False
 
     @property
-    def generation(self) -> int:
-        """A count that grows whenever the buffers change through :meth:`assign`,
-        ``load_state_dict`` or ``.to()``/``.double()``: what is derived from them (the anchors'
-        values here, a model's solve constants) is recomputed when it moves. Write the
-        reference vectors through :meth:`assign`, not into ``weights`` directly."""
-        return self._generation
+    def generation(self) -> tuple[int, int]:
+        """What changes whenever the buffers do: a count of :meth:`assign`, ``load_state_dict``
+        and ``.to()``/``.double()`` calls, and the version of ``weights`` (an edit in place
+        moves it). What is derived from them (the anchors' values here, a model's solve
+        constants) is recomputed when it changes."""
+        return self._generation, self.weights._version
 
     def assign(self, weights: Tensor) -> None:
         """Replace the reference vectors in place by ``weights`` (of ``weights``' shape, dtype
@@ -307,12 +307,12 @@ class PSOM(nn.Module):
         vectors themselves for a Lagrange PSOM). Cached until the weights change."""
         if weights is not None:
             return self.evaluate(self.anchor_points(), jacobian=False, weights=weights)[:, 0]
-        if self._anchor_cache is None or self._anchor_cache[0] != self._generation:
+        if self._anchor_cache is None or self._anchor_cache[0] != self.generation:
             if self.is_lagrange:
                 values = self.weights.reshape(-1, self.out_features)
             else:
                 values = self.evaluate(self.anchor_points(), jacobian=False)[:, 0]
-            self._anchor_cache = (self._generation, values)
+            self._anchor_cache = (self.generation, values)
         return self._anchor_cache[1]
 
     def anchor_points(self) -> Tensor:

@@ -52,11 +52,13 @@ def check_context(
     batch: tuple[int, ...],
     ranges: Tensor,
     ref: Tensor,
+    inside: bool = True,
 ) -> Tensor | None:
     """Context values for the targets (or movements) of batch dims ``batch``: ``(N, p)``,
-    checked to lie in the learned ``ranges (p, 2)`` (``p = 0``: a model without context, which
-    takes none: None), in the dtype and device of ``ref``. ``context`` is ``(p,)`` for all (a
-    number for one input), ``batch`` (one input) or ``(*batch, p)``."""
+    checked to lie in the learned ``ranges (p, 2)`` (unless ``inside`` is False: the caller
+    judges which do; ``p = 0``: a model without context, which takes none: None), in the dtype
+    and device of ``ref``. ``context`` is ``(p,)`` for all (a number for one input), ``batch``
+    (one input) or ``(*batch, p)``."""
     p = ranges.shape[0]
     if p == 0:
         if context is not None:
@@ -94,7 +96,8 @@ def check_context(
             f"context: expected one of {', '.join(shapes)} for {p} context input(s), got "
             f"{tuple(values.shape)}"
         )
-    check_inside("context", values, ranges, "context input")
+    if inside:
+        check_inside("context", values, ranges, "context input")
     return values
 
 

@@ -21,6 +21,7 @@ from torch_psom._checks import (
     check_joint_types,
     check_like,
     check_tensor,
+    outside_entries,
     warn,
 )
 from torch_psom.fit import (
@@ -43,8 +44,9 @@ from torch_psom.fit import (
 from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.context import check_context
 from torch_psom.ik.relation import Relation, part_inputs, virtual_outputs
+from torch_psom.ik.results import Validation
 from torch_psom.ik.settings import Settings, check_settings
-from torch_psom.pose import frame_to_vector, pose_weights
+from torch_psom.pose import frame_errors, frame_to_vector, pose_weights
 from torch_psom.psom import PSOM
 
 
@@ -558,16 +560,19 @@ def checked_movements(
     context_ranges: Tensor,
     cuts: int,
     latent: bool,
+    inside: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
     """Measured movements for a model's ``validate`` and ``update``, checked: joints ``(M, n)``
     inside the learned ``ranges (n, 2)``, ``F (M, 4, 4)``, ``F_I (M, c, 4, 4)`` or None,
     context ``(M, p)`` (inside ``context_ranges (p, 2)``) or None, in the dtype and on the
     device of the model's buffers ``ref``. ``cuts``: the cut frames a movement of the model
-    measures (0 for a ClassicIK); ``latent``: the model learned them from the end frame alone.
+    measures (0 for a ClassicIK); ``latent``: the model learned them from the end frame alone;
+    ``inside=False`` leaves the ranges to the caller.
     """
     joints = check_tensor("joints", joints, (None, ranges.shape[0]))
     check_like("joints", joints, ref, "the model's buffers")
-    check_inside("joints", joints, ranges, "joint")
+    if inside:
+        check_inside("joints", joints, ranges, "joint")
     M = joints.shape[0]
     F = check_frames("end_poses", end_poses, M)
     check_like("end_poses", F, joints, "joints")
@@ -584,7 +589,7 @@ def checked_movements(
         check_tensor("mid_poses", mid_poses, shape)
         check_like("mid_poses", mid_poses, joints, "joints")
         F_I = check_frames("mid_poses", mid_poses.reshape(-1, 4, 4)).reshape(M, cuts, 4, 4)
-    values = check_context(context, (M,), context_ranges, ref)
+    values = check_context(context, (M,), context_ranges, ref, inside)
     return joints, F, F_I, values
 
 
@@ -596,3 +601,51 @@ def part_outputs(right: bool, F: Tensor, F_I: Tensor | None) -> list[Tensor]:
     if F_I is None:
         raise ValueError("mid_poses: a CompositeIK learns from F_I too: give it")
     return virtual_outputs(F, F_I)
+
+
+def validated(
+    relation: Relation,
+    right: bool,
+    joints: Tensor,
+    F: Tensor,
+    F_I: Tensor | None,
+    context: Tensor | None,
+    ranges: Tensor,
+    context_ranges: Tensor,
+) -> Validation:
+    """The learned forward map of ``relation`` (``right``: a CompositeIK's) against measured
+    movements (:func:`checked_movements`, ``inside=False``): the movements inside the learned
+    ``ranges (n, 2)`` and ``context_ranges (p, 2)`` judged, the others (NaN errors) named in a
+    warning and in :attr:`~torch_psom.ik.results.Validation.outside`.
+
+    Raises:
+        ValueError: no movement lies inside the learned ranges."""
+    outside = outside_entries(joints, ranges).any(-1)
+    if context is not None:
+        outside |= outside_entries(context, context_ranges).any(-1)
+    rows = torch.nonzero(~outside).squeeze(1)
+    if rows.numel() == 0:
+        check_inside("joints", joints, ranges, "joint")  # raises, naming the first row outside
+        check_inside("context", context, context_ranges, "context input")  # type: ignore[arg-type]
+    named = torch.nonzero(outside).squeeze(1)
+    if named.numel():
+        listed = ", ".join(str(i) for i in named[:8].tolist()) + (
+            ", ..." if named.numel() > 8 else ""
+        )
+        warn(
+            f"validate: {named.numel()} of the {joints.shape[0]} movements lie outside the learned "
+            f"ranges (rows {listed}): not judged (the model is not extrapolated), their errors "
+            "NaN; the others judged"
+        )
+    kept = joints[rows], None if context is None else context[rows]
+    position_mm = F.new_full((joints.shape[0],), math.nan)
+    orientation_deg = position_mm.clone()
+    position_mm[rows], orientation_deg[rows] = frame_errors(relation.end_frames(*kept), F[rows])
+    parts = []
+    if F_I is not None:
+        measured = part_outputs(right, F[rows], F_I[rows])
+        for frames, truth in zip(relation.part_frames(*kept), measured, strict=True):
+            part_mm, part_deg = position_mm.clone(), orientation_deg.clone()
+            part_mm[rows], part_deg[rows] = frame_errors(frames, truth)
+            parts.append((part_mm, part_deg))
+    return Validation(position_mm, orientation_deg, parts, named)

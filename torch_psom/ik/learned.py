@@ -41,7 +41,7 @@ from torch_psom.ik.fitting import (
     Update,
     check_factors,
     checked_movements,
-    part_outputs,
+    validated,
 )
 from torch_psom.ik.path import PathResult, solve_path
 from torch_psom.ik.relation import Relation, build
@@ -49,7 +49,6 @@ from torch_psom.ik.results import IKResult, Validation
 from torch_psom.ik.settings import Settings, check_settings, default_starts
 from torch_psom.ik.updates import updated
 from torch_psom.logs import SolveLog, write_solve
-from torch_psom.pose import frame_errors
 from torch_psom.psom import PSOM
 
 
@@ -157,8 +156,8 @@ class LearnedIK(nn.Module):
 
     def _cached(self, name: str, compute: Callable[[], Any]) -> Any:
         """``compute()``, kept until a PSOM's buffers change (:attr:`PSOM.generation
-        <torch_psom.psom.PSOM.generation>`: ``load_state_dict``, ``.to()``, :meth:`update`) or
-        a setting does."""
+        <torch_psom.psom.PSOM.generation>`: ``load_state_dict``, ``.to()``, :meth:`update`, an
+        edit of its ``weights`` in place) or a setting does."""
         key = (
             tuple((p.generation, p.weights.dtype, p.weights.device) for p in self.psoms),
             tuple(self._settings().values()),
@@ -457,16 +456,12 @@ class LearnedIK(nn.Module):
         Returns:
             :class:`~torch_psom.ik.results.Validation`: per movement ``position_mm (M,)`` and
             ``orientation_deg (M,)`` of the model's end frame against ``F``, and their
-            statistics.
+            statistics. Movements outside the learned ranges are not judged (NaN), named in
+            ``outside`` and a warning.
         """
-        joints, F, F_I, values = self._movements(joints, end_poses, mid_poses, context)
-        position_mm, orientation_deg = frame_errors(self.relation.end_frames(joints, values), F)
-        parts = []
-        if F_I is not None:
-            frames = self.relation.part_frames(joints, values)
-            measured = part_outputs(self.right, F, F_I)
-            parts = [frame_errors(a, b) for a, b in zip(frames, measured, strict=True)]
-        return Validation(position_mm, orientation_deg, parts)
+        movements = self._movements(joints, end_poses, mid_poses, context, inside=False)
+        ranges = (self.joint_ranges, self.context_ranges)
+        return validated(self.relation, self.right, *movements, *ranges)
 
     # ------------------------------------------------------------------ online updates
     def update(
@@ -521,12 +516,14 @@ class LearnedIK(nn.Module):
         end_poses: Tensor,
         mid_poses: Tensor | None,
         context: float | Tensor | None,
+        inside: bool = True,
     ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
         """:func:`~torch_psom.ik.fitting.checked_movements` of this model."""
         return checked_movements(
             joints, end_poses, mid_poses, context, ref=self.psoms[0].weights,
             ranges=self.joint_ranges, context_ranges=self.context_ranges,
             cuts=len(self.psoms) - 1 if self.right else 0, latent=self.chain is not None,
+            inside=inside,
         )  # fmt: skip
 
     def _take(self, update: Update) -> None:

@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from torch_psom._batch import unflatten_batch
-from torch_psom.ik.stats import Errors
+from torch_psom.ik.stats import Errors, Stats
 
 
 class IKStatus(IntEnum):
@@ -113,21 +113,30 @@ class Validation(Errors):
         orientation_deg: ``(M,)`` rotation angle between them.
         parts: per virtual robot, ``(position_mm (M,), orientation_deg (M,))`` of its output
             against the measured one, when the frames ``F_I`` were given; else empty.
+        outside: ``(k,)`` long, the movements outside the learned ranges, not judged (their
+            errors NaN, left out of the statistics).
     """
 
     position_mm: Tensor
     orientation_deg: Tensor
     parts: list[tuple[Tensor, Tensor]]
+    outside: Tensor
 
     def summary(self) -> str:
         """The statistics as text, one line each."""
+        judged = self.position_mm.shape[0] - self.outside.numel()
         lines = [
-            f"{self.position_mm.shape[0]} movements, end frame: position (mm) {self.position}",
-            f"{'':>{len(str(self.position_mm.shape[0])) + 22}}orientation (deg) {self.orientation}",
+            f"{judged} movements, end frame: position (mm) {self.position}",
+            f"{'':>{len(str(judged)) + 22}}orientation (deg) {self.orientation}",
         ]
-        for j, (p, o) in enumerate(self.parts):
+        for j, (position, orientation) in enumerate(self.parts):
+            p, o = Stats.of(position), Stats.of(orientation)
             lines.append(
-                f"virtual robot {j + 1}: position (mm) mean {p.mean():.3g}, max {p.max():.3g}; "
-                f"orientation (deg) mean {o.mean():.3g}, max {o.max():.3g}"
+                f"virtual robot {j + 1}: position (mm) mean {p.mean:.3g}, max {p.max:.3g}; "
+                f"orientation (deg) mean {o.mean:.3g}, max {o.max:.3g}"
+            )
+        if self.outside.numel():
+            lines.append(
+                f"{self.outside.numel()} movement(s) outside the learned ranges: not judged"
             )
         return "\n".join(lines)

@@ -21,8 +21,9 @@ class Stats:
 
     @classmethod
     def of(cls, values: Tensor) -> Stats:
-        """The statistics of ``values: (N,)``."""
+        """The statistics of ``values: (N,)``, NaN entries (not judged) left out."""
         v = values.double().cpu()
+        v = v[~v.isnan()]
         return cls(
             mean=float(v.mean()),
             std=float(v.std()) if v.numel() > 1 else 0.0,
