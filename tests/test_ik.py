@@ -301,7 +301,8 @@ def test_validate_judges_the_rows_inside_the_learned_ranges_and_names_the_others
     inside = torch.ones(48, dtype=torch.bool)
     inside[[3, 17]] = False
     assert bool(check.position_mm[inside].isfinite().all()) and check.position.max < 1e-9
-    assert "46 movements, end frame" in check.summary() and "2 movement(s) outside" in check.summary()
+    summary = check.summary()
+    assert "46 movements, end frame" in summary and "2 movement(s) outside" in summary
     far = puma.joint_ranges.mean(-1)[None].repeat(3, 1)
     far[:, 4] = puma.joint_ranges[4, 1] + 0.1
     with pytest.raises(ValueError, match=r"joints: row 0 has joint 5 = .* outside the learned"):
