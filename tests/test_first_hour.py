@@ -142,7 +142,7 @@ def test_a_trajectory_log_is_not_trusted_between_its_paths(puma) -> None:
     joints = sweeps(puma, 30, 20)
     F = puma.fk(joints)
     options = {"ranges": puma.joint_ranges, "basis": "lagrange", "nodes": 2}
-    with pytest.raises(ValueError, match=r"the arm's output varies .* 24.9 mm .* Refused"):
+    with pytest.raises(ValueError, match=r"the arm.s output varies .* 26.2 mm .* Refused"):
         ClassicIK.fit(joints, F, **options)  # 2 nodes per joint cannot hold the arm
     with pytest.warns(UserWarning, match=r"67.3 times worse .* curves or tasks"):
         model = ClassicIK.fit(joints, F, **options, unexplained="keep")
@@ -176,7 +176,7 @@ def test_the_range_information_is_that_of_uniform_points() -> None:
     t = (torch.arange(S, dtype=torch.float64) + 0.5) / S
     points = torch.cartesian_prod(-1.0 + 3.0 * t, 0.5 * t)
     design = psom.design(points)
-    assert torch.allclose(range_information(bases, axes, points), design.mT @ design / S**2)
+    assert torch.allclose(range_information(bases), design.mT @ design / S**2)
 
 
 URDF = """<?xml version="1.0"?>

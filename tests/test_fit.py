@@ -11,7 +11,7 @@ import math
 import pytest
 import torch
 
-from torch_psom import CompositeIK, plan
+from torch_psom import ClassicIK, CompositeIK, plan
 from torch_psom.experiments import draw_targets, evaluate
 from torch_psom.robot import Robot
 from torch_psom.virtual import VirtualSplit
@@ -241,3 +241,26 @@ def test_noise_averages_out_as_one_over_the_root_of_the_movements(puma) -> None:
     # Four times the movements, half the error (1/sqrt(M)), within the spread of one draw.
     for fewer, more in itertools.pairwise(errors):
         assert 1.6 < fewer / more < 2.5, errors
+
+
+def test_float32_logs_are_judged_as_their_movements_not_their_rounding(puma) -> None:
+    """Before, float32 fits were refused where float64 fits the same log exactly: the rank
+    test was a pivot ratio of the basis (the degree-1 tensor basis over the PUMA's ranges has
+    design condition ~6e6 whatever the movements) in float32's precision. Fits compute in
+    float64 and judge the log against the basis's own conditioning; the model is float32."""
+    joints = puma.random_joints(6000, torch.Generator().manual_seed(0))
+    F = puma.fk(joints)
+    model = ClassicIK.fit(joints.float(), F.float(), degree=1, ranges=puma.joint_ranges.float())
+    assert model.psom.weights.dtype == torch.float32
+    held_out = puma.random_joints(300, torch.Generator().manual_seed(5))
+    error = model.validate(held_out.float(), puma.fk(held_out).float()).position_mm
+    assert float(error.max()) < 0.01  # mm: float32's rounding of the model, nothing of the fit
+    report = model.fit_report
+    assert report is not None and report.amplification < 5
+
+
+def test_too_few_uniform_movements_are_told_so_not_blamed_on_curves(puma) -> None:
+    """1500 uniform movements for 729 functions: before, "they lie along curves or tasks"."""
+    joints = puma.random_joints(1500, torch.Generator().manual_seed(1))
+    with pytest.warns(UserWarning, match=r"too few movements for the basis: 1500 movements for 729"):
+        ClassicIK.fit(joints, puma.fk(joints), degree=1, ranges=puma.joint_ranges)

@@ -95,3 +95,22 @@ def test_a_fit_whose_residual_says_it_is_not_the_arm_is_refused_unless_kept(
 def _random_log(arm, count: int) -> tuple[torch.Tensor, torch.Tensor]:
     joints = arm.random_joints(count, torch.Generator().manual_seed(21))
     return joints, arm.fk(joints)
+
+
+def test_float32_end_frame_logs_fit_as_float64_ones(puma) -> None:
+    """Before, refused as "could change there without changing any end frame": the
+    undetermined limit was 0.01/sqrt(eps) (29 in float32) on a log of amplification 40-112."""
+    worn = puma.perturbed(seed=1)
+    joints = surface_task(worn, 60, seed=4)
+    F = worn.fk(joints)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # one task: its amplification is warned of
+        model = CompositeIK.fit(joints.float(), F.float(), ranges=worn.joint_ranges.float())
+    assert model.fit_reports[0].amplification > 29
+    anywhere = worn.random_joints(200, torch.Generator().manual_seed(2))
+    error = frame_errors(model.forward_frames(anywhere.float()).double(), worn.fk(anywhere))[0]
+    assert float(error.max()) < 0.01  # mm: float32 rounding of an exact chain
+    uniform = worn.random_joints(120, torch.Generator().manual_seed(3))
+    degree_2 = CompositeIK.fit(uniform.float(), worn.fk(uniform).float(), degree=2,
+                               ranges=worn.joint_ranges.float())  # fmt: skip
+    assert degree_2.chain is not None and degree_2.chain.kind == "factors"

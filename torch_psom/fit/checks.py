@@ -15,16 +15,14 @@ from torch import Tensor
 
 from torch_psom._checks import warn
 from torch_psom.basis import Basis, FourierBasis, LagrangeBasis
-from torch_psom.fit.coverage import WARN_AMPLIFICATION, coverage
-from torch_psom.fit.precision import rank_tolerance
+from torch_psom.fit.coverage import WARN_AMPLIFICATION
+from torch_psom.fit.precision import undetermined_amplification
 from torch_psom.fit.reports import Axis, Candidate
 from torch_psom.psom import PSOM
 
 # The most basis functions a least-squares fit takes (its QR costs M P^2).
 MAX_FUNCTIONS = 2048
-# The most functions of a basis whose coverage a fit judges (an eigendecomposition of P x P), and
-# the points per axis its range information is measured at.
-COVERAGE_FUNCTIONS = 1024
+# The points per axis a basis's information over its range is measured at.
 AXIS_SAMPLES = 64
 
 
@@ -34,16 +32,20 @@ class Undetermined(ValueError):
     a surface of the joint space). A ``ValueError`` whose message says which."""
 
 
-def check_rank(R: Tensor, what: str, lacking: Callable[[], str]) -> None:
-    """Raise :class:`Undetermined` where the triangular ``R (P, P)`` of a design is rank
-    deficient in its dtype (:func:`~torch_psom.fit.precision.rank_tolerance`); ``lacking()``
-    says what is missing."""
-    pivots = R.diagonal().abs()
-    ratio = float(pivots.min() / pivots.max()) if float(pivots.max()) > 0 else 0.0
-    if not ratio > rank_tolerance(R.dtype):
+def check_rank(R: Tensor, bases: Sequence[Basis], what: str, lacking: Callable[[], str]) -> None:
+    """Raise :class:`Undetermined` where the triangular ``R (P, P)`` of a design over ``bases``
+    leaves a direction undetermined: the ratio of its smallest to its largest singular value
+    once whitened by the basis's own information over its ranges (:func:`whitened`) below
+    ``1 / undetermined_amplification``. Whitened, a design of movements spread over the
+    ranges has singular values near each other whatever the basis's own conditioning (the
+    PUMA's degree-1 tensor basis: design condition 6e6 for any movements), so the test judges
+    the log, not the basis. ``lacking()`` says what is missing."""
+    sigma = torch.linalg.svdvals(whitened(R, bases))
+    ratio = float(sigma.min() / sigma.max()) if float(sigma.max()) > 0 else 0.0
+    if not ratio > 1 / undetermined_amplification(torch.float64):
         raise Undetermined(
             f"joints: the movements do not determine {what} ({R.shape[0]} functions): rank "
-            f"deficient (pivot ratio {ratio:.2g}); {lacking()}"
+            f"deficient (whitened singular value ratio {ratio:.2g}); {lacking()}"
         )
 
 
@@ -151,39 +153,96 @@ def describe_coverage(s: Tensor, axes: Sequence[Axis]) -> str:
     return "; ".join(parts)
 
 
-def range_information(bases: Sequence[Basis], axes: Sequence[Axis], like: Tensor) -> Tensor:
-    """``(P, P)``: ``Phi^T Phi / S`` of points spread uniformly over the axes' ranges, the
-    Kronecker product of each axis's (the design is row-major over the axes), in the dtype and
-    on the device of ``like``."""
+def axis_grams(bases: Sequence[Basis]) -> list[Tensor]:
+    """Per axis ``phi^T phi / S`` ``(q, q)`` of its basis at ``AXIS_SAMPLES`` points spread
+    uniformly over its domain, in the bases' dtype (a fit's: float64)."""
     grams = []
-    for b, axis in zip(bases, axes, strict=True):
-        t = torch.arange(AXIS_SAMPLES, dtype=like.dtype, device=like.device)
-        points = axis.low + (axis.high - axis.low) * (t + 0.5) / AXIS_SAMPLES
-        design = PSOM([b], like.new_zeros(b.size, 1)).design(points[:, None])
+    for b in bases:
+        t = torch.arange(AXIS_SAMPLES, dtype=b.low.dtype, device=b.low.device)
+        points = b.low + (b.high - b.low) * (t + 0.5) / AXIS_SAMPLES
+        design = PSOM([b], points.new_zeros(b.size, 1)).design(points[:, None])
         grams.append(design.mT @ design / AXIS_SAMPLES)
-    return functools.reduce(torch.kron, grams)
+    return grams
+
+
+def range_information(bases: Sequence[Basis]) -> Tensor:
+    """``(P, P)``: ``Phi^T Phi / S`` of points spread uniformly over the bases' domains, the
+    Kronecker product of each axis's (the design is row-major over the axes)."""
+    return functools.reduce(torch.kron, axis_grams(bases))
+
+
+def whitened(R: Tensor, bases: Sequence[Basis]) -> Tensor:
+    """``R (P, P)``, a factor of a design over ``bases``, in the basis orthonormal over their
+    domains: ``R K`` with ``K = (x)_i L_i^-T``, ``L_i L_i^T`` each axis's
+    information (:func:`axis_grams`), applied axis by axis (``K`` is never formed). For movements
+    spread uniformly over the ranges ``(R K)^T (R K) / M`` is about the identity."""
+    sizes = [b.size for b in bases]
+    out = R.reshape(R.shape[0], *sizes)
+    for i, gram in enumerate(axis_grams(bases)):
+        L = torch.linalg.cholesky(gram)
+        eye = torch.eye(sizes[i], dtype=L.dtype, device=L.device)
+        T = torch.linalg.solve_triangular(L, eye, upper=False).mT
+        out = torch.movedim(torch.tensordot(out, T, dims=([i + 1], [0])), -1, i + 1)
+    return out.reshape(R.shape)
+
+
+def amplification(R: Tensor, movements: float, bases: Sequence[Basis]) -> float:
+    """How many times worse the log whose design factor over ``bases`` is ``R (P, P)`` (of
+    ``movements`` rows) determines them over their domains than at its movements:
+    ``sqrt(M) / sigma_min`` of :func:`whitened` ``R`` (the coverage's amplification, for a
+    basis without gauge); ``inf`` where a direction is undetermined."""
+    least = float(torch.linalg.svdvals(whitened(R, bases)).min())
+    return math.sqrt(movements) / least if least > 0 else math.inf
 
 
 def judge_coverage(
-    psom: PSOM, factor: Tensor, M: int, axes: Sequence[Axis], what: str, chosen: Candidate
+    factor: Tensor,
+    M: int,
+    bases: Sequence[Basis],
+    axes: Sequence[Axis],
+    what: str,
+    chosen: Candidate,
 ) -> float:
-    """How many times worse movements that form no grid determine ``psom``'s basis over the
-    learned ranges than at the movements (:func:`~torch_psom.fit.coverage.coverage`; ``nan``
-    where the fit keeps no factor or the basis has more than ``COVERAGE_FUNCTIONS``), warned
-    about above ``WARN_AMPLIFICATION``: a log along curves or tasks, whose leave-one-out error
-    holds near its movements only."""
+    """How many times worse movements that form no grid determine the basis over the learned
+    ranges than at the movements (:func:`amplification`; ``nan`` where the fit keeps no
+    factor), warned about above ``WARN_AMPLIFICATION``: a log along curves or tasks, whose
+    leave-one-out error holds near its movements only, or too few movements for the basis
+    (uniform movements as many as the log's are judged too, to tell which)."""
     P = chosen.functions
-    if factor.numel() == 0 or P > COVERAGE_FUNCTIONS:
+    if factor.numel() == 0:
         return math.nan
-    R = factor[:P, :P]
-    seen = coverage(R.mT @ R / M, range_information(psom.axes, axes, R))
-    if seen.amplification > WARN_AMPLIFICATION:
+    seen = amplification(factor[:P, :P], M, bases)
+    if seen > WARN_AMPLIFICATION:
+        uniform = uniform_amplification(M, bases, axes)
+        if seen <= 2 * uniform:
+            why = (
+                f"too few movements for the basis: {M} movements for {P} functions (as many "
+                f"uniform random movements give {uniform:.3g}); its leave-one-out error "
+                f"({chosen.loo_position_mm:.3g} mm) holds near the movements, not between them; "
+                "measure more movements, or use a smaller basis (degree=1, fewer nodes)"
+            )
+        else:
+            why = (
+                "they lie along curves or tasks, not spread over the ranges (as many uniform "
+                f"random movements give {uniform:.3g}): its leave-one-out error "
+                f"({chosen.loo_position_mm:.3g} mm) holds near the movements, not between them; "
+                "validate over the ranges, add movements away from the log's paths, or learn "
+                "the arm as a chain of its joints (CompositeIK.fit(joints, F))"
+            )
         warn(
-            f"fit: the {M} movements determine {what}'s basis {chosen.label} "
-            f"{seen.amplification:.3g} times worse over its learned ranges than at the "
-            "movements (they lie along curves or tasks, not spread over the ranges): its "
-            f"leave-one-out error ({chosen.loo_position_mm:.3g} mm) holds near the movements, "
-            "not between them; validate over the ranges, add movements away from the log's "
-            "paths, or learn the arm as a chain of its joints (CompositeIK.fit(joints, F))"
+            f"fit: the {M} movements determine {what}'s basis {chosen.label} {seen:.3g} times "
+            f"worse over its learned ranges than at the movements: {why}"
         )
-    return seen.amplification
+    return seen
+
+
+def uniform_amplification(M: int, bases: Sequence[Basis], axes: Sequence[Axis]) -> float:
+    """The :func:`amplification` of ``M`` movements drawn uniformly over the axes' ranges
+    (a fixed seed): what a log of as many movements spread over the ranges gives."""
+    generator = torch.Generator().manual_seed(2)
+    like = bases[0].low
+    low = torch.tensor([a.low for a in axes], dtype=like.dtype)
+    high = torch.tensor([a.high for a in axes], dtype=like.dtype)
+    points = low + (high - low) * torch.rand(M, len(axes), generator=generator, dtype=low.dtype)
+    design = PSOM(bases, like.new_zeros(*[b.size for b in bases], 1)).design(points.to(like))
+    return amplification(torch.linalg.qr(design, mode="r").R, M, bases)

@@ -12,12 +12,13 @@ paper's interpolating PSOM, computed as such.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
+from torch_psom.basis import Basis
 from torch_psom.fit.checks import check_rank
 from torch_psom.fit.precision import leverage_limit
 from torch_psom.grid import Grid, grid_mean
@@ -65,14 +66,20 @@ def grid_solution(grid: Grid, y: Tensor, P: int) -> Solution:
 
 
 def design_solution(
-    design: Tensor, y: Tensor, ridge: float, what: str, lacking: Callable[[], str]
+    design: Tensor,
+    y: Tensor,
+    ridge: float,
+    bases: Sequence[Basis],
+    what: str,
+    lacking: Callable[[], str],
 ) -> Solution:
-    """The least squares of ``design (M, P) W = y (M, d)`` (ridge-regularised), its rank
-    checked (naming ``what`` and what is ``lacking()``)."""
+    """The least squares of ``design (M, P) W = y (M, d)`` over ``bases`` (ridge-regularised),
+    its rank checked (:func:`~torch_psom.fit.checks.check_rank`, naming ``what`` and what is
+    ``lacking()``)."""
     P = design.shape[1]
     factor = triangular_factor(design, y)
     R, z = ridged(factor, P, ridge)
-    check_rank(R, what, lacking)
+    check_rank(R, bases, what, lacking)
     weights = torch.linalg.solve_triangular(R, z, upper=True)
     leverage = leverages(R, design)
     within = y - design @ weights
@@ -139,13 +146,13 @@ def fold(factor: Tensor, design: Tensor, values: Tensor, forget: float) -> Tenso
     return triangular_factor(design, values, forget**0.5 * factor)
 
 
-def refit(factor: Tensor, functions: int, ridge: float, what: str, lacking: str) -> Tensor:
-    """The reference vectors ``(P, d)`` from a factor (after :func:`fold`), checked as a fit's
-    are: an :class:`~torch_psom.fit.checks.Undetermined` naming ``what`` (``"robot A's
-    basis"``) and what is ``lacking`` where the information the factor holds does not determine
-    them."""
-    R, z = ridged(factor, functions, ridge)
-    check_rank(R, what, lambda: lacking)
+def refit(factor: Tensor, bases: Sequence[Basis], ridge: float, what: str, lacking: str) -> Tensor:
+    """The reference vectors ``(P, d)`` from a factor over ``bases`` (after :func:`fold`),
+    checked as a fit's are: an :class:`~torch_psom.fit.checks.Undetermined` naming ``what``
+    (``"robot A's basis"``) and what is ``lacking`` where the information the factor holds
+    does not determine them."""
+    R, z = ridged(factor, math.prod([b.size for b in bases]), ridge)
+    check_rank(R, bases, what, lambda: lacking)
     return torch.linalg.solve_triangular(R, z, upper=True)
 
 

@@ -148,7 +148,7 @@ def fit_psom(
     warn_of_gaps(s, axes, what)
     amplification = math.nan
     if grid is None:  # a grid spreads its movements over the ranges by construction
-        amplification = judge_coverage(psom, solution.factor, M, axes, what, chosen)
+        amplification = judge_coverage(solution.factor, M, psom.axes, axes, what, chosen)
     report = FitReport(
         chosen.label, float(M), ridge, residual_rms, tuple(c for c, _ in tried),
         amplification=amplification,
@@ -202,7 +202,7 @@ def _solve(
     if grid is not None and ridge == 0.0:  # the grid's means: exact interpolation
         return grid_solution(grid, y, math.prod([b.size for b in bases]))
     design = PSOM(bases, y.new_zeros(*[b.size for b in bases], 1)).design(s)  # (M, P)
-    return design_solution(design, y, ridge, f"{what}'s basis {label}", lambda: (
+    return design_solution(design, y, ridge, bases, f"{what}'s basis {label}", lambda: (
         f"some joint or region lacks movements ({describe_coverage(s, axes)}), or, where each "
         "joint alone covers its range, the joints' combinations do: movements along a curve or "
         "a few (a trajectory, a task) leave a tensor basis undetermined; it needs the joints "

@@ -276,11 +276,11 @@ def fit_parts(
 
     parts, _, named = screen(M, fitted, farthest, options.outliers, joints.device)
     reports = [f.report.with_outliers(named) for f in parts]
-    for j, (report, c) in enumerate(zip(reports, columns, strict=True)):
-        found = unexplained_part(report, c, part_names(len(columns))[j], len(columns), source)
+    for j, (fit, c) in enumerate(zip(parts, columns, strict=True)):
+        found = unexplained_part(fit, c, part_names(len(columns))[j], len(columns), source)
         if found:
             unexplained_fit(found, options.unexplained)
-            reports[j] = replace(report, explained=False, judgement=found)
+            reports[j] = replace(reports[j], explained=False, judgement=found)
     return [f.psom for f in parts], reports, [f.factor for f in parts]
 
 
@@ -358,21 +358,24 @@ def _joints_named(joints: Sequence[int]) -> str:
     return ", ".join(f"joint {j + 1}" for j in joints)
 
 
-# A leave-one-out error this large (mean position error in mm, mean error of the rotation
+# A residual this large at the movements (RMS position error in mm, RMS error of the rotation
 # entries: 0.6 deg) is no pose sensor's noise: the part's output varies with more than its joints.
 UNEXPLAINED_MM = 10.0
 UNEXPLAINED_ROTATION = 0.01
 
 
-def unexplained_part(report: FitReport, columns: slice, name: str, parts: int, source: str) -> str:
-    """Why a part's fit is not its virtual robot's, if it is not: a leave-one-out error above
-    ``UNEXPLAINED_MM`` (or ``UNEXPLAINED_ROTATION``) means its output varies with more than its
-    joints ``columns`` (of ``parts`` parts) explain: measured (``source``), ``F`` and ``F_I``
-    swapped, a frame on another link, two base placements mixed; a chain's, a basis too small
-    for the chain's outputs. Empty where it is."""
-    chosen = report.chosen
-    if not (chosen.loo_position_mm > UNEXPLAINED_MM or chosen.loo_rotation > UNEXPLAINED_ROTATION):
-        return ""  # nan (undefined) included
+def unexplained_part(fitted: Fitted, columns: slice, name: str, parts: int, source: str) -> str:
+    """Why a part's fit is not its virtual robot's, if it is not: a residual at its movements
+    above ``UNEXPLAINED_MM`` (or ``UNEXPLAINED_ROTATION``) means its output varies with more
+    than its joints ``columns`` (of ``parts`` parts) explain: measured (``source``), ``F`` and
+    ``F_I`` swapped, a frame on another link, two base placements mixed; a chain's, a basis too
+    small for the chain's outputs. (Its leave-one-out error can be large where the residual is
+    not: too few movements for the basis, which the amplification says.) Empty where it is."""
+    left = fitted.residuals
+    position_mm = float(left[:, :3].norm(dim=-1).square().mean().sqrt()) * 1000
+    rotation = float(left[:, 3:9].norm(dim=-1).square().mean().sqrt())
+    if not (position_mm > UNEXPLAINED_MM or rotation > UNEXPLAINED_ROTATION):
+        return ""
     joints = f"joints {columns.start + 1}..{columns.stop}"
     if source == "chain":
         hint = (
@@ -390,9 +393,9 @@ def unexplained_part(report: FitReport, columns: slice, name: str, parts: int, s
             "frames come from more than one arm or base placement?"
         )
     return (
-        f"fit: {name}'s output varies with more than {joints} explain: its leave-one-out error "
-        f"is {chosen.loo_position_mm:.3g} mm and {chosen.loo_rotation:.3g} per rotation entry "
-        f"({report.label}), far beyond a pose sensor's noise; {hint}"
+        f"fit: {name}'s output varies with more than {joints} explain: its fit leaves "
+        f"{position_mm:.3g} mm and {rotation:.3g} per rotation entry RMS at the movements "
+        f"({fitted.report.label}), far beyond a pose sensor's noise; {hint}"
     )
 
 
@@ -498,7 +501,7 @@ def fold_part(
         f"with forget=0 {count} alone must determine it" if forget == 0
         else f"{count} and the old information (scaled by forget={forget:g}) lack it"
     )  # fmt: skip
-    weights = refit(folded, psom.size, ridge, f"{what}'s basis", lacking)
+    weights = refit(folded, psom.axes, ridge, f"{what}'s basis", lacking)
     if not bool(torch.isfinite(weights).all()):
         raise Undetermined(f"update: {what}'s folded information gives no finite reference vectors")
     return folded, weights.reshape(psom.weights.shape)
