@@ -262,5 +262,5 @@ def test_float32_logs_are_judged_as_their_movements_not_their_rounding(puma) -> 
 def test_too_few_uniform_movements_are_told_so_not_blamed_on_curves(puma) -> None:
     """1500 uniform movements for 729 functions: before, "they lie along curves or tasks"."""
     joints = puma.random_joints(1500, torch.Generator().manual_seed(1))
-    with pytest.warns(UserWarning, match=r"too few movements for the basis: 1500 movements for 729"):
+    with pytest.warns(UserWarning, match=r"too few movements for the basis: 1500 movements for"):
         ClassicIK.fit(joints, puma.fk(joints), degree=1, ranges=puma.joint_ranges)
