@@ -16,7 +16,7 @@ from torch import Tensor
 from torch_psom._checks import warn
 from torch_psom.basis import Basis, FourierBasis, LagrangeBasis
 from torch_psom.fit.coverage import WARN_AMPLIFICATION
-from torch_psom.fit.precision import undetermined_amplification
+from torch_psom.fit.precision import UNDETERMINED_AMPLIFICATION
 from torch_psom.fit.reports import Axis, Candidate
 from torch_psom.psom import PSOM
 
@@ -36,13 +36,13 @@ def check_rank(R: Tensor, bases: Sequence[Basis], what: str, lacking: Callable[[
     """Raise :class:`Undetermined` where the triangular ``R (P, P)`` of a design over ``bases``
     leaves a direction undetermined: the ratio of its smallest to its largest singular value
     once whitened by the basis's own information over its ranges (:func:`whitened`) below
-    ``1 / undetermined_amplification``. Whitened, a design of movements spread over the
+    ``1 / UNDETERMINED_AMPLIFICATION``. Whitened, a design of movements spread over the
     ranges has singular values near each other whatever the basis's own conditioning (the
     PUMA's degree-1 tensor basis: design condition 6e6 for any movements), so the test judges
     the log, not the basis. ``lacking()`` says what is missing."""
     sigma = torch.linalg.svdvals(whitened(R, bases))
     ratio = float(sigma.min() / sigma.max()) if float(sigma.max()) > 0 else 0.0
-    if not ratio > 1 / undetermined_amplification(torch.float64):
+    if not ratio > 1 / UNDETERMINED_AMPLIFICATION:
         raise Undetermined(
             f"joints: the movements do not determine {what} ({R.shape[0]} functions): rank "
             f"deficient (whitened singular value ratio {ratio:.2g}); {lacking()}"

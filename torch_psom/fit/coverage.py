@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torch_psom.fit.precision import GAUGE, undetermined_amplification
+from torch_psom.fit.precision import GAUGE, UNDETERMINED_AMPLIFICATION
 
 # A log whose errors can grow more than this many times beyond its movements is warned about.
 WARN_AMPLIFICATION = 10.0
@@ -58,7 +58,7 @@ def coverage(log: Tensor, range_: Tensor) -> Coverage:
     whiten = V[:, keep] / e[keep].sqrt()  # (P, K): range information = identity
     seen, U = torch.linalg.eigh(whiten.mT @ log @ whiten)  # ascending
     least = float(seen[0])
-    limit = undetermined_amplification(log.dtype)
+    limit = UNDETERMINED_AMPLIFICATION
     amplification = math.inf if least <= limit**-2 else 1 / math.sqrt(least)
     direction = whiten @ U[:, 0]
     return Coverage(amplification, direction / direction.norm())

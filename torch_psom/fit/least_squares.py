@@ -20,7 +20,7 @@ from torch import Tensor
 
 from torch_psom.basis import Basis
 from torch_psom.fit.checks import check_rank
-from torch_psom.fit.precision import leverage_limit
+from torch_psom.fit.precision import LEVERAGE_LIMIT
 from torch_psom.grid import Grid, grid_mean
 
 # The most basis functions whose factor (P + d)^2 a model keeps for online updates.
@@ -96,7 +96,7 @@ def leverages(R: Tensor, design: Tensor) -> Tensor:
 def leave_one_out(residual: Tensor, leverage: Tensor) -> Tensor:
     """Leave-one-out residuals ``(M, d)``: ``e_i / (1 - h_i)``, ``inf`` where ``h_i`` is 1."""
     out = residual / (1 - leverage)[:, None]
-    undefined = leverage >= leverage_limit(residual.dtype)
+    undefined = leverage >= LEVERAGE_LIMIT
     return torch.where(undefined[:, None], torch.full_like(out, math.inf), out)
 
 

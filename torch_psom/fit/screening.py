@@ -4,7 +4,7 @@ without each. One mechanism for every fit (a PSOM's least squares, a chain's, an
 
 A row is scored by its studentized residual per component (``e / sqrt(1 - h)``) over the
 component's robust scale (1.4826 times the median absolute value, at least
-:func:`~torch_psom.fit.precision.row_floor`), and named where its norm is more than
+:data:`~torch_psom.fit.precision.ROW_FLOOR`), and named where its norm is more than
 ``FAR_ROW`` times the median row's.
 """
 
@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from torch_psom._checks import warn
-from torch_psom.fit.precision import leverage_limit, row_floor
+from torch_psom.fit.precision import LEVERAGE_LIMIT, ROW_FLOOR
 
 # A sample whose studentized residual is more than this many times the median sample's
 # disagrees with the rest far beyond the noise (Gaussian noise leaves at most about 2.2 at
@@ -53,11 +53,11 @@ def farthest_row(
         position: the components of ``residuals`` that are a position.
         metres: metres per unit of those components (their weight's inverse square root).
     """
-    judged = leverage < leverage_limit(residuals.dtype)
+    judged = leverage < LEVERAGE_LIMIT
     if int(judged.sum()) < 3:
         return None
     z = residuals / (1 - leverage).clamp_min(0).sqrt()[:, None]
-    scale = (1.4826 * z[judged].abs().median(0).values).clamp_min(row_floor(residuals.dtype))
+    scale = (1.4826 * z[judged].abs().median(0).values).clamp_min(ROW_FLOOR)
     t = torch.where(judged, (z / scale).norm(dim=-1), 0.0)
     # Over the median sample's, or over a residual of the floor where the fit is exact.
     score = t / t[judged].median().clamp_min(1.0)

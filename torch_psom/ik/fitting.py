@@ -41,6 +41,7 @@ from torch_psom.fit import (
     residual_rms,
     screen,
 )
+from torch_psom.fit.precision import FIT_DTYPE
 from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.context import check_context
 from torch_psom.ik.relation import Relation, part_inputs, virtual_outputs
@@ -145,16 +146,17 @@ def check_measurements(
     return joints, checked
 
 
-def in_float64(
+def in_fit_dtype(
     joints: Tensor, frames: Mapping[str, Tensor], context: Tensor | None
 ) -> tuple[Tensor, dict[str, Tensor], Tensor | None]:
-    """A checked log (:func:`check_measurements`) in float64, the dtype every fit computes in
-    (:mod:`torch_psom.fit.precision`): its joints, frames and context (if a tensor, of the
-    joints' dtype and device)."""
+    """A checked log (:func:`check_measurements`) in the dtype every fit computes in (float64,
+    :data:`~torch_psom.fit.precision.FIT_DTYPE`): its joints, frames and context (if a tensor,
+    of the joints' dtype and device)."""
     if isinstance(context, Tensor):
         check_like("context", context, joints, "joints")
-    wide = {name: T.double() for name, T in frames.items()}
-    return joints.double(), wide, context.double() if isinstance(context, Tensor) else context
+    wide = {name: T.to(FIT_DTYPE) for name, T in frames.items()}
+    values = context.to(FIT_DTYPE) if isinstance(context, Tensor) else context
+    return joints.to(FIT_DTYPE), wide, values
 
 
 def learned_ranges(joints: Tensor, ranges: Tensor | Sequence[Sequence[float]] | None) -> Tensor:

@@ -15,7 +15,7 @@ from torch_psom._checks import check_cuts, check_like
 from torch_psom.fit import FitReport, Undetermined
 from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.end_frames import fit_end_frames
-from torch_psom.ik.fitting import FitAndSettings, check_measurements, fit_model, in_float64
+from torch_psom.ik.fitting import FitAndSettings, check_measurements, fit_model, in_fit_dtype
 from torch_psom.ik.learned import LearnedIK
 from torch_psom.ik.relation import virtual_outputs
 from torch_psom.ik.settings import Settings
@@ -108,7 +108,7 @@ class ClassicIK(LearnedIK):
         """
         joints, frames = check_measurements(joints, {"end_poses": end_poses})
         dtype, n = joints.dtype, joints.shape[1]
-        joints, frames, context = in_float64(joints, frames, context)
+        joints, frames, context = in_fit_dtype(joints, frames, context)
         try:
             parts = fit_model(
                 joints, [frames["end_poses"]], [slice(0, n)], ranges, joint_types, context,
@@ -264,7 +264,7 @@ class CompositeIK(LearnedIK):
         if mid_poses is None:
             joints, frames = check_measurements(joints, {"end_poses": end_poses})
             dtype, n = joints.dtype, joints.shape[1]
-            joints, frames, context = in_float64(joints, frames, context)
+            joints, frames, context = in_fit_dtype(joints, frames, context)
             grouped = None if groups is None else check_cuts(None, groups, n, name="groups")
             split = (
                 check_cuts(k, cuts, n) if k is not None or cuts is not None
@@ -288,7 +288,7 @@ class CompositeIK(LearnedIK):
             joints, {"end_poses": end_poses, "mid_poses": mid_poses}
         )
         dtype, n = joints.dtype, joints.shape[1]
-        joints, frames, context = in_float64(joints, frames, context)
+        joints, frames, context = in_fit_dtype(joints, frames, context)
         chosen = check_cuts(k, cuts, n)
         F, F_I = frames["end_poses"], frames["mid_poses"]
         if F_I.ndim == 3:

@@ -1,5 +1,5 @@
 """The update of a fitted model (:meth:`~torch_psom.ik.learned.LearnedIK.update`): its state
-with new movements folded in, computed whole (and in float64, the dtype every fit computes in:
+with new movements folded in, computed whole (and in the dtype every fit computes in, float64:
 :mod:`torch_psom.fit.precision`) before the model takes it, in its own dtype.
 
 A model fitted with its cut frames measured folds the movements into each PSOM's least-squares
@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 from torch_psom.fit import FitReport
+from torch_psom.fit.precision import FIT_DTYPE
 from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.end_frames import update_end_frames
 from torch_psom.ik.fitting import Update, part_outputs, update_parts
@@ -51,14 +52,14 @@ def updated(
     dtype = psoms[0].weights.dtype
 
     def wide(t: Tensor | None) -> Tensor | None:
-        return None if t is None else t.double()
+        return None if t is None else t.to(FIT_DTYPE)
 
-    if dtype != torch.float64:
-        psoms = [copy.deepcopy(p).double() for p in psoms]
-        factors = [f.double() for f in factors]
-        chain = None if chain is None else copy.deepcopy(chain).double()
+    if dtype != FIT_DTYPE:
+        psoms = [copy.deepcopy(p).to(FIT_DTYPE) for p in psoms]
+        factors = [f.to(FIT_DTYPE) for f in factors]
+        chain = None if chain is None else copy.deepcopy(chain).to(FIT_DTYPE)
     relation = build(psoms, contexts, position_weight, right)
-    joints, F = joints.double(), F.double()
+    joints, F = joints.to(FIT_DTYPE), F.to(FIT_DTYPE)
     F_I, context = wide(F_I), wide(context)
     if chain is not None:
         ranges = torch.stack(psoms[0].bounds(), -1)[psoms[0].dim - contexts :] if contexts else None
