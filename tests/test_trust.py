@@ -371,6 +371,26 @@ def test_a_bad_row_is_found_in_a_classic_fit_an_end_frame_fit_and_an_update(puma
     assert model.fit_reports[1].outliers == (7,) and model.fit_reports[1].movements == 27 + 59
 
 
+def test_report_fields_mean_one_thing_in_every_kind_of_model(puma) -> None:
+    """Before, a chain's movements counted its dropped rows (a linear fit's did not), an update
+    of a chain reported its last solve's iterations, and a linear fit said no unknowns."""
+    joints = puma.random_joints(60, torch.Generator().manual_seed(3))
+    F = puma.fk(joints)
+    F[40, 1, 3] -= 0.004
+    with pytest.warns(UserWarning, match=r"movement\(s\) 40 "):
+        chain = CompositeIK.fit(joints, F, ranges=puma.joint_ranges)
+    report = chain.fit_reports[0]
+    assert report.movements == 59 and report.equations == 6 * 59  # the rows kept
+    assert report.unknowns == 4 * 6 + 6
+    linear = learn("composite", puma, 3).fit_reports[0]  # 27 movements, 27 functions
+    assert (linear.unknowns, linear.equations) == (27 * 9, 27 * 9)
+    more = puma.random_joints(20, torch.Generator().manual_seed(6))
+    updated = copy.deepcopy(chain).update(more, puma.fk(more))
+    again = updated.fit_reports[0]
+    assert again.movements == 59 + 20 and again.equations == 6 * 79 and again.updates == 1
+    assert again.residual_rms < 1e-10  # at the update's movements, which the chain holds
+
+
 # ---------------------------------------------------------------------------- paths
 
 

@@ -29,7 +29,6 @@ from torch_psom.fit.least_squares import (
     fold,
     leverages,
     refit,
-    residual_rms,
     triangular_factor,
 )
 from torch_psom.fit.reports import Axis, Candidate, FitReport, Fitted
@@ -56,7 +55,6 @@ __all__ = [
     "leverages",
     "range_information",
     "refit",
-    "residual_rms",
     "screen",
     "triangular_factor",
 ]

@@ -154,13 +154,3 @@ def refit(factor: Tensor, bases: Sequence[Basis], ridge: float, what: str, lacki
     R, z = ridged(factor, math.prod([b.size for b in bases]), ridge)
     check_rank(R, bases, what, lambda: lacking)
     return torch.linalg.solve_triangular(R, z, upper=True)
-
-
-def residual_rms(factor: Tensor, weights: Tensor, metric: Tensor, movements: float) -> float:
-    """RMS over ``movements`` of the weighted residual ``sqrt(sum_j p_j r_j^2)`` that the
-    reference vectors ``weights (P, d)`` leave on the samples a factor ``(P + d, P + d)``
-    holds: ``||F [W; -I]||`` per output, the factor standing for its rows."""
-    d = weights.shape[1]
-    stacked = torch.cat([weights, -torch.eye(d, dtype=weights.dtype, device=weights.device)])
-    left = (factor @ stacked).square().sum(0)  # (d,): each output's sum of squares
-    return float((left * metric).sum().div(max(movements, 1.0)).sqrt())

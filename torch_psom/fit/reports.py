@@ -62,25 +62,31 @@ class FitReport:
 
     Attributes:
         label: the chosen basis.
-        movements: how many movements it was fitted to (updates add theirs, scaled by
-            ``forget``).
+        movements: how many movements its information holds: those it was fitted to, bad rows
+            left out (an update adds the rows it kept to the old, scaled by ``forget``).
         ridge: the ridge factor used (relative to the mean of ``diag(Phi^T Phi)``).
-        residual_rms: RMS over the movements of the weighted residual the fit leaves (the
-            solve's metric): sensor noise, what the basis cannot represent, and rounding.
+        residual_rms: RMS of the weighted residual the model leaves (the solve's metric) at the
+            movements it was last given, the rows kept (the fit's, or the last update's):
+            sensor noise, what the basis cannot represent, and rounding.
         candidates: every basis tried, in order of preference.
         source: what the PSOM was fitted to: empty for the measured outputs of its virtual
             robot; for a model learned from the end frame alone, the chain learned (whose
             residual, iterations and judgement the following fields hold), the PSOM then
             being fitted to that chain's own outputs (``candidates``).
-        iterations: the chain fit's alternating sweeps and solver iterations (0: a linear fit).
+        iterations: the chain fit's alternating sweeps and solver iterations, all its solves
+            (and its bad rows' refits) summed; an update's, likewise (0: a linear fit).
         converged: the chain fit's solver stopped on a tolerance, not its iteration limit.
         amplification: how many times worse the log determines the model over the learned
             ranges than at its movements (:func:`~torch_psom.fit.coverage.coverage`; nan: not
             judged).
         judgement: what the log leaves poorly determined, or what the fit leaves that it
             should not (empty where nothing).
-        unknowns, equations: the chain's parameters (beyond its gauge) and the numbers its
-            movements gave; 0 for a linear fit, whose are its functions and movements.
+        unknowns, equations: the parameters the fit determines (beyond their gauge) and the
+            independent numbers its movements give the residual (as many as ``movements``
+            hold): a linear fit's functions times the pose vector's 9 components, and its
+            movements times 9; a rigid chain's ``4 n_R + 2 n_P + 6`` and 6 per frame (a rigid
+            frame's degrees of freedom); a chain of factors' coefficients beyond the gauge and
+            12 per frame (every entry of a frame's top rows, which affine factors can miss).
         updates: how many updates were folded in since the fit (``movements`` and
             ``residual_rms`` follow them; the candidates' errors are the fit's).
         outliers: the movements (rows of the log, or of the last update's) that disagreed
@@ -122,13 +128,15 @@ class FitReport:
     def updated(
         self, movements: float, residual_rms: float, named: Sequence[tuple[int, float]]
     ) -> FitReport:
-        """The report after one more update: the movements it now holds (the old scaled by
-        ``forget``), the residual left, the update's rows named; the candidates' errors stay
-        the fit's."""
+        """The report of a linear fit after one more update: the movements its information
+        now holds (the old scaled by ``forget``), the residual left at the update's rows kept,
+        the rows it named; the candidates' errors stay the fit's."""
+        per_movement = self.equations / max(self.movements, 1.0)
         return replace(
             self.with_outliers(named),
             movements=movements,
             residual_rms=residual_rms,
+            equations=round(per_movement * movements),
             updates=self.updates + 1,
         )
 
@@ -145,7 +153,7 @@ class FitReport:
         residual is rounding); for a chain, ``sqrt(unknowns / (equations - unknowns))``."""
         if self.unknowns:
             ratio = self.unknowns / max(self.equations - self.unknowns, 1.0)
-        else:
+        else:  # a linear fit's report written before it counted its unknowns
             P = self.chosen.functions
             ratio = P / max(self.movements - P, 1.0)
         return self.residual_rms * math.sqrt(ratio)

@@ -149,9 +149,10 @@ def fit_psom(
     amplification = math.nan
     if grid is None:  # a grid spreads its movements over the ranges by construction
         amplification = judge_coverage(solution.factor, M, psom.axes, axes, what, chosen)
+    d = y.shape[1]
     report = FitReport(
         chosen.label, float(M), ridge, residual_rms, tuple(c for c, _ in tried),
-        amplification=amplification,
+        amplification=amplification, unknowns=chosen.functions * d, equations=M * d,
     )  # fmt: skip
     return Fitted(psom, report, solution.factor, solution.residuals, solution.leverage)
 

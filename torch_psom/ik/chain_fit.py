@@ -156,6 +156,8 @@ class ChainFit:
             the noise, and their residuals when found (mm).
         explained: the residual is one a rigid chain of these joints leaves (else the fit
             was kept, ``unexplained="keep"``).
+        movements: the movements its information holds (the rows kept; an update's, with the
+            old scaled by ``forget``).
     """
 
     kind: str
@@ -171,6 +173,7 @@ class ChainFit:
     outliers: tuple[int, ...]
     outlier_residuals: tuple[float, ...]
     explained: bool
+    movements: float
 
 
 def _factor_psoms(
@@ -403,7 +406,7 @@ def fit_chain(
     return chain, ChainFit(
         chain.kind, *judged[:3], iterations, _converged(status), *judged[3:5], chain.unknowns,
         (6 if rigid else 12) * count, tuple(i for i, _ in named), tuple(mm for _, mm in named),
-        judged[5],
+        judged[5], float(count),
     )  # fmt: skip
 
 
@@ -482,10 +485,11 @@ def refit_chain(
     updated = copy.deepcopy(chain)
     updated.assign(x, combined)
     result = solved[-1]
+    iterations = sum(int(r.iterations[0]) for r in solved)  # the bad rows' refits too
     return updated, ChainFit(
-        chain.kind, *judged[:3], int(result.iterations[0]), _converged(int(result.status[0])),
-        *judged[3:5], chain.unknowns, (6 if chain.kind == "rigid" else 12) * int(count),
-        tuple(i for i, _ in named), tuple(mm for _, mm in named), judged[5],
+        chain.kind, *judged[:3], iterations, _converged(int(result.status[0])), *judged[3:5],
+        chain.unknowns, round((6 if chain.kind == "rigid" else 12) * count),
+        tuple(i for i, _ in named), tuple(mm for _, mm in named), judged[5], count,
     )  # fmt: skip
 
 

@@ -72,10 +72,10 @@ def virtual_samples(
 
 
 def chain_reports(
-    reports: Sequence[FitReport], chain: LatentChain, fitted: ChainFit, count: float
+    reports: Sequence[FitReport], chain: LatentChain, fitted: ChainFit
 ) -> list[FitReport]:
-    """The virtual robots' reports (their fits to the chain's outputs) with the chain's fit
-    to ``count`` movements: what a report of a model learned from the end frame says."""
+    """The virtual robots' reports (their fits to the chain's outputs) with the chain's fit:
+    what a report of a model learned from the end frame says."""
     described = (
         f"the end frames: a rigid chain of {len(chain.columns)} joints (a unit axis each)"
         if chain.kind == "rigid"
@@ -85,7 +85,7 @@ def chain_reports(
         replace(
             report,
             source=described,
-            movements=count,
+            movements=fitted.movements,
             residual_rms=fitted.residual_rms,
             iterations=fitted.iterations,
             converged=fitted.converged,
@@ -130,7 +130,7 @@ def fit_end_frames(
         rows, outputs, columns, table, types, weight,
         Options(outliers="ignore", unexplained=fit_options.unexplained), row_context, "chain",
     )  # fmt: skip
-    reports = chain_reports(reports, chain, fitted, float(joints.shape[0]))
+    reports = chain_reports(reports, chain, fitted)
     contexts = 0 if values is None else values.shape[1]
     return ModelParts(psoms, reports, None, types, contexts, settings, chain)
 
@@ -168,9 +168,8 @@ def update_end_frames(
         design = part.psom.design(part_inputs(points, part.columns, point_context))
         fitted_weights = torch.linalg.lstsq(design, frame_to_vector(out)).solution
         weights.append(fitted_weights.reshape(part.psom.weights.shape))
-    count = forget * held + (joints.shape[0] - len(fitted.outliers))
     new_reports = [
-        replace(r, updates=r.updates + 1) for r in chain_reports(reports, updated, fitted, count)
+        replace(r, updates=r.updates + 1) for r in chain_reports(reports, updated, fitted)
     ]
     factors = [p.psom.weights.new_zeros(0, 0) for p in relation.parts]
     return Update(weights, factors, new_reports, updated)

@@ -38,7 +38,6 @@ from torch_psom.fit import (
     fold,
     leverages,
     refit,
-    residual_rms,
     screen,
 )
 from torch_psom.fit.precision import FIT_DTYPE
@@ -547,10 +546,12 @@ def update_parts(
     folds, kept, named = screen(joints.shape[0], folded, farthest, "drop", joints.device)
     metric = relation.root_p.square()
     updated = []
-    for report, (factor, weights) in zip(reports, folds, strict=False):  # none: built by hand
-        movements = forget * report.movements + kept.shape[0]
-        left = residual_rms(factor, weights.reshape(-1, weights.shape[-1]), metric, movements)
-        updated.append(report.updated(movements, left, named))
+    for report, part, (_, weights), x, y in zip(reports, parts, folds, inputs, outputs,
+                                                strict=False):  # none: built by hand  # fmt: skip
+        p = part.psom
+        left = frame_to_vector(y[kept]) - p.design(x[kept]) @ weights.reshape(p.size, -1)
+        rms = float((left.square() * metric).sum(-1).mean().sqrt())
+        updated.append(report.updated(forget * report.movements + kept.shape[0], rms, named))
     return Update([w for _, w in folds], [f for f, _ in folds], updated)
 
 
