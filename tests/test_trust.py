@@ -16,6 +16,7 @@ import warnings
 import pytest
 import torch
 
+import torch_psom.fit.selection
 import torch_psom.ik.compiled
 import torch_psom.ik.driver
 from torch_psom import ClassicIK, CompositeIK, IKStatus, plan, robots
@@ -369,6 +370,28 @@ def test_a_bad_row_is_found_in_a_classic_fit_an_end_frame_fit_and_an_update(puma
     with pytest.warns(UserWarning, match=r"movement\(s\) 7 "):
         model.update(moves, F, F_I)
     assert model.fit_reports[1].outliers == (7,) and model.fit_reports[1].movements == 27 + 59
+
+
+def test_leaving_bad_rows_out_keeps_the_basis_chosen(puma, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Before, each bad row found refitted every part with the basis chosen again (every
+    candidate): 20 bad rows in 700 movements made a fit 16 times slower."""
+    moves = plan.paired_grid(puma.joint_ranges, 6, 3)  # 216 movements
+    F, F_I = VirtualSplit(puma, 3).measure(moves)
+    for row in (5, 50, 100):
+        F[row, 0, 3] += 0.004
+    solved = []
+    design_solution = torch_psom.fit.selection.design_solution
+
+    def counting(*args: object, **kwargs: object) -> object:
+        solved.append(args[4])  # what the solution is of
+        return design_solution(*args, **kwargs)
+
+    monkeypatch.setattr(torch_psom.fit.selection, "design_solution", counting)
+    with pytest.warns(UserWarning, match=r"movement\(s\) (5|50|100) .*, (5|50|100) .*, "):
+        model = CompositeIK.fit(moves, F, F_I, 3)
+    first = len(solved) - 3 * 2  # then one basis per part and bad row
+    assert first >= 4 and len(set(solved[first:])) == 2  # the chosen basis of each part
+    assert sorted(model.fit_reports[1].outliers) == [5, 50, 100]
 
 
 def test_report_fields_mean_one_thing_in_every_kind_of_model(puma) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
 from torch import Tensor
 
@@ -65,6 +66,7 @@ def fit_psom(
     options: BasisOptions = DEFAULT,
     ridge: float = 0.0,
     tolerance: float = 1e-6,
+    again: Fitted | None = None,
 ) -> Fitted:
     """Fit a PSOM ``s -> y`` to samples by least squares, choosing the basis if not given.
 
@@ -85,6 +87,8 @@ def fit_psom(
             measured values.
         ridge: ``lambda = ridge * mean(diag(Phi^T Phi))``; 0 for plain least squares.
         tolerance: values closer than this are one grid node (finding the grid).
+        again: the fit of a log these samples are part of (a bad row left out): its chosen
+            basis is fitted again, not chosen again (the other candidates' errors stay its).
 
     Raises:
         ValueError: too few or badly placed movements for the basis asked (naming the joints
@@ -92,6 +96,8 @@ def fit_psom(
             basis without nodes on movements that do not form a grid (naming why).
     """
     M = s.shape[0]
+    if again is not None:
+        return _refitted(s, y, axes, what, metric, ridge, again)
     grid, reason = find_grid(s, tolerance, [a.name for a in axes], f"{what}'s grid")
     tried: list[tuple[Candidate, tuple[PSOM, Solution, float] | None]] = []
     errors: list[ValueError] = []
@@ -154,6 +160,34 @@ def fit_psom(
         chosen.label, float(M), ridge, residual_rms, tuple(c for c, _ in tried),
         amplification=amplification, unknowns=chosen.functions * d, equations=M * d,
     )  # fmt: skip
+    return Fitted(psom, report, solution.factor, solution.residuals, solution.leverage)
+
+
+def _refitted(
+    s: Tensor,
+    y: Tensor,
+    axes: Sequence[Axis],
+    what: str,
+    metric: Tensor,
+    ridge: float,
+    again: Fitted,
+) -> Fitted:
+    """:func:`fit_psom` of ``s (M, m) -> y (M, d)`` on the basis ``again`` chose."""
+    bases, label = list(again.psom.axes), again.report.label
+    check_feasible(s, bases, axes, what, label, False)
+    solution = _solve(s, y, bases, None, ridge, what, label, axes)
+    scored = _scored(again.report.chosen, leave_one_out(solution.residuals, solution.leverage),
+                     metric)  # fmt: skip
+    psom = PSOM(bases, solution.weights.reshape(*[b.size for b in bases], -1))
+    left = float((y - psom(s)).square().mul(metric).sum(-1).mean().sqrt())
+    M, d = y.shape
+    report = replace(
+        again.report,
+        movements=float(M),
+        residual_rms=left,
+        candidates=tuple(scored if c.label == label else c for c in again.report.candidates),
+        equations=M * d,
+    )
     return Fitted(psom, report, solution.factor, solution.residuals, solution.leverage)
 
 

@@ -256,20 +256,23 @@ def fit_parts(
                     "again and again; learn at most one turn, or use basis='fourier' (periodic)"
                 )
 
-    def fitted(rows: Tensor, _: list[Fitted] | None) -> list[Fitted]:
+    def fitted(rows: Tensor, before: list[Fitted] | None) -> list[Fitted]:
+        """Every part fitted on ``rows``; its basis chosen once (``before``: the first fit)."""
         context_rows = None if context is None else context[rows]
+        names = part_names(len(columns))
         return [
             fit_psom(
                 part_inputs(joints[rows], c, context_rows),
                 frame_to_vector(out[rows]),
                 part_axes(ranges, types, c, context),
-                what=name,
+                what=names[j],
                 metric=metric,
                 options=options.basis.part(c, n),
                 ridge=options.ridge,
                 tolerance=options.tolerance,
+                again=None if before is None else before[j],
             )
-            for c, out, name in zip(columns, outputs, part_names(len(columns)), strict=True)
+            for j, (c, out) in enumerate(zip(columns, outputs, strict=True))
         ]
 
     def farthest(parts: list[Fitted], rows: Tensor) -> FarRow | None:
