@@ -114,3 +114,20 @@ def test_float32_end_frame_logs_fit_as_float64_ones(puma) -> None:
     degree_2 = CompositeIK.fit(uniform.float(), worn.fk(uniform).float(), degree=2,
                                ranges=worn.joint_ranges.float())  # fmt: skip
     assert degree_2.chain is not None and degree_2.chain.kind == "factors"
+
+
+def test_a_bad_row_is_named_in_a_chain_of_grouped_factors(puma) -> None:
+    """Before, leverages came from a gauge-singular system (their sum 667 for rank 636) and one
+    5 mm row went unnamed, the chain 0.31 mm mean / 2.6 mm max off (clean: 2.5e-13)."""
+    joints = puma.random_joints(150, torch.Generator().manual_seed(7))
+    F = puma.fk(joints)
+    F[11, 0, 3] += 0.005
+    with pytest.warns(UserWarning, match=r"movement\(s\) 11 \(4.99 mm\)"):
+        model = CompositeIK.fit(joints, F, groups=(3,), ranges=puma.joint_ranges)
+    assert model.fit_reports[0].outliers == (11,)
+    check = puma.random_joints(200, torch.Generator().manual_seed(8))
+    assert float(frame_errors(model.forward_frames(check), puma.fk(check))[0].max()) < 1e-8
+    few = joints[20:60]  # 480 equations for 300 unknowns: a bad row cannot be told
+    with pytest.warns(UserWarning, match=r"too few to tell a bad row .* about 50 movements"):
+        CompositeIK.fit(few, puma.fk(few), groups=(2, 4), ranges=puma.joint_ranges,
+                        unexplained="keep")  # fmt: skip

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from torch_psom._checks import warn
 from torch_psom.basis import nodes
 from torch_psom.fit import FarRow, basis_of, farthest_row, screen, triangular_factor
 from torch_psom.ik.chain import (
@@ -76,6 +77,8 @@ ITERATIONS = 200
 SLOW = 1e-4
 # Points of the learned ranges the coverage is judged at.
 _RANGE_SAMPLES = 2048
+# Equations per unknown below which a log's bad rows cannot be told from the rest.
+REDUNDANCY = 2.0
 
 # The log of a chain fit: joints (M, n), context (M, p) or None, end frames (M, 4, 4).
 Log = tuple[Tensor, Tensor | None, Tensor]
@@ -502,8 +505,20 @@ def _screened(
 ) -> tuple[Tensor, Tensor, list[tuple[int, float]]]:
     """The chain's parameters ``fit(rows, previous)`` on the movements of ``log`` that agree
     with the rest (:func:`~torch_psom.fit.screen`): each movement judged by its residual and
-    its leverage under ``information(x, rows)`` (the factor of ``[J r]``). Returns the
-    parameters, the rows kept and the movements named (index, residual in mm)."""
+    its leverage under ``information(x, rows)`` (the factor of ``[J r]``). Where the log gives
+    fewer than ``REDUNDANCY`` equations per unknown, a movement's residual is mostly fitted
+    away and no bad row can be told from the rest: a warning says so, and none is looked for.
+    Returns the parameters, the rows kept and the movements named (index, residual in mm)."""
+    M = log[0].shape[0]
+    equations = (6 if chain.kind == "rigid" else 12) * M
+    if mode != "ignore" and equations < REDUNDANCY * chain.unknowns:
+        warn(
+            f"fit from end frames: the {M} movements give {equations} equations for the chain's "
+            f"{chain.unknowns} unknowns, too few to tell a bad row from the rest (each "
+            "movement's residual is mostly fitted away): no bad row looked for; about "
+            f"{math.ceil(REDUNDANCY * chain.unknowns / (equations / M))} movements would tell"
+        )
+        mode = "ignore"
 
     def farthest(x: Tensor, rows: Tensor) -> FarRow | None:
         chosen = rows_of(rows, *log)
@@ -511,7 +526,7 @@ def _screened(
         # Its translation entries (3, 7, 11 of the 12), weighted as the fit weighs metres.
         return farthest_row(residuals, leverage, slice(3, None, 4), chain.position_weight**-0.5)
 
-    return screen(log[0].shape[0], fit, farthest, mode, log[0].device)
+    return screen(M, fit, farthest, mode, log[0].device)
 
 
 def _floor(F: Tensor, weights: Tensor) -> Tensor:
