@@ -17,6 +17,7 @@ import torch
 import torch_psom.ik.compiled
 from torch_psom import ClassicIK, CompositeIK, robots
 from torch_psom.experiments import draw_targets, surface_task
+from torch_psom.ik.chain import FactorChain
 from torch_psom.pose import frame_errors
 from torch_psom.robot import Robot
 from torch_psom.virtual import add_sensor_noise
@@ -274,3 +275,14 @@ def test_warm_starts_and_postures_solve_such_a_model(puma, puma_30) -> None:
     assert float(leaning.converged.double().mean()) >= 0.95
     reached = frame_errors(puma.fk(leaning.joints[leaning.converged]), targets[leaning.converged])
     assert float(reached[0].max()) < 1e-6
+
+
+def test_the_basis_options_are_resolved_once_for_the_chain(puma) -> None:
+    """Before, nodes=7 alone took the rigid path on Lagrange factors, and degree=[1] * 6 gave
+    factors where degree=1 gave a rigid chain."""
+    joints, F = random_log(puma, 120, seed=19)
+    ranges = puma.joint_ranges
+    per_joint = CompositeIK.fit(joints, F, ranges=ranges, degree=[1] * 6)
+    assert per_joint.chain is not None and per_joint.chain.kind == "rigid"
+    lagrange = CompositeIK.fit(joints, F, ranges=ranges, nodes=7)
+    assert isinstance(lagrange.chain, FactorChain) and lagrange.chain.psoms[0].is_lagrange
