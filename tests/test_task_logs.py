@@ -131,3 +131,25 @@ def test_a_bad_row_is_named_in_a_chain_of_grouped_factors(puma) -> None:
     with pytest.warns(UserWarning, match=r"too few to tell a bad row .* about 50 movements"):
         CompositeIK.fit(few, puma.fk(few), groups=(2, 4), ranges=puma.joint_ranges,
                         unexplained="keep")  # fmt: skip
+
+
+def test_a_task_logs_model_is_told_its_ranges_at_fit_time_and_widened_by_an_update(
+    wide_arm,
+) -> None:
+    """Before, without ranges= a task log's model learned the log's span (3 % of the arm's
+    joint volume for 60 surface movements): 96.5 % of the arm's random targets came back
+    out of range though the chain is exact there, without a word; update() could not widen."""
+    joints = surface_task(wide_arm, 60, seed=3)
+    F = wide_arm.fk(joints)
+    with pytest.warns(UserWarning, match=r"no ranges= given, so the learned ranges are the log"):
+        model = CompositeIK.fit(joints, F)
+    targets = wide_arm.fk(wide_arm.random_joints(200, torch.Generator().manual_seed(9)))
+    assert float(model.solve(targets).converged.double().mean()) < 0.5
+    more = wide_arm.random_joints(20, torch.Generator().manual_seed(10))
+    model.update(more, wide_arm.fk(more), ranges=wide_arm.joint_ranges)
+    torch.testing.assert_close(model.joint_ranges, wide_arm.joint_ranges)
+    solved = model.solve(targets)
+    assert float(solved.converged.double().mean()) > 0.99
+    error = frame_errors(wide_arm.fk(solved.joints[solved.converged]), targets[solved.converged])
+    assert float(error[0].max()) < 1e-6
+    assert model.fit_reports[0].updates == 1

@@ -7,6 +7,7 @@ changes a model: a fit returns its parts, an update its new state.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from typing import Any
@@ -14,6 +15,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torch_psom._checks import warn
 from torch_psom.basis import nodes
 from torch_psom.fit import FitReport
 from torch_psom.grid import grid_points, paired_points
@@ -125,6 +127,19 @@ def fit_end_frames(
     spans = None if values is None else torch.stack([values.amin(0), values.amax(0)], -1)
     columns = [slice(a, b) for a, b in itertools.pairwise((0, *split, n))]
     chain, fitted = fit_chain(joints, F, factors, types, table, values, fit_options, weight)
+    if ranges is None and chain.kind == "rigid":
+        widths = (table[:, 1] - table[:, 0]).tolist()
+        turned = ", ".join(
+            f"{math.degrees(w):.0f} deg" if t == "revolute" else f"{1000 * w:.0f} mm"
+            for w, t in zip(widths, types, strict=True)
+        )
+        warn(
+            "fit from end frames: no ranges= given, so the learned ranges are the log's span "
+            f"({turned} per joint): a target that needs joints outside them comes back "
+            "OUT_OF_RANGE, though the rigid chain holds there; pass the arm's limits as ranges= "
+            "(Robot.joint_ranges, its URDF or datasheet), or widen them later with update(..., "
+            "ranges=)"
+        )
     rows, row_context, outputs = virtual_samples(chain, split, table, spans)
     psoms, reports, _ = fit_parts(  # the chain's own outputs: no movement to judge
         rows, outputs, columns, table, types, weight,
@@ -145,31 +160,50 @@ def update_end_frames(
     F: Tensor,
     context: Tensor | None,
     forget: float,
+    ranges: Tensor | None = None,
 ) -> Update:
     """A model learned from end frames (its ``relation``, ``reports`` and ``chain``) after
     checked movements ``joints (M, n)``, ``F (M, 4, 4)`` (``context (M, p)``) are folded in:
     the chain refitted to the new movements and its old information, scaled by ``forget``
     (:func:`~torch_psom.ik.chain_fit.refit_chain`), then the virtual robots refitted to the
-    chain in their own bases. Nothing is changed.
+    chain in their own bases, or, with new learned ``ranges (n, 2)`` (a rigid chain holds
+    beyond the ranges it was learned over), virtual robots fitted anew over those. Nothing is
+    changed.
 
     Raises:
         ValueError: what the old information (scaled by ``forget``) and the new movements
-            leave undetermined (for ``forget=0``, the new movements alone), named."""
+            leave undetermined (for ``forget=0``, the new movements alone), named; new ranges
+            for a chain of factors (which holds only where it was learned)."""
+    if ranges is not None and chain.kind != "rigid":
+        raise ValueError(
+            "ranges: a chain of factors holds only over the ranges it was learned over; fit "
+            "it again on a log over the new ranges (a rigid chain, the default, takes them)"
+        )
     held = reports[0].movements if reports else 0.0
-    ranges = torch.stack([relation.lower, relation.upper], -1)
+    learned = torch.stack([relation.lower, relation.upper], -1) if ranges is None else ranges
     kept = "keep" if not all(r.explained for r in reports) else "refuse"  # as the fit was
     updated, fitted = refit_chain(
-        chain, joints, F, context, forget, held, joint_types, ranges, context_ranges, kept
+        chain, joints, F, context, forget, held, joint_types, learned, context_ranges, kept
     )
     cuts = [part.columns.stop for part in relation.parts[:-1]]
-    points, point_context, outputs = virtual_samples(updated, cuts, ranges, context_ranges)
-    weights = []
-    for part, out in zip(relation.parts, outputs, strict=True):
-        design = part.psom.design(part_inputs(points, part.columns, point_context))
-        fitted_weights = torch.linalg.lstsq(design, frame_to_vector(out)).solution
-        weights.append(fitted_weights.reshape(part.psom.weights.shape))
+    points, point_context, outputs = virtual_samples(updated, cuts, learned, context_ranges)
+    psoms = None
+    if ranges is None:
+        weights = []
+        for part, out in zip(relation.parts, outputs, strict=True):
+            design = part.psom.design(part_inputs(points, part.columns, point_context))
+            fitted_weights = torch.linalg.lstsq(design, frame_to_vector(out)).solution
+            weights.append(fitted_weights.reshape(part.psom.weights.shape))
+    else:  # virtual robots over the new ranges, their basis chosen as a fit's
+        options = Options(outliers="ignore", unexplained=kept)
+        columns = [part.columns for part in relation.parts]
+        psoms, reports, _ = fit_parts(
+            points, outputs, columns, ranges, joint_types, chain.position_weight, options,
+            point_context, "chain",
+        )  # fmt: skip
+        weights = [p.weights for p in psoms]
     new_reports = [
         replace(r, updates=r.updates + 1) for r in chain_reports(reports, updated, fitted)
     ]
-    factors = [p.psom.weights.new_zeros(0, 0) for p in relation.parts]
-    return Update(weights, factors, new_reports, updated)
+    factors = [w.new_zeros(0, 0) for w in weights]
+    return Update(weights, factors, new_reports, updated, psoms)

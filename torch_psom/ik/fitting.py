@@ -430,13 +430,15 @@ class ModelParts(NamedTuple):
 
 class Update(NamedTuple):
     """A model's state after an update, computed whole before the model takes it (so that an
-    update that fails changes nothing): per PSOM its reference vectors, factor and report, and
-    the chain of a model learned from the end frame alone (or None)."""
+    update that fails changes nothing): per PSOM its reference vectors, factor and report, the
+    chain of a model learned from the end frame alone (or None), and new PSOMs where the
+    update gave the model new ranges (None: the model's own, with the new weights)."""
 
     weights: list[Tensor]
     factors: list[Tensor]
     reports: list[FitReport]
     chain: LatentChain | None = None
+    psoms: list[PSOM] | None = None
 
 
 def fit_model(

@@ -24,6 +24,7 @@ from torch_psom._checks import (
     check_device_available,
     check_frames,
     check_inside,
+    check_joint_ranges,
     check_joint_types,
     check_like,
     check_positive_int,
@@ -239,10 +240,11 @@ class LearnedIK(nn.Module):
         Args:
             targets: ``(..., 4, 4)`` desired end-effector frames (one ``(4, 4)`` frame is a
                 batch of one), in the model's dtype and device.
-            writer: a ``torch.utils.tensorboard.SummaryWriter`` (or anything with its
-                ``add_scalar``/``add_histogram``): logs at ``global_step`` the converged,
-                restarted and per-status fractions, the iterations, histograms of the residuals
-                against the model (and of the errors against the arm, with ``fk``).
+            writer, fk, tag, global_step, trace: TensorBoard logging
+                (:func:`~torch_psom.logs.write_solve`): a ``SummaryWriter`` (or anything with
+                its ``add_scalar``/``add_histogram``), the true forward kinematics ``joints (B,
+                n) -> (B, 4, 4)`` for errors against the arm, the series' prefix, the step
+                they are logged at, and whether to log every iteration of the first start.
             initial: ``(..., n)`` joints to start from (a controller's previous solution), or
                 ``(n,)`` for every target: no start search; further starts only where the
                 target is not reached from it.
@@ -266,14 +268,6 @@ class LearnedIK(nn.Module):
                 never extrapolated. Targets that share a value are solved in one batch; each
                 distinct value costs its own start search's set-up (about 15 ms on a 2-core
                 CPU): round the values to the resolution that matters.
-            fk: ``joints (B, n) -> frames (B, 4, 4)``, the true forward kinematics, to log the
-                position (mm) and orientation (deg) errors of the solutions.
-            tag: prefix of the logged series.
-            global_step: the step the series are logged at, so that the solves of a training
-                loop line up (and two solves into one writer do not overlap).
-            trace: also log the residual statistics of every solver iteration of the first
-                start under ``{tag}/trace/`` (steps are iterations; 5 bytes per target and
-                iteration are kept until the solve ends).
 
         Returns:
             :class:`~torch_psom.ik.results.IKResult`. A target out of reach gets the closest
@@ -472,18 +466,16 @@ class LearnedIK(nn.Module):
         *,
         context: float | Tensor | None = None,
         forget: float = 1.0,
+        ranges: Tensor | Sequence[Sequence[float]] | None = None,
     ) -> Self:
         """Fold new movements into the fitted model, in place (recursive least squares).
 
-        With ``forget=1.0`` a fit followed by an update equals one fit on the union with the
-        same basis (the same learned forward map to rounding). ``forget < 1`` scales the old
-        information down first, so a model follows an arm that drifts; ``forget=0.0`` keeps
-        only the new movements. The basis, ranges and settings stay as fitted. A model
-        learned from the end frame alone refits its chain to the new movements and its old
-        information (:func:`~torch_psom.ik.end_frames.update_end_frames`: the union's fit to
-        first order in the change), then its virtual robots to the chain. The new state is
-        computed whole first (:mod:`~torch_psom.ik.updates`, in float64 as fits are): an update
-        that raises leaves the model as it was.
+        With ``forget=1.0`` a fit followed by an update is one fit on the union (the same
+        basis; to rounding); ``forget < 1`` scales the old information down first, so a model
+        follows an arm that drifts; ``forget=0.0`` keeps only the new movements. A model learned
+        from the end frame alone refits its chain (the union's fit to first order in the
+        change), then its virtual robots. The new state is computed whole first
+        (:mod:`~torch_psom.ik.updates`): an update that raises leaves the model as it was.
 
         Args:
             joints: ``(M, n)`` joint values, inside the learned ranges.
@@ -493,6 +485,8 @@ class LearnedIK(nn.Module):
             context: the movements' context inputs (as :meth:`validate` takes them), inside
                 the learned ranges, for a model learned with them.
             forget: in ``[0, 1]``.
+            ranges: ``(n, 2)`` new learned ranges (the movements inside them), for a rigid
+                chain learned from end frames, which holds beyond them: new virtual robots.
 
         Raises:
             ValueError: a model without factors (more than :data:`~torch_psom.fit.MAX_FACTOR`
@@ -500,12 +494,16 @@ class LearnedIK(nn.Module):
         """
         if not (isinstance(forget, (int, float)) and 0.0 <= forget <= 1.0):
             raise ValueError(f"forget: expected a number in [0, 1], got {forget!r}")
-        joints, F, F_I, values = self._movements(joints, end_poses, mid_poses, context)
+        ref = self.psoms[0].weights
+        table = None if ranges is None else check_joint_ranges(
+            torch.as_tensor(ranges, dtype=ref.dtype, device=ref.device), self.dof, "ranges"
+        )  # fmt: skip
+        joints, F, F_I, values = self._movements(joints, end_poses, mid_poses, context, table)
         update = updated(
             self.psoms, self.factors, self.reports, self.chain, contexts=self.contexts,
             position_weight=self.position_weight, right=self.right,
             joint_types=self.joint_types, joints=joints, F=F, F_I=F_I, context=values,
-            forget=float(forget),
+            forget=float(forget), ranges=table,
         )  # fmt: skip
         self._take(update)
         return self
@@ -516,18 +514,23 @@ class LearnedIK(nn.Module):
         end_poses: Tensor,
         mid_poses: Tensor | None,
         context: float | Tensor | None,
+        ranges: Tensor | None = None,
         inside: bool = True,
     ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
-        """:func:`~torch_psom.ik.fitting.checked_movements` of this model."""
+        """:func:`~torch_psom.ik.fitting.checked_movements` of this model (its joints inside
+        ``ranges``, the learned ones if None)."""
         return checked_movements(
             joints, end_poses, mid_poses, context, ref=self.psoms[0].weights,
-            ranges=self.joint_ranges, context_ranges=self.context_ranges,
-            cuts=len(self.psoms) - 1 if self.right else 0, latent=self.chain is not None,
-            inside=inside,
+            ranges=self.joint_ranges if ranges is None else ranges,
+            context_ranges=self.context_ranges, cuts=len(self.psoms) - 1 if self.right else 0,
+            latent=self.chain is not None, inside=inside,
         )  # fmt: skip
 
     def _take(self, update: Update) -> None:
         """Assign an update's new state, computed whole before (nothing here can fail)."""
+        if update.psoms is not None:  # new ranges: new virtual robots
+            self.parts = nn.ModuleList(update.psoms)
+            self._cache.clear()
         for j, (psom, weights) in enumerate(zip(self.psoms, update.weights, strict=True)):
             psom.assign(weights)
             setattr(self, f"factor_{j}", update.factors[j])

@@ -40,15 +40,18 @@ def updated(
     F_I: Tensor | None,
     context: Tensor | None,
     forget: float,
+    ranges: Tensor | None = None,
 ) -> Update:
     """The state of a model (its PSOMs, factors, reports and chain; ``contexts`` context inputs,
     its ``position_weight``, ``right``: a CompositeIK's relation) after checked movements
     ``joints (M, n)``, ``F (M, 4, 4)``, ``F_I (M, c, 4, 4)`` (or None) and ``context (M, p)``
-    are folded in with ``forget``, in the model's dtype. Nothing is changed.
+    are folded in with ``forget`` (and, for a rigid chain, the model given new learned
+    ``ranges (n, 2)``), in the model's dtype. Nothing is changed.
 
     Raises:
         ValueError: the movements (with what ``forget`` leaves of the old information) do not
-            determine the model, or it keeps no factor to fold into."""
+            determine the model, or it keeps no factor to fold into; new ranges for a model
+            whose parts hold only where they were learned."""
     dtype = psoms[0].weights.dtype
 
     def wide(t: Tensor | None) -> Tensor | None:
@@ -62,9 +65,15 @@ def updated(
     joints, F = joints.to(FIT_DTYPE), F.to(FIT_DTYPE)
     F_I, context = wide(F_I), wide(context)
     if chain is not None:
-        ranges = torch.stack(psoms[0].bounds(), -1)[psoms[0].dim - contexts :] if contexts else None
+        spans = torch.stack(psoms[0].bounds(), -1)[psoms[0].dim - contexts :] if contexts else None
         update = update_end_frames(
-            relation, reports, chain, joint_types, ranges, joints, F, context, forget
+            relation, reports, chain, joint_types, spans, joints, F, context, forget,
+            wide(ranges),
+        )  # fmt: skip
+    elif ranges is not None:
+        raise ValueError(
+            "ranges: a model learned with F_I holds only over the ranges it was learned over; "
+            "fit it again on a log over the new ranges"
         )
     else:
         update = update_parts(
@@ -75,4 +84,5 @@ def updated(
         [f.to(dtype) for f in update.factors],
         update.reports,
         None if update.chain is None else update.chain.to(dtype),
+        None if update.psoms is None else [p.to(dtype) for p in update.psoms],
     )
