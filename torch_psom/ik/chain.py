@@ -126,6 +126,19 @@ class Factors:
         JtJ = JtJ.view(b, 3, 4, 3, 4, P, P).permute(0, 5, 1, 2, 6, 3, 4)  # (b, P, 3, 4, P, 3, 4)
         return JtJ.reshape(b, size, size), Jty.reshape(b, size)
 
+    def cost(self, x: Tensor, F: Tensor) -> Tensor:
+        """The fit's squared residual summed over the movements at coefficients ``x (b, P)``:
+        ``(b,)`` (no Jacobian formed)."""
+        W = self.split(x)
+        total = x.new_zeros(x.shape[0])
+        for start in range(0, F.shape[0], ROWS):
+            rows = slice(start, start + ROWS)
+            Ms = self.matrices(W, rows)
+            before, _ = products(Ms)
+            left = ((before[-1] @ Ms[-1] - F[rows])[..., :3, :] * self.weights).square()
+            total += left.flatten(1).sum(-1)
+        return total
+
     def chunks(self, x: Tensor, F: Tensor) -> Iterator[tuple[Tensor, Tensor]]:
         """The fit's Jacobian and residual at coefficients ``x (b, P)``, movements ``ROWS``
         at a time: ``(b, 12 m, P)`` and ``(b, 12 m)``."""

@@ -66,6 +66,9 @@ from torch_psom.solve import (
 STARTS = 16
 SWEEPS = 10
 POLISHED = 3
+# The rows of a log the starts are found on, at most (and at least twice the factors' unknowns
+# over 12 numbers a frame).
+START_ROWS = 400
 # A sweep's normal equations that rounding leaves short of positive definite are factored
 # again with the damping raised this much, at most this many times (from the floor of 100
 # rounding units of the mean diagonal to far above the mean diagonal itself).
@@ -332,22 +335,34 @@ def fit_chain(
             f"unknowns beyond the gauge, 12 numbers per frame), got {M}"
         )
     weights = column_weights(position_weight, joints)
-    floor = _floor(F, weights)
+    rigid = (
+        all(g.stop - g.start == 1 for g in groups)
+        and context is None
+        and options.ridge == 0.0
+        and options.basis.degree_one
+    )
     designs = [
         p.design(part_inputs(joints, g, context)) for p, g in zip(psoms, groups, strict=True)
     ]
-    factors = Factors(designs, weights)
+    # The starts are found on a spread of the log's rows (the ALS costs rows x starts x P^2);
+    # a chain of factors is then polished on every row, a rigid chain in its own form.
+    spread = _spread(M, max(START_ROWS, math.ceil(2 * unknowns / 12)), joints.device)
+    factors = Factors([D[spread] for D in designs], weights)
     centre = ranges.mean(-1)
     scale = float(F[:, :3, 3].std(0).norm())
     W = _starts(psoms, groups, types, centre, scale, STARTS)
     for _ in range(SWEEPS):  # alternating least squares, every start at once
         for j in range(len(W)):
-            JtJ, Jty = factors.normal_equations(j, W, F)
+            JtJ, Jty = factors.normal_equations(j, W, F[spread])
             W[j] = _solve_normal(JtJ, Jty, options.ridge).reshape(W[j].shape)
     x = torch.cat([w.flatten(1) for w in W], -1)
-    cost = compress(factors.chunks(x, F))[0].square().sum(-1)
+    cost = factors.cost(x, F[spread])
+    if not rigid:
+        factors, spread = Factors(designs, weights), torch.arange(M, device=joints.device)
     result = _solve(
-        lambda v, index: compress(factors.chunks(v, F)), x[cost.argsort()[:POLISHED]], floor
+        lambda v, index: compress(factors.chunks(v, F[spread])),
+        x[cost.argsort()[:POLISHED]],
+        _floor(F[spread], weights),
     )
     best = int(result.cost.argmin())
     iterations = SWEEPS * len(W) + int(result.iterations[best])
@@ -361,12 +376,6 @@ def fit_chain(
     ])  # fmt: skip
     for p, w in zip(psoms, W, strict=True):
         p.assign(w.reshape(p.weights.shape))
-    rigid = (
-        all(g.stop - g.start == 1 for g in groups)
-        and context is None
-        and options.ridge == 0.0
-        and options.basis.degree_one
-    )
     empty = joints.new_zeros(0, 0)
     chain: LatentChain
     if rigid:
@@ -527,6 +536,14 @@ def _screened(
         return farthest_row(residuals, leverage, slice(3, None, 4), chain.position_weight**-0.5)
 
     return screen(M, fit, farthest, mode, log[0].device)
+
+
+def _spread(M: int, count: int, device: torch.device) -> Tensor:
+    """``(min(M, count),)`` rows spread evenly over a log of ``M`` (a log in the order it was
+    recorded keeps every task)."""
+    if M <= count:
+        return torch.arange(M, device=device)
+    return torch.linspace(0, M - 1, count, device=device).round().long().unique()
 
 
 def _floor(F: Tensor, weights: Tensor) -> Tensor:
