@@ -153,3 +153,28 @@ def test_a_task_logs_model_is_told_its_ranges_at_fit_time_and_widened_by_an_upda
     error = frame_errors(wide_arm.fk(solved.joints[solved.converged]), targets[solved.converged])
     assert float(error[0].max()) < 1e-6
     assert model.fit_reports[0].updates == 1
+
+
+def test_a_long_fit_shows_its_stages_on_a_terminal_only(puma, monkeypatch) -> None:
+    import torch_psom._progress as progress
+
+    shown: list[tuple[str, float, object]] = []
+    real = progress.tqdm
+
+    class Recording(real):  # type: ignore[misc, valid-type]
+        def __init__(self, *args: object, **kwargs: object) -> None:
+            super().__init__(*args, **kwargs)
+            shown.append(("open", kwargs["delay"], kwargs["disable"]))  # type: ignore[arg-type]
+
+        def set_postfix_str(self, s: str = "", refresh: bool = True) -> None:
+            shown.append((s, 0.0, None))
+            super().set_postfix_str(s, refresh)
+
+    monkeypatch.setattr(progress, "tqdm", Recording)
+    joints = puma.random_joints(40, torch.Generator().manual_seed(4))
+    CompositeIK.fit(joints, puma.fk(joints), ranges=puma.joint_ranges)
+    assert shown[0] == ("open", progress.DELAY, None)  # None: off where stderr is no terminal
+    assert [s for s, _, _ in shown[1:]] == [
+        "starts (alternating least squares)", "polish", "the rigid chain and bad rows",
+        "judgement", "virtual robots",
+    ]  # fmt: skip

@@ -66,6 +66,13 @@ from torch_psom.solve import (
 STARTS = 16
 SWEEPS = 10
 POLISHED = 3
+# What a chain fit does, in order (the stages of its progress bar).
+STAGES = (
+    "starts (alternating least squares)",
+    "polish",
+    "the rigid chain and bad rows",
+    "judgement",
+)
 # The rows of a log the starts are found on, at most (and at least twice the factors' unknowns
 # over 12 numbers a frame).
 START_ROWS = 400
@@ -316,10 +323,12 @@ def fit_chain(
     context: Tensor | None,
     options: Options,
     position_weight: float,
+    step: Callable[[str], None] = lambda stage: None,
 ) -> tuple[LatentChain, ChainFit]:
     """Fit ``F (M, 4, 4) = M_1 ... M_f`` at ``joints (M, n)`` (and ``context (M, p)``), a
     factor per group of joints; a rigid chain where every group is one joint of the default
     degree-1 basis without context or ridge. Returns the chain and how it was fitted.
+    ``step(name)`` is called as each of its ``STAGES`` begins (a progress bar's).
 
     Raises:
         ValueError: fewer movements than the factors' unknowns need (the number needed named),
@@ -346,6 +355,7 @@ def fit_chain(
     ]
     # The starts are found on a spread of the log's rows (the ALS costs rows x starts x P^2);
     # a chain of factors is then polished on every row, a rigid chain in its own form.
+    step(STAGES[0])
     spread = _spread(M, max(START_ROWS, math.ceil(2 * unknowns / 12)), joints.device)
     factors = Factors([D[spread] for D in designs], weights)
     centre = ranges.mean(-1)
@@ -359,6 +369,7 @@ def fit_chain(
     cost = factors.cost(x, F[spread])
     if not rigid:
         factors, spread = Factors(designs, weights), torch.arange(M, device=joints.device)
+    step(STAGES[1])
     result = _solve(
         lambda v, index: compress(factors.chunks(v, F[spread])),
         x[cost.argsort()[:POLISHED]],
@@ -402,7 +413,9 @@ def fit_chain(
         r, J = chain.residual(x[None], *rows_of(rows, *log))
         return torch.cat([J[0], r[0, :, None]], -1)
 
+    step(STAGES[2])
     x, rows, named = _screened(chain, log, options.outliers, polish, information)
+    step(STAGES[3])
     if solved:  # the polished chain's: its last solve is the fit it keeps
         iterations += sum(int(r.iterations[0]) for r in solved)
         status = int(solved[-1].status[0])

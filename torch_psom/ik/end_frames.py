@@ -16,11 +16,12 @@ import torch
 from torch import Tensor
 
 from torch_psom._checks import warn
+from torch_psom._progress import stages
 from torch_psom.basis import nodes
 from torch_psom.fit import FitReport
 from torch_psom.grid import grid_points, paired_points
 from torch_psom.ik.chain import FactorChain, LatentChain
-from torch_psom.ik.chain_fit import ChainFit, fit_chain, refit_chain
+from torch_psom.ik.chain_fit import STAGES, ChainFit, fit_chain, refit_chain
 from torch_psom.ik.fitting import ModelParts, Options, Update, fit_parts, prepare_fit
 from torch_psom.ik.relation import Relation, part_inputs, virtual_outputs
 from torch_psom.pose import frame_to_vector, invert_frames
@@ -126,7 +127,17 @@ def fit_end_frames(
     weight = settings["position_weight"]
     spans = None if values is None else torch.stack([values.amin(0), values.amax(0)], -1)
     columns = [slice(a, b) for a, b in itertools.pairwise((0, *split, n))]
-    chain, fitted = fit_chain(joints, F, factors, types, table, values, fit_options, weight)
+    with stages("fit from end frames", len(STAGES) + 1) as step:
+        chain, fitted = fit_chain(
+            joints, F, factors, types, table, values, fit_options, weight, step
+        )
+        step("virtual robots")
+        rows, row_context, outputs = virtual_samples(chain, split, table, spans)
+        psoms, reports, _ = fit_parts(  # the chain's own outputs: no movement to judge
+            rows, outputs, columns, table, types, weight,
+            Options(outliers="ignore", unexplained=fit_options.unexplained), row_context,
+            "chain",
+        )  # fmt: skip
     if ranges is None and chain.kind == "rigid":
         widths = (table[:, 1] - table[:, 0]).tolist()
         turned = ", ".join(
@@ -140,11 +151,6 @@ def fit_end_frames(
             "(Robot.joint_ranges, its URDF or datasheet), or widen them later with update(..., "
             "ranges=)"
         )
-    rows, row_context, outputs = virtual_samples(chain, split, table, spans)
-    psoms, reports, _ = fit_parts(  # the chain's own outputs: no movement to judge
-        rows, outputs, columns, table, types, weight,
-        Options(outliers="ignore", unexplained=fit_options.unexplained), row_context, "chain",
-    )  # fmt: skip
     reports = chain_reports(reports, chain, fitted)
     contexts = 0 if values is None else values.shape[1]
     return ModelParts(psoms, reports, None, types, contexts, settings, chain)
