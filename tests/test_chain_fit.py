@@ -87,3 +87,36 @@ def test_the_normal_equations_are_solved_by_cholesky_raising_the_damping_where_i
     lam = floor[1] * 100**3
     assert lam > 1e-9 > lam / 100
     torch.testing.assert_close((JtJ[1] + lam * eye) @ x[1], Jty[1], rtol=0, atol=1e-6)
+
+
+def test_the_rigid_chains_jacobian_is_autograds_with_sessions_and_prismatic_joints() -> None:
+    """The analytic Jacobian of a rigid chain's residual (its fixed frames, and each session's
+    base and tool after the first) against forward-mode autograd, away from the chain's own
+    parameters (rotations of up to a radian) and across three sessions."""
+    from torch_psom.ik.chain import RigidChain, column_weights
+    from torch_psom.pose import rotation_matrix
+
+    g = torch.Generator().manual_seed(3)
+
+    def frames(k: int) -> torch.Tensor:
+        T = torch.eye(4, dtype=torch.float64).repeat(k, 1, 1)
+        T[:, :3, :3] = rotation_matrix(torch.randn(k, 3, generator=g, dtype=torch.float64))
+        T[:, :3, 3] = 0.3 * torch.randn(k, 3, generator=g, dtype=torch.float64)
+        return T
+
+    types = ["revolute", "prismatic", "revolute", "revolute"]
+    chain = RigidChain(frames(5), torch.zeros(4, dtype=torch.float64), types, 4.0,
+                       torch.zeros(0, 0, dtype=torch.float64), bases=frames(3),
+                       tools=frames(3))  # fmt: skip
+    joints = torch.randn(7, 4, generator=g, dtype=torch.float64)
+    sessions = torch.tensor([0, 1, 2, 2, 0, 1, 2])
+    F = frames(7)
+    x = 0.5 * torch.randn(chain.flat().shape[0], generator=g, dtype=torch.float64)
+    J, r = chain._jacobian(x, joints, F, column_weights(4.0, x), sessions)
+    weights = column_weights(4.0, x)
+
+    def residual(v: torch.Tensor) -> torch.Tensor:
+        return ((chain.frames_at(v, joints, None, sessions) - F)[:, :3, :] * weights).flatten()
+
+    torch.testing.assert_close(r, residual(x), rtol=0, atol=1e-13)
+    torch.testing.assert_close(J, torch.func.jacfwd(residual)(x), rtol=1e-10, atol=1e-11)

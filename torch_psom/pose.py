@@ -225,6 +225,17 @@ def rotation_vector(R: Tensor) -> Tensor:
     return scale * q[..., 1:]
 
 
+def nearest_rotation(M: Tensor) -> Tensor:
+    """The rotation nearest ``M (..., 3, 3)`` in the Frobenius norm, a reflection excluded: ``U
+    diag(1, 1, det(U V^T)) V^T`` of ``M = U S V^T`` (the polar factor where ``det M > 0``).
+    Kabsch's rotation carrying points ``a_j`` to ``b_j`` is that of ``sum_j b_j a_j^T``."""
+    U, _, Vh = torch.linalg.svd(M)
+    sign = torch.linalg.det(U @ Vh).sign()
+    D = torch.ones_like(U[..., 0])
+    D[..., 2] = sign
+    return (U * D[..., None, :]) @ Vh
+
+
 def interpolate_frames(start: Tensor, end: Tensor, t: Tensor) -> Tensor:
     """Frames between ``start`` and ``end`` ``(4, 4)`` at fractions ``t (k,)``: positions on the
     line, rotations on the shortest arc (``R_0 exp(t log(R_0^T R_1))``): ``(k, 4, 4)``."""

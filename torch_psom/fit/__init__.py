@@ -10,7 +10,7 @@ The package, one job a module:
 ==============  =================================================================================
 module          holds
 ==============  =================================================================================
-reports         ``Axis``, ``Candidate``, ``FitReport`` (frozen), ``Fitted``
+reports         ``Axis``, ``Candidate``, ``FitReport`` (frozen), ``Fitted``, ``Session``
 bases           the basis options, resolved in one place (``BasisOptions``), and the bases
 checks          the log's checks: feasibility, gaps, rank, coverage of the ranges
 coverage        how well a log determines a model over its ranges (the amplification)
@@ -31,7 +31,7 @@ from torch_psom.fit.least_squares import (
     refit,
     triangular_factor,
 )
-from torch_psom.fit.reports import Axis, Candidate, FitReport, Fitted
+from torch_psom.fit.reports import Axis, Candidate, FitReport, Fitted, Session
 from torch_psom.fit.screening import FarRow, check_outliers, farthest_of, farthest_row, screen
 from torch_psom.fit.selection import fit_psom
 
@@ -44,6 +44,7 @@ __all__ = [
     "FarRow",
     "FitReport",
     "Fitted",
+    "Session",
     "Undetermined",
     "basis_of",
     "check_outliers",

@@ -57,6 +57,40 @@ class Candidate:
 
 
 @dataclass(frozen=True)
+class Session:
+    """One session of a log (a setup: the tracker's placement, the tool's mounting) as a rigid
+    chain learned it from end frames: a movement of this session measures ``base @ F @ tool``,
+    ``F`` the end frame in the first session's frames (the chain's own).
+
+    Attributes:
+        label: the session's label (``fit(..., sessions=)``).
+        movements: its movements kept.
+        base, tool: ``(4, 4)`` frames as nested tuples, relative to the first session's (the
+            identity for the first).
+        position_mm, orientation_deg: RMS residual of the chain at its movements.
+    """
+
+    label: int
+    movements: int
+    base: tuple[tuple[float, ...], ...]
+    tool: tuple[tuple[float, ...], ...]
+    position_mm: float
+    orientation_deg: float
+
+    @property
+    def moved(self) -> tuple[float, float, float, float]:
+        """How far its base and tool are from the first session's: base mm and deg, tool mm
+        and deg."""
+        out = []
+        for frame in (self.base, self.tool):
+            R = [row[:3] for row in frame[:3]]
+            sine = math.hypot(R[2][1] - R[1][2], R[0][2] - R[2][0], R[1][0] - R[0][1]) / 2
+            angle = math.atan2(sine, (R[0][0] + R[1][1] + R[2][2] - 1) / 2)
+            out += [1000 * math.hypot(*(row[3] for row in frame[:3])), math.degrees(angle)]
+        return out[0], out[1], out[2], out[3]
+
+
+@dataclass(frozen=True)
 class FitReport:
     """How one PSOM was fitted: the basis chosen from ``candidates`` and why.
 
@@ -96,6 +130,8 @@ class FitReport:
             leaving more at its movements than a rigid chain of these joints should, a part
             whose output varies with more than its joints), kept only because the fit was
             told to (``unexplained="keep"``); its solves then come back not converged.
+        sessions: for a rigid chain fitted to a log in sessions (``fit(..., sessions=)``),
+            each session's frames and residual (:class:`Session`); empty otherwise.
     """
 
     label: str
@@ -114,6 +150,7 @@ class FitReport:
     outliers: tuple[int, ...] = ()
     outlier_residuals: tuple[float, ...] = ()
     explained: bool = True
+    sessions: tuple[Session, ...] = ()
 
     def with_outliers(self, named: Sequence[tuple[int, float]]) -> FitReport:
         """This report naming the movements a fit found far beyond the noise: ``(index,
@@ -171,7 +208,15 @@ class FitReport:
             if name in known:
                 known[name] = tuple(known[name])
         candidates = tuple(Candidate(**c) for c in data["candidates"])
-        return cls(**{**known, "candidates": candidates})
+        sessions = tuple(
+            Session(**{**s, "base": _frame(s["base"]), "tool": _frame(s["tool"])})
+            for s in data.get("sessions", [])
+        )
+        return cls(**{**known, "candidates": candidates, "sessions": sessions})
+
+
+def _frame(rows: Sequence[Sequence[float]]) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(float(v) for v in row) for row in rows)
 
 
 class Fitted(NamedTuple):

@@ -260,8 +260,17 @@ class LatentChain(nn.Module):
         :meth:`flat`."""
         raise NotImplementedError
 
-    def frames_at(self, x: Tensor, joints: Tensor, context: Tensor | None) -> Tensor:
-        """``F`` at parameters ``x (P,)``: ``(M, 4, 4)`` at ``joints (M, n)``."""
+    @property
+    def sessions(self) -> int:
+        """``S``, the sessions of the log it was fitted to (only a rigid chain learns more
+        than one)."""
+        return 1
+
+    def frames_at(
+        self, x: Tensor, joints: Tensor, context: Tensor | None, sessions: Tensor | None = None
+    ) -> Tensor:
+        """``F`` at parameters ``x (P,)``: ``(M, 4, 4)`` at ``joints (M, n)`` (as each
+        movement's session measures it, given ``sessions (M,)``: a rigid chain's)."""
         raise NotImplementedError
 
     def cut_frames(self, joints: Tensor, context: Tensor | None, cut: int) -> Tensor:
@@ -269,11 +278,16 @@ class LatentChain(nn.Module):
         raise NotImplementedError
 
     def chunks(
-        self, x: Tensor, joints: Tensor, context: Tensor | None, F: Tensor
+        self,
+        x: Tensor,
+        joints: Tensor,
+        context: Tensor | None,
+        F: Tensor,
+        sessions: Tensor | None = None,
     ) -> Iterator[tuple[Tensor, Tensor]]:
         """The weighted residual of ``F (M, 4, 4)`` and its Jacobian at parameters ``x (b,
         P)``, movements ``ROWS`` at a time: ``(b, 12 m, P)`` and ``(b, 12 m)`` (row-major: a
-        movement's 12 entries together)."""
+        movement's 12 entries together); ``sessions (M,)`` as :meth:`frames_at`."""
         raise NotImplementedError
 
     def frames(self, joints: Tensor, context: Tensor | None = None) -> Tensor:
@@ -281,16 +295,27 @@ class LatentChain(nn.Module):
         return self.frames_at(self.flat(), joints, context)
 
     def residual(
-        self, x: Tensor, joints: Tensor, context: Tensor | None, F: Tensor
+        self,
+        x: Tensor,
+        joints: Tensor,
+        context: Tensor | None,
+        F: Tensor,
+        sessions: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         """The weighted residual of ``F (M, 4, 4)`` at parameters ``x (b, P)``, compressed to
         the triangular factor of ``[J r]`` (the same cost, gradient and normal equations in
         ``P + 1`` rows, however long the log): ``(b, P + 1)`` and its Jacobian ``(b, P + 1,
         P)``."""
-        return compress(self.chunks(x, joints, context, F))
+        return compress(self.chunks(x, joints, context, F, sessions))
 
     def movements(
-        self, x: Tensor, joints: Tensor, context: Tensor | None, F: Tensor, information: Tensor
+        self,
+        x: Tensor,
+        information: Tensor,
+        joints: Tensor,
+        context: Tensor | None,
+        F: Tensor,
+        sessions: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Each movement's weighted residual ``(M, 12)`` at parameters ``x (P,)`` and its
         leverage ``(M,)`` under ``information`` (the triangular factor ``(P + 1, P + 1)`` of
@@ -303,7 +328,7 @@ class LatentChain(nn.Module):
         keep = e > GAUGE * e.max()
         whiten = V[:, keep] * e[keep].rsqrt()  # (P, rank): (J^T J)^+ = whiten whiten^T
         residuals, leverages = [], []
-        for J, r in self.chunks(x[None], joints, context, F):
+        for J, r in self.chunks(x[None], joints, context, F, sessions):
             leverages.append((J[0] @ whiten).square().sum(-1).unflatten(0, (-1, 12)).mean(-1))
             residuals.append(r[0].unflatten(0, (-1, 12)))
         return torch.cat(residuals), torch.cat(leverages)
@@ -321,17 +346,30 @@ class RigidChain(LatentChain):
     frames before and after the joint without changing ``F``: a gauge of two directions per
     revolute joint (four per prismatic one), ``4 n_R + 2 n_P + 6`` unknowns beyond it.
 
+    A log recorded in sessions (the tracker moved, the tool remounted) has a base frame ``B_s``
+    and a tool frame ``T_s`` per session (``bases``, ``tools``: ``(S, 4, 4)``, the first the
+    identity: the chain's own frames are the first session's; ``labels (S,)`` the user's names
+    of the sessions): a movement of session ``s`` measures ``B_s F T_s``; the motions of each
+    later session's base and tool (12 numbers, after the fixed frames') are parameters too, so
+    a session added later (:meth:`with_sessions`) appends its own.
+
     Args:
         links: ``(n + 1, 4, 4)`` the fixed frames.
         centre: ``(n,)`` the joint values the frames are at.
         joint_types: ``"revolute"`` or ``"prismatic"`` per joint.
         position_weight: the weight of squared metres in the fit.
         information: ``(P + 1, P + 1)`` the triangular factor of ``[J r]`` at the fit.
+        bases, tools: ``(S, 4, 4)`` each session's base and tool frames (the identity, one
+            session, if None).
+        labels: ``(S,)`` long, the sessions' labels (``0`` if None).
     """
 
     kind = "rigid"
     links: Tensor
     centre: Tensor
+    bases: Tensor
+    tools: Tensor
+    labels: Tensor
 
     def __init__(
         self,
@@ -340,12 +378,21 @@ class RigidChain(LatentChain):
         joint_types: Sequence[str],
         position_weight: float,
         information: Tensor,
+        *,
+        bases: Tensor | None = None,
+        tools: Tensor | None = None,
+        labels: Tensor | None = None,
     ) -> None:
         n = centre.shape[0]
         super().__init__([slice(i, i + 1) for i in range(n)], 0, position_weight, information)
         self.joint_types = list(joint_types)
         self.register_buffer("links", links.detach().clone())
         self.register_buffer("centre", centre.detach().clone())
+        eye = torch.eye(4, dtype=links.dtype, device=links.device)[None]
+        self.register_buffer("bases", eye.clone() if bases is None else bases.detach().clone())
+        self.register_buffer("tools", eye.clone() if tools is None else tools.detach().clone())
+        named = torch.zeros(1, dtype=torch.long) if labels is None else labels.detach().long()
+        self.register_buffer("labels", named.clone().to(links.device))
 
     @classmethod
     def from_twists(
@@ -392,15 +439,45 @@ class RigidChain(LatentChain):
         """``4 n_R + 2 n_P + 6``: a line per revolute joint, a direction per prismatic one,
         the tool frame."""
         revolute = sum(t == "revolute" for t in self.joint_types)
-        return 4 * revolute + 2 * (len(self.joint_types) - revolute) + 6
+        return 4 * revolute + 2 * (len(self.joint_types) - revolute) + 6 + 12 * (self.sessions - 1)
+
+    @property
+    def sessions(self) -> int:
+        """``S``, the sessions the log was recorded in."""
+        return self.bases.shape[0]
 
     def flat(self) -> Tensor:
-        """Zero motions of the fixed frames: ``(6 (n + 1),)``."""
-        return self.links.new_zeros(self.links.shape[0] * 6)
+        """Zero motions of the fixed frames, then of the sessions' bases and tools after the
+        first: ``(6 (n + 1) + 12 (S - 1),)``."""
+        return self.links.new_zeros(6 * self.links.shape[0] + 12 * (self.sessions - 1))
+
+    def _moved(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The fixed frames ``(n + 1, 4, 4)``, bases and tools ``(S, 4, 4)`` moved by ``x``."""
+        k = self.links.shape[0]
+        motions = x.reshape(-1, 6)  # (n + 1 + 2 (S - 1), 6): the links', then (base, tool)s
+        later = motions[k:].reshape(-1, 2, 6)
+        G = moved_links(self.links, motions[:k])
+        B = torch.cat([self.bases[:1], moved_links(self.bases[1:], later[:, 0])])
+        T = torch.cat([self.tools[:1], moved_links(self.tools[1:], later[:, 1])])
+        return G, B, T
+
+    def with_sessions(self, labels: Tensor, bases: Tensor, tools: Tensor) -> RigidChain:
+        """This chain with sessions ``labels (s,)`` added, their base and tool frames ``(s, 4,
+        4)``; its information padded with zeros for their motions (nothing known of them)."""
+        P = self.flat().shape[0]
+        information = self.information
+        if information.shape == (P + 1, P + 1):
+            added = information.new_zeros(P + 1, 12 * labels.shape[0])
+            information = torch.cat([information[:, :P], added, information[:, P:]], 1)
+        return RigidChain(
+            self.links, self.centre, self.joint_types, self.position_weight, information,
+            bases=torch.cat([self.bases, bases]), tools=torch.cat([self.tools, tools]),
+            labels=torch.cat([self.labels, labels.to(self.labels)]),
+        )  # fmt: skip
 
     def assign(self, x: Tensor, information: Tensor | None = None) -> None:
-        """Move the fixed frames by ``x (6 (n + 1),)``, in place (:func:`moved_links`)."""
-        self.links = moved_links(self.links, x.reshape(-1, 6))
+        """Move the fixed frames, bases and tools by ``x``, in place (:func:`moved_links`)."""
+        self.links, self.bases, self.tools = self._moved(x)
         if information is not None:
             self.information = information.detach().clone()
 
@@ -414,13 +491,17 @@ class RigidChain(LatentChain):
         out = [G[i] @ Z[:, i] for i in range(Z.shape[1])]
         return [*out, G[-1].expand_as(out[0])]
 
-    def frames_at(self, x: Tensor, joints: Tensor, context: Tensor | None) -> Tensor:
-        """``F (M, 4, 4)`` at parameters ``x`` and ``joints (M, n)``."""
+    def frames_at(
+        self, x: Tensor, joints: Tensor, context: Tensor | None, sessions: Tensor | None = None
+    ) -> Tensor:
+        """``F (M, 4, 4)`` at parameters ``x`` and ``joints (M, n)``: the chain's own, or with
+        ``sessions (M,)`` (each movement's session index) as each session measures it."""
+        G, B, T = self._moved(x)
         out = None
-        for L in self._links(moved_links(self.links, x.reshape(-1, 6)), joints):
+        for L in self._links(G, joints):
             out = L if out is None else out @ L
         assert out is not None
-        return out
+        return out if sessions is None else B[sessions] @ out @ T[sessions]
 
     def cut_frames(self, joints: Tensor, context: Tensor | None, cut: int) -> Tensor:
         """``G_1 Z_1 ... G_k Z_k`` at ``joints (M, n)``: the frame of link ``k = cut``."""
@@ -431,44 +512,74 @@ class RigidChain(LatentChain):
         return out
 
     def chunks(
-        self, x: Tensor, joints: Tensor, context: Tensor | None, F: Tensor
+        self,
+        x: Tensor,
+        joints: Tensor,
+        context: Tensor | None,
+        F: Tensor,
+        sessions: Tensor | None = None,
     ) -> Iterator[tuple[Tensor, Tensor]]:
-        """The weighted residual and its analytic Jacobian (see :class:`LatentChain`). With
-        ``F = A_i G_i B_i`` (``A_i``, ``B_i`` the products before and after ``G_i``), a shift
-        ``dp`` of ``G_i``'s origin moves ``F``'s translation by ``A_i^R dp``, and a rotation
-        ``w`` in its axes moves column ``c`` of ``F``'s top rows by ``-Q_i [B_c]_x J_r(w) dw``
-        (``Q_i`` the rotation of ``A_i G_i``, ``B_c`` column ``c`` of ``B_i``'s top rows,
-        ``J_r`` the right Jacobian of ``SO(3)``)."""
+        """The weighted residual and its analytic Jacobian (see :class:`LatentChain`;
+        ``sessions (M,)``: each movement's session index, as :meth:`frames_at`). With ``F =
+        A G B`` (``A``, ``B`` the products before and after a fixed frame ``G``), a shift
+        ``dp`` of ``G``'s origin moves ``F``'s translation by ``A^R dp``, and a rotation ``w``
+        in its axes moves column ``c`` of ``F``'s top rows by ``-Q [B_c]_x J_r(w) dw`` (``Q``
+        the rotation of ``A G``, ``B_c`` column ``c`` of ``B``'s top rows, ``J_r`` the right
+        Jacobian of ``SO(3)``)."""
         weights = column_weights(self.position_weight, x)
         for start in range(0, joints.shape[0], ROWS):
             rows = slice(start, start + ROWS)
-            pairs = [self._jacobian(xb.reshape(-1, 6), joints[rows], F[rows], weights)
-                     for xb in x]  # fmt: skip
+            part = None if sessions is None else sessions[rows]
+            pairs = [self._jacobian(xb, joints[rows], F[rows], weights, part) for xb in x]
             yield torch.stack([J for J, _ in pairs]), torch.stack([r for _, r in pairs])
 
     def _jacobian(
-        self, x: Tensor, joints: Tensor, F: Tensor, weights: Tensor
+        self, x: Tensor, joints: Tensor, F: Tensor, weights: Tensor, sessions: Tensor | None
     ) -> tuple[Tensor, Tensor]:
-        """``J (12 m, 6 (n + 1))`` and ``r (12 m,)`` at motions ``x (n + 1, 6)``."""
-        G = moved_links(self.links, x)
-        before, after = products(self._links(G, joints))  # (m, 4, 4) each, n + 1 of them
+        """``J (12 m, P)`` and ``r (12 m,)`` at parameters ``x (P,)``."""
+        G, B, T = self._moved(x)
+        motions = x.reshape(-1, 6)
+        k, S, m = G.shape[0], self.sessions, joints.shape[0]
+        if sessions is None and S > 1:  # the first session's movements
+            sessions = joints.new_zeros(m, dtype=torch.long)
+        chain = self._links(G, joints)  # n + 1 of (m, 4, 4)
+        ends = [] if sessions is None else [B[sessions], T[sessions]]
+        before, after = products([*ends[:1], *chain, *ends[1:]])
+        shift = 0 if sessions is None else 1  # the base before the chain
         Z = self._motions(joints)
-        eye = torch.eye(4, dtype=G.dtype, device=G.device).expand_as(before[0])
-        m = joints.shape[0]
-        blocks = []
-        for i in range(G.shape[0]):
-            A = before[i]  # (m, 4, 4)
-            B = (Z[:, i] @ after[i] if i < Z.shape[1] else eye)[:, :3, :]  # (m, 3, 4)
-            Q = A[:, :3, :3] @ G[i, :3, :3]  # (m, 3, 3)
-            # d F_top[:, c] / d w = -Q [B_c]_x J_r(w): (m, 4, 3, 3) by column c.
-            turn = -Q[:, None] @ skew(B.mT) @ so3_right_jacobian(x[i, :3])
-            shift = F.new_zeros(m, 4, 3, 3)
-            shift[:, 3] = A[:, :3, :3]
-            block = torch.cat([turn, shift], -1) * weights[:, None, None]  # (m, 4, 3, 6)
-            blocks.append(block.transpose(1, 2).reshape(m * 12, 6))  # rows: 4 a + c
-        full = before[-1] @ G[-1]
+        eye = torch.eye(4, dtype=G.dtype, device=G.device).expand(m, 4, 4)
+        columns = []
+        for i in range(k):
+            suffix = Z[:, i] @ after[i + shift] if i < Z.shape[1] else after[i + shift]
+            columns.append(_frame_block(before[i + shift], G[i], suffix, motions[i], weights))
+        if sessions is not None:  # the later sessions' (base, tool) motions
+            later = motions[k:].reshape(-1, 2, 6)[(sessions - 1).clamp_min(0)]  # (m, 2, 6)
+            blocks = [
+                _frame_block(eye, B[sessions], after[0], later[:, 0], weights),
+                _frame_block(before[-1], T[sessions], eye, later[:, 1], weights),
+            ]  # (12 m, 6) each
+            rows = torch.nn.functional.one_hot(sessions, S)[:, 1:].to(G.dtype)  # (m, S - 1)
+            spread = rows.repeat_interleave(12, 0)[:, :, None, None]  # (12 m, S - 1, 1, 1)
+            columns.append((torch.stack(blocks, 1)[:, None] * spread).flatten(1))
+        full = before[-1] @ ([*chain, *ends[1:]][-1])
         r = ((full - F)[:, :3, :] * weights).flatten()  # (12 m,)
-        return torch.cat(blocks, -1), r
+        return torch.cat(columns, -1), r
+
+
+def _frame_block(A: Tensor, G: Tensor, suffix: Tensor, motion: Tensor, weights: Tensor) -> Tensor:
+    """The Jacobian ``(12 m, 6)`` of ``F = A G suffix``'s weighted top rows by the motion
+    ``(w, dp)`` of the fixed frame ``G`` (``(4, 4)`` or ``(m, 4, 4)``; ``A``, ``suffix``: ``(m,
+    4, 4)``; ``motion``: ``(6,)`` or ``(m, 6)``, its motion so far): see
+    :meth:`RigidChain.chunks`."""
+    m = A.shape[0]
+    Q = A[:, :3, :3] @ G[..., :3, :3]  # (m, 3, 3)
+    # d F_top[:, c] / d w = -Q [B_c]_x J_r(w): (m, 4, 3, 3) by column c.
+    Jr = so3_right_jacobian(motion[..., :3])
+    turn = -Q[:, None] @ skew(suffix[:, :3, :].mT) @ (Jr[:, None] if Jr.ndim == 3 else Jr)
+    moved = A.new_zeros(m, 4, 3, 3)
+    moved[:, 3] = A[:, :3, :3]
+    block = torch.cat([turn, moved], -1) * weights[:, None, None]  # (m, 4, 3, 6)
+    return block.transpose(1, 2).reshape(m * 12, 6)  # rows: 4 a + c
 
 
 class FactorChain(LatentChain):
@@ -525,8 +636,11 @@ class FactorChain(LatentChain):
             for p, c in zip(self.psoms, self.columns, strict=True)
         ]
 
-    def frames_at(self, x: Tensor, joints: Tensor, context: Tensor | None) -> Tensor:
-        """``F (M, 4, 4)`` at coefficients ``x (P,)`` and ``joints (M, n)``."""
+    def frames_at(
+        self, x: Tensor, joints: Tensor, context: Tensor | None, sessions: Tensor | None = None
+    ) -> Tensor:
+        """``F (M, 4, 4)`` at coefficients ``x (P,)`` and ``joints (M, n)`` (no sessions)."""
+        _no_sessions(sessions)
         factors = Factors(self._designs(joints, context), column_weights(1.0, x))
         Ms = factors.matrices(factors.split(x[None]), slice(None))
         out = Ms[0]
@@ -547,8 +661,22 @@ class FactorChain(LatentChain):
         return out
 
     def chunks(
-        self, x: Tensor, joints: Tensor, context: Tensor | None, F: Tensor
+        self,
+        x: Tensor,
+        joints: Tensor,
+        context: Tensor | None,
+        F: Tensor,
+        sessions: Tensor | None = None,
     ) -> Iterator[tuple[Tensor, Tensor]]:
-        """The weighted residual and its Jacobian (see :class:`LatentChain`)."""
+        """The weighted residual and its Jacobian (see :class:`LatentChain`; no sessions)."""
+        _no_sessions(sessions)
         weights = column_weights(self.position_weight, x)
         yield from Factors(self._designs(joints, context), weights).chunks(x, F)
+
+
+def _no_sessions(sessions: Tensor | None) -> None:
+    if sessions is not None:
+        raise ValueError(
+            "sessions: a chain of factors takes none; sessions are a rigid chain's (its base "
+            "and tool frames per session)"
+        )

@@ -36,7 +36,7 @@ from torch import Tensor
 
 from torch_psom._checks import warn
 from torch_psom.basis import nodes
-from torch_psom.fit import FarRow, basis_of, farthest_row, screen, triangular_factor
+from torch_psom.fit import FarRow, Session, basis_of, farthest_row, screen, triangular_factor
 from torch_psom.ik.chain import (
     FactorChain,
     Factors,
@@ -48,8 +48,14 @@ from torch_psom.ik.chain import (
     products,
 )
 from torch_psom.ik.fitting import Options, part_axes
-from torch_psom.ik.judgement import judge_chain, rows_of
+from torch_psom.ik.judgement import Log, judge_chain
 from torch_psom.ik.relation import part_inputs
+from torch_psom.ik.sessions import (
+    joined_sessions,
+    placed_sessions,
+    session_hint,
+    session_reports,
+)
 from torch_psom.pose import invert_frames, rotation_matrix
 from torch_psom.psom import PSOM
 from torch_psom.solve import (
@@ -89,9 +95,6 @@ SLOW = 1e-4
 _RANGE_SAMPLES = 2048
 # Equations per unknown below which a log's bad rows cannot be told from the rest.
 REDUNDANCY = 2.0
-
-# The log of a chain fit: joints (M, n), context (M, p) or None, end frames (M, 4, 4).
-Log = tuple[Tensor, Tensor | None, Tensor]
 
 
 def _solve_normal(JtJ: Tensor, Jty: Tensor, ridge: float) -> Tensor:
@@ -171,6 +174,8 @@ class ChainFit:
             was kept, ``unexplained="keep"``).
         movements: the movements its information holds (the rows kept; an update's, with the
             old scaled by ``forget``).
+        sessions: each session's frames and residual at the movements last given, for a log
+            in sessions (:class:`~torch_psom.fit.Session`).
     """
 
     kind: str
@@ -187,6 +192,7 @@ class ChainFit:
     outlier_residuals: tuple[float, ...]
     explained: bool
     movements: float
+    sessions: tuple[Session, ...] = ()
 
 
 def _factor_psoms(
@@ -324,39 +330,58 @@ def fit_chain(
     options: Options,
     position_weight: float,
     step: Callable[[str], None] = lambda stage: None,
+    sessions: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[LatentChain, ChainFit]:
     """Fit ``F (M, 4, 4) = M_1 ... M_f`` at ``joints (M, n)`` (and ``context (M, p)``), a
     factor per group of joints; a rigid chain where every group is one joint of the default
     degree-1 basis without context or ridge. Returns the chain and how it was fitted.
     ``step(name)`` is called as each of its ``STAGES`` begins (a progress bar's).
 
+    A log in ``sessions`` (each movement's session index ``(M,)`` and the labels ``(S,)``,
+    :func:`~torch_psom.ik.sessions.check_sessions`) is learned by a rigid chain with a base and
+    a tool frame per session: the chain found on the largest session's movements, each other
+    session's frames placed in closed form (:func:`~torch_psom.ik.sessions.hand_eye`), then
+    all of them polished together on every movement.
+
     Raises:
         ValueError: fewer movements than the factors' unknowns need (the number needed named),
-            or a log that leaves a direction of the chain undetermined (the joints named).
+            a log that leaves a direction of the chain (or a session's frames) undetermined
+            (the joints named), sessions for a chain of factors.
     """
     M = joints.shape[0]
     psoms, labels = _factor_psoms(joints, groups, types, ranges, context, options)
     unknowns = 12 * sum(p.size for p in psoms) - 12 * (len(psoms) - 1)
-    if 12 * M < unknowns:
-        raise ValueError(
-            f"joints: learning {len(psoms)} factor(s) ({', '.join(labels)}) from the end frame "
-            f"alone needs at least {math.ceil(unknowns / 12)} movements (their {unknowns} "
-            f"unknowns beyond the gauge, 12 numbers per frame), got {M}"
-        )
-    weights = column_weights(position_weight, joints)
     rigid = (
         all(g.stop - g.start == 1 for g in groups)
         and context is None
         and options.ridge == 0.0
         and options.basis.degree_one
     )
+    if sessions is not None and not rigid:
+        raise ValueError(
+            "sessions: a log in sessions is learned by a rigid chain (a factor per joint of the "
+            "default basis, no context inputs or ridge), with a base and tool frame per session"
+        )
+    index = None if sessions is None else sessions[0]
+    seed = 0 if index is None else int(index.bincount().argmax())
+    everyone = torch.arange(M, device=joints.device)
+    own = everyone if index is None else everyone[index == seed]
+    if 12 * own.shape[0] < unknowns:
+        where = "" if index is None else " in one session (the largest)"
+        raise ValueError(
+            f"joints: learning {len(psoms)} factor(s) ({', '.join(labels)}) from the end frame "
+            f"alone needs at least {math.ceil(unknowns / 12)} movements{where} (their "
+            f"{unknowns} unknowns beyond the gauge, 12 numbers per frame), got {own.shape[0]}"
+        )
+    weights = column_weights(position_weight, joints)
     designs = [
         p.design(part_inputs(joints, g, context)) for p, g in zip(psoms, groups, strict=True)
     ]
-    # The starts are found on a spread of the log's rows (the ALS costs rows x starts x P^2);
-    # a chain of factors is then polished on every row, a rigid chain in its own form.
+    # The starts are found on a spread of the (largest session's) rows: the ALS costs rows x
+    # starts x P^2; a chain of factors is then polished on every row, a rigid chain in its own
+    # form.
     step(STAGES[0])
-    spread = _spread(M, max(START_ROWS, math.ceil(2 * unknowns / 12)), joints.device)
+    spread = own[_spread(own.shape[0], max(START_ROWS, math.ceil(2 * unknowns / 12)), own.device)]
     factors = Factors([D[spread] for D in designs], weights)
     centre = ranges.mean(-1)
     scale = float(F[:, :3, 3].std(0).norm())
@@ -392,10 +417,12 @@ def fit_chain(
     if rigid:
         twists, home = _to_rigid(psoms, centre)
         chain = RigidChain.from_twists(twists, home, centre, types, position_weight, empty)
+        if sessions is not None:
+            chain = placed_sessions(chain, joints, F, sessions[0], seed, sessions[1])
     else:
         contexts = 0 if context is None else context.shape[1]
         chain = FactorChain(psoms, groups, contexts, position_weight, empty)
-    log = (joints, context, F)
+    log = Log(joints, context, F, index)
     solved: list[LMResult] = []
 
     def polish(rows: Tensor, previous: Tensor | None) -> Tensor:
@@ -403,14 +430,14 @@ def fit_chain(
         relaxed factors' where None; a chain of factors is fitted already)."""
         if previous is None and not rigid:
             return chain.flat()
-        chosen = rows_of(rows, *log)
+        chosen = log.rows(rows)
         start = chain.flat() if previous is None else previous
         solved.append(_solve(lambda v, index: chain.residual(v, *chosen), start[None],
-                             _floor(chosen[2], weights)))  # fmt: skip
+                             _floor(chosen.F, weights)))  # fmt: skip
         return solved[-1].x[0]
 
     def information(x: Tensor, rows: Tensor) -> Tensor:
-        r, J = chain.residual(x[None], *rows_of(rows, *log))
+        r, J = chain.residual(x[None], *log.rows(rows))
         return torch.cat([J[0], r[0, :, None]], -1)
 
     step(STAGES[2])
@@ -419,19 +446,21 @@ def fit_chain(
     if solved:  # the polished chain's: its last solve is the fit it keeps
         iterations += sum(int(r.iterations[0]) for r in solved)
         status = int(solved[-1].status[0])
-    kept = rows_of(rows, *log)
+    kept = log.rows(rows)
     chain.assign(x)  # the information at the chain as fitted (a rigid chain's frames moved)
     x = chain.flat()
     held = information(x, rows)
     count = rows.shape[0]
     judged = judge_chain(
-        chain, x, held, count, *kept, sample, sample_context, types, options.unexplained
+        chain, x, held, count, kept, sample, sample_context, types, options.unexplained
     )
     chain.assign(x, held)
+    hint = session_hint(chain, x, log, [i for i, _ in named])
     return chain, ChainFit(
-        chain.kind, *judged[:3], iterations, _converged(status), *judged[3:5], chain.unknowns,
+        chain.kind, *judged[:3], iterations, _converged(status), *judged[3:4],
+        "; ".join(filter(None, [judged[4], hint])), chain.unknowns,
         (6 if rigid else 12) * count, tuple(i for i, _ in named), tuple(mm for _, mm in named),
-        judged[5], float(count),
+        judged[5], float(count), session_reports(chain, kept),
     )  # fmt: skip
 
 
@@ -446,6 +475,7 @@ def refit_chain(
     ranges: Tensor,
     context_ranges: Tensor | None,
     unexplained: str,
+    sessions: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[LatentChain, ChainFit]:
     """A copy of ``chain`` refitted to movements ``joints (M, n)``, ``F (M, 4, 4)``
     (``context (M, p)``) and its old information (the triangular factor of the old fit's
@@ -453,29 +483,34 @@ def refit_chain(
     to first order in the change), judged as a fit is over the learned ``ranges (n, 2)`` (and
     ``context_ranges (p, 2)``); the new movements that disagree with the rest far beyond the
     noise left out; ``unexplained``: what is done where the refitted chain leaves a residual no
-    rigid chain of these joints leaves (:func:`~torch_psom.ik.judgement.judge_chain`).
-    ``chain`` is not changed.
+    rigid chain of these joints leaves (:func:`~torch_psom.ik.judgement.judge_chain`);
+    ``sessions`` (the movements' indices into the labels ``(S,)``, as :func:`fit_chain`): a
+    session the chain does not know is added, its frames placed in closed form (without, the
+    movements are the first session's). ``chain`` is not changed.
 
     Raises:
         ValueError: what the old information (scaled by ``forget``) and the new movements
             leave undetermined (for ``forget=0``, the new movements alone), named; a residual
             no rigid chain leaves, with ``unexplained="refuse"``."""
+    index = None
+    if sessions is not None:
+        chain, index = joined_sessions(chain, joints, F, *sessions)
     x0 = chain.flat()
     P = x0.shape[0]
     old = chain.information
-    if old.shape != (P + 1, P + 1):
+    if old.shape[1:] != (P + 1,):
         raise ValueError(
             "update: the chain keeps no information of its fit to fold new movements into (a "
             "model saved by format version 4 holds it of the twists it had): refit it on the log"
         )
     root = forget**0.5
-    prior_J = root * old[:, :P]  # (P + 1, P): R over a zero row
+    prior_J = root * old[:, :P]  # (P + 1, P): R over a zero row (a new session's zero)
     prior_r = root * old[:, P]  # z; rho
-    log = (joints, context, F)
+    log = Log(joints, context, F, index)
 
     def residual(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
         """The old information's and the movements ``rows``' residual, compressed."""
-        r, J = chain.residual(x, *rows_of(rows, *log))
+        r, J = chain.residual(x, *log.rows(rows))
         moved = prior_r + (x - x0) @ prior_J.mT  # (b, P + 1)
         rows_J = torch.cat([prior_J.expand(x.shape[0], -1, -1), J], 1)
         factor = triangular_factor(rows_J, torch.cat([moved, r], 1)[..., None])
@@ -503,18 +538,20 @@ def refit_chain(
         if forget > 0
         else ""
     )
+    kept = log.rows(rows)
     judged = judge_chain(
-        chain, x, combined, count, *rows_of(rows, *log), sample, sample_context, types,
-        unexplained, hint,
-    )  # fmt: skip
+        chain, x, combined, count, kept, sample, sample_context, types, unexplained, hint
+    )
     updated = copy.deepcopy(chain)
     updated.assign(x, combined)
+    found = session_hint(updated, updated.flat(), log, [i for i, _ in named])
     result = solved[-1]
     iterations = sum(int(r.iterations[0]) for r in solved)  # the bad rows' refits too
     return updated, ChainFit(
-        chain.kind, *judged[:3], iterations, _converged(int(result.status[0])), *judged[3:5],
-        chain.unknowns, round((6 if chain.kind == "rigid" else 12) * count),
-        tuple(i for i, _ in named), tuple(mm for _, mm in named), judged[5], count,
+        chain.kind, *judged[:3], iterations, _converged(int(result.status[0])), judged[3],
+        "; ".join(filter(None, [judged[4], found])), chain.unknowns,
+        round((6 if chain.kind == "rigid" else 12) * count), tuple(i for i, _ in named),
+        tuple(mm for _, mm in named), judged[5], count, session_reports(updated, kept),
     )  # fmt: skip
 
 
@@ -543,8 +580,7 @@ def _screened(
         mode = "ignore"
 
     def farthest(x: Tensor, rows: Tensor) -> FarRow | None:
-        chosen = rows_of(rows, *log)
-        residuals, leverage = chain.movements(x, *chosen, information(x, rows))
+        residuals, leverage = chain.movements(x, information(x, rows), *log.rows(rows))
         # Its translation entries (3, 7, 11 of the 12), weighted as the fit weighs metres.
         return farthest_row(residuals, leverage, slice(3, None, 4), chain.position_weight**-0.5)
 

@@ -99,6 +99,7 @@ def chain_reports(
             outliers=fitted.outliers,
             outlier_residuals=fitted.outlier_residuals,
             explained=fitted.explained and report.explained,
+            sessions=fitted.sessions,
         )
         for report in reports
     ]
@@ -113,12 +114,15 @@ def fit_end_frames(
     joint_types: Sequence[str] | None,
     context: object,
     options: Mapping[str, Any],
+    sessions: tuple[Tensor, Tensor] | None = None,
 ) -> ModelParts:
     """The parts of a composite model learned from end frames ``F (M, 4, 4)`` alone: the chain
     (:func:`~torch_psom.ik.chain_fit.fit_chain`, a factor per joint, or per group of joints
     ending at the links ``groups``), then its virtual robots, split at ``split``, fitted to the
     chain's own outputs (:func:`virtual_samples`; :func:`~torch_psom.ik.fitting.fit_parts`,
-    which chooses their basis: exact for a rigid chain)."""
+    which chooses their basis: exact for a rigid chain). A log in ``sessions`` (the movements'
+    indices and the labels, :func:`~torch_psom.ik.sessions.check_sessions`): a base and tool
+    frame per session, the virtual robots the first session's."""
     n = joints.shape[1]
     types, table, fit_options, settings, values = prepare_fit(
         joints, [F], ranges, joint_types, context, options
@@ -129,7 +133,7 @@ def fit_end_frames(
     columns = [slice(a, b) for a, b in itertools.pairwise((0, *split, n))]
     with stages("fit from end frames", len(STAGES) + 1) as step:
         chain, fitted = fit_chain(
-            joints, F, factors, types, table, values, fit_options, weight, step
+            joints, F, factors, types, table, values, fit_options, weight, step, sessions
         )
         step("virtual robots")
         rows, row_context, outputs = virtual_samples(chain, split, table, spans)
@@ -167,13 +171,15 @@ def update_end_frames(
     context: Tensor | None,
     forget: float,
     ranges: Tensor | None = None,
+    sessions: tuple[Tensor, Tensor] | None = None,
 ) -> Update:
     """A model learned from end frames (its ``relation``, ``reports`` and ``chain``) after
     checked movements ``joints (M, n)``, ``F (M, 4, 4)`` (``context (M, p)``) are folded in:
     the chain refitted to the new movements and its old information, scaled by ``forget``
     (:func:`~torch_psom.ik.chain_fit.refit_chain`), then the virtual robots refitted to the
     chain in their own bases, or, with new learned ``ranges (n, 2)`` (a rigid chain holds
-    beyond the ranges it was learned over), virtual robots fitted anew over those. Nothing is
+    beyond the ranges it was learned over), virtual robots fitted anew over those; the
+    movements in ``sessions`` (as :func:`fit_end_frames`; a new one added). Nothing is
     changed.
 
     Raises:
@@ -189,7 +195,17 @@ def update_end_frames(
     learned = torch.stack([relation.lower, relation.upper], -1) if ranges is None else ranges
     kept = "keep" if not all(r.explained for r in reports) else "refuse"  # as the fit was
     updated, fitted = refit_chain(
-        chain, joints, F, context, forget, held, joint_types, learned, context_ranges, kept
+        chain,
+        joints,
+        F,
+        context,
+        forget,
+        held,
+        joint_types,
+        learned,
+        context_ranges,
+        kept,
+        sessions,
     )
     cuts = [part.columns.stop for part in relation.parts[:-1]]
     points, point_context, outputs = virtual_samples(updated, cuts, learned, context_ranges)

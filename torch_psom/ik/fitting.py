@@ -623,11 +623,14 @@ def validated(
     context: Tensor | None,
     ranges: Tensor,
     context_ranges: Tensor,
+    placed: tuple[Tensor, Tensor] | None = None,
 ) -> Validation:
     """The learned forward map of ``relation`` (``right``: a CompositeIK's) against measured
-    movements (:func:`checked_movements`, ``inside=False``): the movements inside the learned
-    ``ranges (n, 2)`` and ``context_ranges (p, 2)`` judged, the others (NaN errors) named in a
-    warning and in :attr:`~torch_psom.ik.results.Validation.outside`.
+    movements (:func:`checked_movements`, ``inside=False``; measured in the sessions whose base
+    and tool frames ``(M, 4, 4)`` are ``placed``, :func:`~torch_psom.ik.sessions.
+    session_frames`): the movements inside the learned ``ranges (n, 2)`` and ``context_ranges
+    (p, 2)`` judged, the others (NaN errors) named in a warning and in
+    :attr:`~torch_psom.ik.results.Validation.outside`.
 
     Raises:
         ValueError: no movement lies inside the learned ranges."""
@@ -651,7 +654,10 @@ def validated(
     kept = joints[rows], None if context is None else context[rows]
     position_mm = F.new_full((joints.shape[0],), math.nan)
     orientation_deg = position_mm.clone()
-    position_mm[rows], orientation_deg[rows] = frame_errors(relation.end_frames(*kept), F[rows])
+    reached = relation.end_frames(*kept)
+    if placed is not None:
+        reached = placed[0][rows] @ reached @ placed[1][rows]
+    position_mm[rows], orientation_deg[rows] = frame_errors(reached, F[rows])
     parts = []
     if F_I is not None:
         measured = part_outputs(right, F[rows], F_I[rows])

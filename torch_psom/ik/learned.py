@@ -47,9 +47,11 @@ from torch_psom.ik.fitting import (
 from torch_psom.ik.path import PathResult, solve_path
 from torch_psom.ik.relation import Relation, build
 from torch_psom.ik.results import IKResult, Validation
+from torch_psom.ik.sessions import check_sessions, session_frames
 from torch_psom.ik.settings import Settings, check_settings, default_starts
 from torch_psom.ik.updates import updated
 from torch_psom.logs import SolveLog, write_solve
+from torch_psom.pose import invert_frames
 from torch_psom.psom import PSOM
 
 
@@ -206,6 +208,13 @@ class LearnedIK(nn.Module):
         return setups.at(values)
 
     @property
+    def sessions(self) -> tuple[int, ...]:
+        """The labels of the sessions whose frames the model learned (``fit(...,
+        sessions=)``; ``(0,)`` for a rigid chain fitted without), empty for other models."""
+        labels = getattr(self.chain, "labels", None)
+        return () if labels is None else tuple(int(v) for v in labels.tolist())
+
+    @property
     def explained(self) -> bool:
         """Whether the fit's residuals are what the model can hold: False for a model kept with
         ``unexplained="keep"`` (its solves are then never ``converged``)."""
@@ -227,6 +236,7 @@ class LearnedIK(nn.Module):
         posture: Tensor | None = None,
         posture_weight: float = 1e-3,
         context: float | Tensor | None = None,
+        session: int | None = None,
         fk: Callable[[Tensor], Tensor] | None = None,
         tag: str = "solve",
         global_step: int = 0,
@@ -268,6 +278,9 @@ class LearnedIK(nn.Module):
                 never extrapolated. Targets that share a value are solved in one batch; each
                 distinct value costs its own start search's set-up (about 15 ms on a 2-core
                 CPU): round the values to the resolution that matters.
+            session: the label of the session (``fit(..., sessions=)``) whose frames the
+                targets are in (its tracker's placement, its tool); None: the first session's.
+                ``position_mm`` and ``orientation_deg`` are then in those frames too.
 
         Returns:
             :class:`~torch_psom.ik.results.IKResult`. A target out of reach gets the closest
@@ -287,6 +300,10 @@ class LearnedIK(nn.Module):
         if not (isinstance(posture_weight, (int, float)) and posture_weight > 0):
             raise ValueError(f"posture_weight: expected a positive number, got {posture_weight!r}")
         values = check_context(context, batch, self.context_ranges, ref)  # (N, p) or None
+        placed = session_frames(self.chain, session, flat.shape[0], ref)
+        given = flat
+        if placed is not None:  # into the first session's frames, the chain's own
+            flat = invert_frames(placed[0]) @ flat @ invert_frames(placed[1])
         # A redundant arm's solutions come in families: from initial, seek its nearest. A
         # 6-joint arm's are isolated: the solver's steps (damped least squares) keep to the one
         # whose basin holds the start, so no regulariser is needed.
@@ -295,6 +312,9 @@ class LearnedIK(nn.Module):
         log = SolveLog() if writer is not None and trace else None
         weighted = None if prefer is None else (prefer, float(posture_weight))
         out = self._solve_flat(flat, values, log, begin, weighted)
+        if placed is not None:
+            reached = self.relation.end_frames(out.joints, values)
+            out = out.measured(placed[0] @ reached @ placed[1], given)
         if not self.explained:
             out = out.unfit()
         if writer is not None:
@@ -432,6 +452,7 @@ class LearnedIK(nn.Module):
         mid_poses: Tensor | None = None,
         *,
         context: float | Tensor | None = None,
+        sessions: object = None,
     ) -> Validation:
         """How far the learned model is from the arm, on held-out movements: any joint values
         inside the learned ranges (hold out some of a log, or move the arm to random poses).
@@ -446,6 +467,8 @@ class LearnedIK(nn.Module):
                 judge each virtual robot against its measured output.
             context: the context inputs of each movement (as :meth:`solve` takes them), for a
                 model learned with them.
+            sessions: the session of each movement (``(M,)`` labels, or one for all, as
+                ``fit(..., sessions=)`` named them): the model's frames measured in it.
 
         Returns:
             :class:`~torch_psom.ik.results.Validation`: per movement ``position_mm (M,)`` and
@@ -454,8 +477,9 @@ class LearnedIK(nn.Module):
             ``outside`` and a warning.
         """
         movements = self._movements(joints, end_poses, mid_poses, context, inside=False)
+        placed = session_frames(self.chain, sessions, movements[0].shape[0], movements[1])
         ranges = (self.joint_ranges, self.context_ranges)
-        return validated(self.relation, self.right, *movements, *ranges)
+        return validated(self.relation, self.right, *movements, *ranges, placed)
 
     # ------------------------------------------------------------------ online updates
     def update(
@@ -467,6 +491,7 @@ class LearnedIK(nn.Module):
         context: float | Tensor | None = None,
         forget: float = 1.0,
         ranges: Tensor | Sequence[Sequence[float]] | None = None,
+        sessions: object = None,
     ) -> Self:
         """Fold new movements into the fitted model, in place (recursive least squares).
 
@@ -487,6 +512,9 @@ class LearnedIK(nn.Module):
             forget: in ``[0, 1]``.
             ranges: ``(n, 2)`` new learned ranges (the movements inside them), for a rigid
                 chain learned from end frames, which holds beyond them: new virtual robots.
+            sessions: ``(M,)`` the movements' session labels, for a rigid chain learned from
+                end frames (as ``fit`` takes them; a new label adds a session, its frames
+                learned); None: the first session's.
 
         Raises:
             ValueError: a model without factors (more than :data:`~torch_psom.fit.MAX_FACTOR`
@@ -504,6 +532,7 @@ class LearnedIK(nn.Module):
             position_weight=self.position_weight, right=self.right,
             joint_types=self.joint_types, joints=joints, F=F, F_I=F_I, context=values,
             forget=float(forget), ranges=table,
+            sessions=None if sessions is None else check_sessions(sessions, len(F), F.device),
         )  # fmt: skip
         self._take(update)
         return self
@@ -571,7 +600,7 @@ class LearnedIK(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args)
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the model to ``path`` (:mod:`torch_psom.io`, format version 4): per PSOM its
+        """Write the model to ``path`` (:mod:`torch_psom.io`, format version 5): per PSOM its
         bases, reference vectors, fit report and factor, and the joint types, the number of
         context inputs, the settings and the chain of a model learned from the end frame
         alone, as plain tensors and numbers that
@@ -582,7 +611,7 @@ class LearnedIK(nn.Module):
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> Self:
-        """A model written by :meth:`save` (format version 1 to 4), onto ``map_location``;
+        """A model written by :meth:`save` (format version 1 to 5), onto ``map_location``;
         its solutions are bit-identical to the saved model's.
 
         Raises:

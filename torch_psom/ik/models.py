@@ -18,6 +18,7 @@ from torch_psom.ik.end_frames import fit_end_frames
 from torch_psom.ik.fitting import FitAndSettings, check_measurements, fit_model, in_fit_dtype
 from torch_psom.ik.learned import LearnedIK
 from torch_psom.ik.relation import virtual_outputs
+from torch_psom.ik.sessions import check_sessions
 from torch_psom.ik.settings import Settings
 from torch_psom.pose import POSE_DIM
 from torch_psom.psom import PSOM
@@ -202,6 +203,7 @@ class CompositeIK(LearnedIK):
         ranges: Tensor | Sequence[Sequence[float]] | None = None,
         joint_types: Sequence[str] | None = None,
         context: Tensor | None = None,
+        sessions: Tensor | Sequence[int] | None = None,
         **options: Unpack[FitAndSettings],
     ) -> CompositeIK:
         """Learn every virtual robot from movements of the real arm: any set of them (a paired
@@ -242,6 +244,13 @@ class CompositeIK(LearnedIK):
                 values' spans (:attr:`context_ranges`); :meth:`solve`, :meth:`validate` and
                 :meth:`update` then take the values of each target or movement. Without
                 ``F_I`` every factor gets them (degree 1 unless ``context_degree=``).
+            sessions: ``(M,)`` an integer label per movement, for a log recorded in sessions
+                (the tracker moved, the tool remounted between them), learned from ``F``
+                alone by a rigid chain: one chain, a base and a tool frame per session
+                (:attr:`fit_reports` give each session's, relative to the first: the lowest
+                label), the virtual robots in the first session's frames; :meth:`solve`
+                (``session=``), :meth:`validate` and :meth:`update` (``sessions=``) take the
+                labels.
             options: the basis and the solve settings
                 (:class:`~torch_psom.ik.settings.Settings`). The basis:
                 ``basis=None`` (default) chooses per virtual robot by leave-one-out error among
@@ -265,6 +274,10 @@ class CompositeIK(LearnedIK):
             joints, frames = check_measurements(joints, {"end_poses": end_poses})
             dtype, n = joints.dtype, joints.shape[1]
             joints, frames, context = in_fit_dtype(joints, frames, context)
+            labelled = (
+                None if sessions is None
+                else check_sessions(sessions, joints.shape[0], joints.device)
+            )  # fmt: skip
             grouped = None if groups is None else check_cuts(None, groups, n, name="groups")
             split = (
                 check_cuts(k, cuts, n) if k is not None or cuts is not None
@@ -276,13 +289,15 @@ class CompositeIK(LearnedIK):
                     f"factor ends; got {split}"
                 )
             parts = fit_end_frames(
-                joints, frames["end_poses"], split, grouped, ranges, joint_types, context, options
-            )
+                joints, frames["end_poses"], split, grouped, ranges, joint_types, context, options,
+                labelled,
+            )  # fmt: skip
             return cls.from_parts(parts).to(dtype)
-        if groups is not None:
+        if groups is not None or sessions is not None:
             raise ValueError(
-                "groups: only for a fit from the end frame alone (the factors of its chain); "
-                "with F_I each virtual robot is fitted to its measured output"
+                f"{'groups' if sessions is None else 'sessions'}: only for a fit from the end "
+                "frame alone (its chain's factors, a rigid chain's frames per session); with "
+                "F_I each virtual robot is fitted to its measured output"
             )
         joints, frames = check_measurements(
             joints, {"end_poses": end_poses, "mid_poses": mid_poses}

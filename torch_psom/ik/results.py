@@ -12,6 +12,7 @@ from torch import Tensor
 
 from torch_psom._batch import unflatten_batch
 from torch_psom.ik.stats import Errors, Stats
+from torch_psom.pose import frame_errors
 
 
 class IKStatus(IntEnum):
@@ -67,6 +68,12 @@ class IKResult:
     tolerance: Tensor
     iterations: Tensor
     restarted: Tensor
+
+    def measured(self, reached: Tensor, targets: Tensor) -> IKResult:
+        """This result with its errors those of ``reached (..., 4, 4)`` (the model's end frame
+        at :attr:`joints` as another frame measures it: a session's) against ``targets``."""
+        position_mm, orientation_deg = frame_errors(reached, targets)
+        return dataclasses.replace(self, position_mm=position_mm, orientation_deg=orientation_deg)
 
     def unfit(self) -> IKResult:
         """This result from a model whose fit says it is not the arm: the targets it reaches

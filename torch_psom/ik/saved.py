@@ -5,13 +5,14 @@ Version 5 holds per PSOM its bases' configurations (:meth:`~torch_psom.basis.Bas
 its reference vectors and its least-squares factor, the model's state
 (:meth:`~torch_psom.ik.learned.LearnedIK.get_extra_state`: settings, joint types, the number
 of context inputs, fit reports), and the chain of a model learned from the end frame alone
-(:class:`~torch_psom.ik.chain.LatentChain`: its kind and extra state, its buffers, a factor
-chain's PSOMs), or None. Version 4 held a rigid chain as twists and a home frame: it loads as
-the chain of unit axes nearest it (:meth:`~torch_psom.ik.chain.RigidChain.from_twists`), its
-virtual robots (what a solve reads) as saved, without the information an update folds into
-(that was of the twists). Version 3 is version 4 without a chain; version 2 is version 3
-without context inputs; version 1 held per PSOM its Lagrange nodes, reference vectors (pose,
-then the joints) and ``local``, and the settings.
+(:class:`~torch_psom.ik.chain.LatentChain`: its kind and extra state, its buffers, a rigid
+chain's sessions among them, a factor chain's PSOMs), or None. Version 4 held a rigid chain
+as twists and a home frame: it loads as the chain of unit axes nearest it
+(:meth:`~torch_psom.ik.chain.RigidChain.from_twists`), its virtual robots (what a solve
+reads) as saved, without the information an update folds into (that was of the twists).
+Version 3 is version 4 without a chain; version 2 is version 3 without context inputs;
+version 1 held per PSOM its Lagrange nodes, reference vectors (pose, then the joints) and
+``local``, and the settings.
 """
 
 from __future__ import annotations
@@ -72,8 +73,9 @@ def _chain_of(body: dict[str, Any], joint_types: Sequence[str]) -> LatentChain:
         factors = [_psom_of(f) for f in body["factors"]]
         return FactorChain(factors, columns, int(body["contexts"]), weight, body["information"])
     if "links" in body:
+        sessions = {k: body[k] for k in ("bases", "tools", "labels") if k in body}
         return RigidChain(body["links"], body["centre"], body["joint_types"], weight,
-                          body["information"])  # fmt: skip
+                          body["information"], **sessions)  # fmt: skip
     # Version 4: twists and a home frame; their information is of the twists.
     none = body["home"].new_zeros(0, 0)
     return RigidChain.from_twists(body["twists"], body["home"], body["centre"], joint_types,

@@ -41,17 +41,20 @@ def updated(
     context: Tensor | None,
     forget: float,
     ranges: Tensor | None = None,
+    sessions: tuple[Tensor, Tensor] | None = None,
 ) -> Update:
     """The state of a model (its PSOMs, factors, reports and chain; ``contexts`` context inputs,
     its ``position_weight``, ``right``: a CompositeIK's relation) after checked movements
     ``joints (M, n)``, ``F (M, 4, 4)``, ``F_I (M, c, 4, 4)`` (or None) and ``context (M, p)``
     are folded in with ``forget`` (and, for a rigid chain, the model given new learned
-    ``ranges (n, 2)``), in the model's dtype. Nothing is changed.
+    ``ranges (n, 2)``; the movements' ``sessions``, as
+    :func:`~torch_psom.ik.end_frames.update_end_frames` takes them), in the model's dtype.
+    Nothing is changed.
 
     Raises:
         ValueError: the movements (with what ``forget`` leaves of the old information) do not
-            determine the model, or it keeps no factor to fold into; new ranges for a model
-            whose parts hold only where they were learned."""
+            determine the model, or it keeps no factor to fold into; new ranges or sessions
+            for a model whose parts hold only where they were learned."""
     dtype = psoms[0].weights.dtype
 
     def wide(t: Tensor | None) -> Tensor | None:
@@ -68,12 +71,13 @@ def updated(
         spans = torch.stack(psoms[0].bounds(), -1)[psoms[0].dim - contexts :] if contexts else None
         update = update_end_frames(
             relation, reports, chain, joint_types, spans, joints, F, context, forget,
-            wide(ranges),
+            wide(ranges), sessions,
         )  # fmt: skip
-    elif ranges is not None:
+    elif ranges is not None or sessions is not None:
         raise ValueError(
-            "ranges: a model learned with F_I holds only over the ranges it was learned over; "
-            "fit it again on a log over the new ranges"
+            f"{'ranges' if sessions is None else 'sessions'}: a model learned with F_I holds "
+            "only over the ranges and in the frames it was learned in; fit it again on a log "
+            "over the new ranges (sessions are a rigid chain's, learned from end frames alone)"
         )
     else:
         update = update_parts(
