@@ -15,7 +15,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "torch_psom"
 # Shared numerics: both sides may use them.
-SHARED = {"_batch", "_checks", "distance", "pose", "solve"}
+SHARED = {"_batch", "_checks", "distance", "pose", "solve", "tracker"}
 # The learner: learns from measurements alone.
 LEARNER = {
     "basis", "grid", "io", "logs", "pairs", "psom",

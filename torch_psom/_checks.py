@@ -172,6 +172,9 @@ def check_positive_int(name: str, value: object, minimum: int = 1) -> int:
 
 # Frames from sensors or FK are orthonormal to rounding; this much deviation is refused.
 FRAME_TOLERANCE = 1e-6
+# How far a frame read back from a file of few decimals (6: entries off by up to 5e-7) may be
+# from a rotation and still be one rounded (torch_psom.tracker.orthonormalised makes it exact).
+ROUNDED_TOLERANCE = 1e-4
 
 
 class FrameFaults(NamedTuple):
@@ -220,10 +223,16 @@ def check_frames(name: str, T: object, count: int | None = None) -> Tensor:
                 f"{name}: expected bottom rows [0, 0, 0, 1], got {T[i, 3].tolist()} in frame {i}"
             )
         i = int(torch.nonzero(faults.rotation)[0, 0])
+        off = max(float(faults.defect[i]), abs(float(faults.det[i]) - 1))
+        hint = (
+            " (a frame rounded in a file: make it exact with torch_psom.tracker.orthonormalised)"
+            if off <= ROUNDED_TOLERANCE
+            else ""
+        )
         raise ValueError(
             f"{name}: expected rotations (R^T R = I, det R = 1 within {FRAME_TOLERANCE:g}), "
             f"got |R^T R - I| = {faults.defect[i].item():.3g} and det R = "
-            f"{faults.det[i].item():.6g} in frame {i}"
+            f"{faults.det[i].item():.6g} in frame {i}{hint}"
         )
     return T
 
