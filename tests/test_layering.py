@@ -15,7 +15,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "torch_psom"
 # Shared numerics: both sides may use them.
-SHARED = {"_batch", "_checks", "distance", "pose", "solve", "tracker"}
+SHARED = {"_batch", "_checks", "axes", "distance", "pose", "solve", "tracker"}
 # The learner: learns from measurements alone.
 LEARNER = {
     "basis", "grid", "io", "logs", "pairs", "psom",
@@ -29,7 +29,7 @@ LEARNER = {
 # Movement plans: torch and the learner's node layouts and grids only.
 PLAN = {"plan"}
 # The robot side: simulates sensors, calibrates, judges and draws.
-ROBOT = {"calibration", "flexible", "robot", "robots", "virtual"}
+ROBOT = {"calibration", "dh", "flexible", "robot", "robots", "virtual"}
 # What joins both sides: the evaluation protocol, its figures, the lazy re-exports.
 JOIN = {"experiments", "figures", "__init__"}
 ALLOWED = {

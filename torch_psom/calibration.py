@@ -38,6 +38,7 @@ import torch
 from torch import Tensor
 
 from torch_psom._checks import check_frames, check_like, warn
+from torch_psom.axes import common_normal
 from torch_psom.pose import (
     POSITION_WEIGHT,
     frame_errors,
@@ -224,14 +225,12 @@ def _written_in_dh(table: DHTable, tilts: Tensor, tilted: Sequence[int]) -> DHTa
         T = _tilt(links[i], beta, table.convention)  # (4, 4)
         u, p, x_old = T[:3, 2], T[:3, 3], T[:3, 0]
         c = u[2]
-        normal = torch.linalg.cross(e_z, u)  # |normal| = sin(tilt)
+        # The common normal of the z axis (through the origin) and the line p + t u, from
+        # height * e_z to p + t u; |normal| = sin(tilt).
+        height, t, normal = common_normal(torch.zeros_like(p), e_z, p, u)
         sin = normal.norm()
         if float(sin) < tiny:
             continue
-        # The common normal of the z axis (through the origin) and the line p + t u, from
-        # height * e_z to p + t u.
-        t = (c * p[2] - p @ u) / sin.square()
-        height = p[2] + c * t
         # Of the normal's two directions, the one nearer the x axis it replaces.
         toward = x_old if standard else e_x
         x = normal / sin * torch.where(normal @ toward < 0, -1.0, 1.0)

@@ -154,6 +154,9 @@ class Robot:
         name: a label for printing and figures.
         dh: the DH table the chain was built from (:meth:`from_dh` sets it), or None.
 
+    Besides these: ``joint_names`` and ``joint_types`` (``n`` each), ``root_link`` and
+    ``end_link`` (the chain's first and last frames).
+
     A revolute range may be wider than one turn, as real wrists' are (a Yaskawa GP8's T axis
     turns +/-360 deg): the pose repeats every turn, and the solutions a turn apart are all the
     arm's.
@@ -183,9 +186,13 @@ class Robot:
             )
         for link in self.link_names:
             self._frame_index(link)
-        self.joint_types = [
-            f.joint.joint_type for f in chain._serial_frames if f.joint.joint_type != "fixed"
-        ]
+        moving = [f for f in chain._serial_frames if f.joint.joint_type != "fixed"]
+        self.joint_types = [f.joint.joint_type for f in moving]
+        self.joint_names = [str(f.joint.name) for f in moving]
+        self.root_link = chain._serial_frames[0].name
+        # The frames the joints move (their origins on the axes) and the axes in them.
+        self._moving_frames = [f.name for f in moving]
+        self._axes = torch.stack([f.joint.axis for f in moving]).to(chain.dtype)  # (n, 3)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -301,16 +308,38 @@ class Robot:
                 f"pip install xacro, then xacro {Path(path).name} > {urdf} (with the macro's "
                 "arguments name:=value), and load the .urdf"
             )
+        return cls.from_urdf_text(
+            data, end_link, root_link, joint_ranges, name=Path(path).stem, dtype=dtype,
+            device=device, source=str(path),
+        )  # fmt: skip
+
+    @classmethod
+    def from_urdf_text(
+        cls,
+        text: str | bytes,
+        end_link: str,
+        root_link: str = "",
+        joint_ranges: Sequence[Sequence[float]] | Tensor | None = None,
+        *,
+        name: str = "urdf_robot",
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str = "cpu",
+        source: str = "the URDF",
+    ) -> Robot:
+        """:meth:`from_urdf` of a URDF's text (a learned arm's:
+        :func:`torch_psom.export.learned_robot`);
+        ``source`` names it in messages."""
+        data = text.encode() if isinstance(text, str) else text
         with _quiet_urdf_parser():
             tree = pk.build_chain_from_urdf(data)
         links = tree.get_frame_names(exclude_fixed=False)
-        for name, link in (("end_link", end_link), ("root_link", root_link)):
+        for label, link in (("end_link", end_link), ("root_link", root_link)):
             if link and link not in links:
                 raise ValueError(
-                    f"{name}: {path} has no link {link!r}; its links: {', '.join(links)}"
+                    f"{label}: {source} has no link {link!r}; its links: {', '.join(links)}"
                 )
         chain = pk.SerialChain(tree, end_link, root_link)
-        return cls._from_parsed(chain, joint_ranges, Path(path).stem, dtype, device, data)
+        return cls._from_parsed(chain, joint_ranges, name, dtype, device, data)
 
     @classmethod
     def from_mjcf(
@@ -418,6 +447,17 @@ class Robot:
         index = self._frame_index(self.end_link if link is None else link)
         T_world_frames = self.chain.forward_kinematics_tensor(flat)  # (frames, N, 4, 4)
         return unflatten_batch(T_world_frames[index], batch)
+
+    def joint_axes(self, joints: Tensor) -> tuple[Tensor, Tensor]:
+        """Each joint's axis in the base frame at ``joints: (..., n)``: a point on it ``(...,
+        n, 3)`` (the origin of the frame the joint moves) and its unit direction ``(..., n,
+        3)``, the sense in which the joint's value turns (right-handed) or slides."""
+        flat, batch = flatten_batch(self.check_joints(joints), 1)
+        T_world_frames = self.chain.forward_kinematics_tensor(flat)  # (frames, N, 4, 4)
+        T = T_world_frames[[self._frame_index(f) for f in self._moving_frames]].transpose(0, 1)
+        axes = self._axes.to(device=T.device)
+        directions = (T[..., :3, :3] @ axes[..., None])[..., 0]  # (N, n, 3)
+        return unflatten_batch(T[..., :3, 3], batch), unflatten_batch(directions, batch)
 
     def frames(self, joints: Tensor) -> dict[str, Tensor]:
         """All frames of the chain at ``joints: (..., n)``: name -> ``(..., 4, 4)``."""
