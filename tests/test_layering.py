@@ -21,17 +21,17 @@ LEARNER = {
     "basis", "grid", "io", "logs", "pairs", "psom",
     "fit", "fit.bases", "fit.checks", "fit.coverage", "fit.least_squares", "fit.precision",
     "fit.reports", "fit.screening", "fit.selection",
-    "ik", "ik.chain", "ik.chain_fit", "ik.compiled", "ik.context", "ik.criteria", "ik.driver",
-    "ik.end_frames", "ik.fitting", "ik.judgement", "ik.learned", "ik.models", "ik.path",
-    "ik.relation", "ik.results", "ik.saved", "ik.settings", "ik.starts", "ik.stats",
-    "ik.updates",
+    "ik", "ik.chain", "ik.chain_fit", "ik.changes", "ik.compiled", "ik.context", "ik.criteria",
+    "ik.driver", "ik.end_frames", "ik.fitting", "ik.judgement", "ik.learned", "ik.models",
+    "ik.path", "ik.relation", "ik.results", "ik.saved", "ik.settings", "ik.starts", "ik.stats",
+    "ik.updates", "ik.urdf",
 }  # fmt: skip
 # Movement plans: torch and the learner's node layouts and grids only.
 PLAN = {"plan"}
 # The robot side: simulates sensors, calibrates, judges and draws.
 ROBOT = {"calibration", "dh", "flexible", "robot", "robots", "virtual"}
 # What joins both sides: the evaluation protocol, its figures, the lazy re-exports.
-JOIN = {"experiments", "figures", "__init__"}
+JOIN = {"experiments", "export", "figures", "__init__"}
 ALLOWED = {
     "shared": SHARED,
     "learner": LEARNER | SHARED,

@@ -36,6 +36,7 @@ _LAZY = {
     "robots": ("torch_psom.robots", None),
     "figures": ("torch_psom.figures", None),
     "experiments": ("torch_psom.experiments", None),
+    "learned_robot": ("torch_psom.export", "learned_robot"),
 }
 
 
@@ -64,6 +65,7 @@ __all__ = [
     "figures",
     "frame_to_vector",
     "lagrange",
+    "learned_robot",
     "levenberg_marquardt",
     "nodes",
     "orientation_error_deg",

@@ -36,6 +36,8 @@ end_frames    a model learned from the end frame alone: its chain, then its virt
 chain_fit     the chain's fit to end frames, and its refit by an update (tensors in, chain out)
 judgement     what a log of end frames determines of a chain
 chain         the chain such a model learns (rigid, or factor PSOMs)
+urdf          the rigid chain written as a URDF (plain XML), refused where there is none
+changes       the chain against a nominal model: its base, tool and reading; what changed
 saved         the saved form of a model, older versions migrated
 settings      the solve settings and their defaults
 results       ``IKStatus``, ``IKResult``, ``Validation``
@@ -43,6 +45,7 @@ stats         error statistics
 ============  ===================================================================================
 """
 
+from torch_psom.ik.changes import Changes, Placement, Reading, place, register, what_changed
 from torch_psom.ik.learned import LearnedIK
 from torch_psom.ik.models import ClassicIK, CompositeIK
 from torch_psom.ik.results import IKResult, IKStatus, Validation
@@ -50,13 +53,19 @@ from torch_psom.ik.settings import Settings
 from torch_psom.ik.stats import Errors, Stats
 
 __all__ = [
+    "Changes",
     "ClassicIK",
     "CompositeIK",
     "Errors",
     "IKResult",
     "IKStatus",
     "LearnedIK",
+    "Placement",
+    "Reading",
     "Settings",
     "Stats",
     "Validation",
+    "place",
+    "register",
+    "what_changed",
 ]

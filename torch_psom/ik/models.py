@@ -5,7 +5,9 @@ movements."""
 from __future__ import annotations
 
 import itertools
+import os
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from torch import Tensor
@@ -19,6 +21,13 @@ from torch_psom.ik.fitting import FitAndSettings, check_measurements, fit_model,
 from torch_psom.ik.learned import LearnedIK
 from torch_psom.ik.relation import virtual_outputs
 from torch_psom.ik.settings import Settings
+from torch_psom.ik.urdf import (
+    URDFOptions,
+    joint_origins,
+    placed_origins,
+    rigid_chain,
+    urdf_text,
+)
 from torch_psom.pose import POSE_DIM
 from torch_psom.psom import PSOM
 
@@ -188,6 +197,49 @@ class CompositeIK(LearnedIK):
     def fit_reports(self) -> list[FitReport]:
         """How each PSOM was fitted: the basis chosen and the leave-one-out errors."""
         return list(self.reports)
+
+    def urdf(
+        self,
+        *,
+        base: Tensor | None = None,
+        tool: Tensor | None = None,
+        joint_names: Sequence[str] | None = None,
+        link_names: Sequence[str] | None = None,
+        root_link: str | None = None,
+        name: str = "learned_arm",
+    ) -> str:
+        """The learned rigid chain as a URDF (:mod:`torch_psom.ik.urdf`): the arm the model
+        learned from end frames, for other tools. In the tracker's frame (root link
+        ``"tracker"``), the probe its tool (link ``"tool"``), unless told otherwise.
+
+        Args:
+            base: ``(4, 4)`` the robot's base in the tracker's frame
+                (:class:`~torch_psom.ik.changes.Placement`): the URDF is then in the base frame
+                (root link ``"base"``).
+            tool: ``(4, 4)`` another tool (a gripper's TCP) in the frame of the probe.
+            joint_names: ``n`` names (a nominal robot's, :attr:`Robot.joint_names
+                <torch_psom.robot.Robot.joint_names>`); ``joint_1 ... joint_n`` if None.
+            link_names: the ``n`` links the joints move; ``link_1 ... link_n`` if None.
+            root_link: the root link's name, if not ``"tracker"`` / ``"base"``.
+            name: the robot's name.
+
+        Raises:
+            ValueError: a model with no rigid chain (learned with ``F_I``, or a chain of
+                factors), saying what to fit instead; bad frames or names.
+        """
+        chain = rigid_chain(self)
+        return urdf_text(
+            placed_origins(joint_origins(chain), base, tool), self.joint_ranges,
+            chain.joint_types, joint_names=joint_names, link_names=link_names,
+            root_link=root_link or ("tracker" if base is None else "base"), name=name,
+        )  # fmt: skip
+
+    def to_urdf(self, path: str | os.PathLike[str], **options: Unpack[URDFOptions]) -> Path:
+        """Write :meth:`urdf` (same ``options``) to ``path``; returns the path."""
+        text = self.urdf(**options)
+        path = Path(path)
+        path.write_text(text)
+        return path
 
     @classmethod
     def fit(
