@@ -8,7 +8,8 @@ own FK. A surface task is a curved 2-D patch in joint space (the joints a tool's
 surface runs through). Then, on the same logs, the fit from the end frame beside geometric
 calibration from the nominal model (``calibration.calibrate``, then pytorch-kinematics'
 ``PseudoInverseIK`` on the calibrated arm) and the fit with ``F_I`` measured, and the fewest
-random movements each needs for 1e-3 mm.
+random movements each needs for 1e-3 mm (with the end-frame fit started from the nominal
+model, ``nominal=``) and how long that fit took.
 
     python scripts/end_frames.py [--quick]
 
@@ -186,32 +187,45 @@ def _pseudo_inverse(model: Robot, targets: torch.Tensor) -> tuple[torch.Tensor, 
 
 def fewest(quick: bool) -> list[str]:
     """The fewest random movements of the perturbed PUMA (noise-free) whose model is within
-    1e-3 mm (mean, 300 random joints) for each method."""
+    1e-3 mm (mean, 300 random joints) for each method, and how long its fit took (a warm
+    process; one run)."""
     puma = robots.load("puma560")
     arm = puma.perturbed(seed=1)
     split = VirtualSplit(arm, 3)
-    counts = (8, 13, 20, 30, 40, 60) if quick else (6, 8, 10, 13, 16, 20, 25, 30, 40, 50, 60, 80)
+    counts = (
+        (4, 6, 8, 13, 20, 30, 40, 60) if quick
+        else (3, 4, 5, 6, 8, 10, 13, 16, 20, 25, 30, 40, 50, 60, 80)
+    )  # fmt: skip
     methods: dict[str, Callable[[torch.Tensor, torch.Tensor, torch.Tensor], Callable]] = {
         "calibration from the nominal model": lambda j, F, F_I: calibrate(puma, j, F).robot.fk,
+        "end-frame fit from the nominal model (`nominal=`)": lambda j, F, F_I: (
+            CompositeIK.fit(j, F, nominal=puma).forward_frames
+        ),
         "end-frame fit": lambda j, F, F_I: fit(arm, j, F)[0].forward_frames,
         "fit with F_I": lambda j, F, F_I: (
             CompositeIK.fit(j, F, F_I, 3, ranges=arm.joint_ranges).forward_frames
         ),
     }
-    lines = ["| method | fewest movements for 1e-3 mm | error there (mm) |", "|:---|---:|---:|"]
+    lines = [
+        "| method | fewest movements for 1e-3 mm | error there (mm) | fit time there (s) |",
+        "|:---|---:|---:|---:|",
+    ]
     for name, build in methods.items():
-        found = "more than " + str(counts[-1]), math.nan
+        found = "more than " + str(counts[-1]), math.nan, math.nan
         for M in counts:
             joints = arm.random_joints(M, torch.Generator().manual_seed(6))
             F, F_I = split.measure(joints)
+            start = time.perf_counter()
             try:
-                error = model_error(arm, build(joints, F, F_I), 300)
+                fk = build(joints, F, F_I)
             except ValueError:  # too few movements for it
                 continue
+            seconds = time.perf_counter() - start
+            error = model_error(arm, fk, 300)
             if error <= 1e-3:
-                found = str(M), error
+                found = str(M), error, seconds
                 break
-        lines.append(f"| {name} | {found[0]} | {found[1]:.3g} |")
+        lines.append(f"| {name} | {found[0]} | {found[1]:.3g} | {found[2]:.2f} |")
     return lines
 
 

@@ -23,8 +23,8 @@ LEARNER = {
     "fit.reports", "fit.screening", "fit.selection",
     "ik", "ik.chain", "ik.chain_fit", "ik.changes", "ik.compiled", "ik.context", "ik.criteria",
     "ik.driver", "ik.end_frames", "ik.fitting", "ik.judgement", "ik.learned", "ik.models",
-    "ik.path", "ik.relation", "ik.results", "ik.saved", "ik.sessions", "ik.settings", "ik.starts",
-    "ik.stats", "ik.updates", "ik.urdf",
+    "ik.nominal", "ik.path", "ik.relation", "ik.results", "ik.saved", "ik.sessions",
+    "ik.settings", "ik.starts", "ik.stats", "ik.updates", "ik.urdf",
 }  # fmt: skip
 # Movement plans: torch and the learner's node layouts and grids only.
 PLAN = {"plan"}

@@ -132,6 +132,9 @@ class FitReport:
             told to (``unexplained="keep"``); its solves then come back not converged.
         sessions: for a rigid chain fitted to a log in sessions (``fit(..., sessions=)``),
             each session's frames and residual (:class:`Session`); empty otherwise.
+        changes: for a rigid chain fitted from a nominal model (``fit(..., nominal=)``), what
+            changed against it, as a table (:meth:`Changes.table
+            <torch_psom.ik.changes.Changes.table>`); empty otherwise.
     """
 
     label: str
@@ -151,6 +154,7 @@ class FitReport:
     outlier_residuals: tuple[float, ...] = ()
     explained: bool = True
     sessions: tuple[Session, ...] = ()
+    changes: str = ""
 
     def with_outliers(self, named: Sequence[tuple[int, float]]) -> FitReport:
         """This report naming the movements a fit found far beyond the noise: ``(index,

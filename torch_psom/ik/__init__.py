@@ -37,7 +37,8 @@ chain_fit     the chain's fit to end frames, and its refit by an update (tensors
 judgement     what a log of end frames determines of a chain
 chain         the chain such a model learns (rigid, or factor PSOMs)
 urdf          the rigid chain written as a URDF (plain XML), refused where there is none
-changes       the chain against a nominal model: its base, tool and reading; what changed
+nominal       a nominal model registered on a log (base, tool, reading); a fit's start from it
+changes       the chain against a nominal model: what changed, joint by joint
 saved         the saved form of a model, older versions migrated
 settings      the solve settings and their defaults
 results       ``IKStatus``, ``IKResult``, ``Validation``
@@ -45,9 +46,10 @@ stats         error statistics
 ============  ===================================================================================
 """
 
-from torch_psom.ik.changes import Changes, Placement, Reading, place, register, what_changed
+from torch_psom.ik.changes import Changes, place, what_changed
 from torch_psom.ik.learned import LearnedIK
 from torch_psom.ik.models import ClassicIK, CompositeIK
+from torch_psom.ik.nominal import Placement, Reading, register
 from torch_psom.ik.results import IKResult, IKStatus, Validation
 from torch_psom.ik.settings import Settings
 from torch_psom.ik.stats import Errors, Stats

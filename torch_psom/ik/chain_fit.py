@@ -30,6 +30,7 @@ import copy
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -150,6 +151,16 @@ def _rigid_start(
     design = psom.design(points)
     W = torch.linalg.lstsq(design, T[:, :3, :].flatten(1)).solution
     return W.reshape(-1, 3, 4)
+
+
+class Start(NamedTuple):
+    """A rigid chain to fit from instead of the relaxed factors' (a nominal model's, placed in
+    the tracker's frame) and the prior that holds the fit toward it: ``prior (P,)`` the weight
+    of each of the chain's parameters (:meth:`RigidChain.flat
+    <torch_psom.ik.chain.RigidChain.flat>`) as a residual row of its motion from the start."""
+
+    chain: RigidChain
+    prior: Tensor
 
 
 @dataclass(frozen=True)
@@ -331,6 +342,7 @@ def fit_chain(
     position_weight: float,
     step: Callable[[str], None] = lambda stage: None,
     sessions: tuple[Tensor, Tensor] | None = None,
+    start: Start | None = None,
 ) -> tuple[LatentChain, ChainFit]:
     """Fit ``F (M, 4, 4) = M_1 ... M_f`` at ``joints (M, n)`` (and ``context (M, p)``), a
     factor per group of joints; a rigid chain where every group is one joint of the default
@@ -341,7 +353,9 @@ def fit_chain(
     :func:`~torch_psom.ik.sessions.check_sessions`) is learned by a rigid chain with a base and
     a tool frame per session: the chain found on the largest session's movements, each other
     session's frames placed in closed form (:func:`~torch_psom.ik.sessions.hand_eye`), then
-    all of them polished together on every movement.
+    all of them polished together on every movement. From a ``start`` (a nominal model's
+    chain) the relaxed starts are skipped: the rigid chain is polished from it, held toward it
+    by its prior (so that any number of movements determines it).
 
     Raises:
         ValueError: fewer movements than the factors' unknowns need (the number needed named),
@@ -366,7 +380,12 @@ def fit_chain(
     seed = 0 if index is None else int(index.bincount().argmax())
     everyone = torch.arange(M, device=joints.device)
     own = everyone if index is None else everyone[index == seed]
-    if 12 * own.shape[0] < unknowns:
+    if start is not None and not rigid:
+        raise ValueError(
+            "nominal: a fit from a nominal model is of a rigid chain (a factor per joint of the "
+            "default basis, no context inputs or ridge)"
+        )
+    if start is None and 12 * own.shape[0] < unknowns:
         where = "" if index is None else " in one session (the largest)"
         raise ValueError(
             f"joints: learning {len(psoms)} factor(s) ({', '.join(labels)}) from the end frame "
@@ -374,70 +393,87 @@ def fit_chain(
             f"{unknowns} unknowns beyond the gauge, 12 numbers per frame), got {own.shape[0]}"
         )
     weights = column_weights(position_weight, joints)
-    designs = [
-        p.design(part_inputs(joints, g, context)) for p, g in zip(psoms, groups, strict=True)
-    ]
-    # The starts are found on a spread of the (largest session's) rows: the ALS costs rows x
-    # starts x P^2; a chain of factors is then polished on every row, a rigid chain in its own
-    # form.
-    step(STAGES[0])
-    spread = own[_spread(own.shape[0], max(START_ROWS, math.ceil(2 * unknowns / 12)), own.device)]
-    factors = Factors([D[spread] for D in designs], weights)
-    centre = ranges.mean(-1)
-    scale = float(F[:, :3, 3].std(0).norm())
-    W = _starts(psoms, groups, types, centre, scale, STARTS)
-    for _ in range(SWEEPS):  # alternating least squares, every start at once
-        for j in range(len(W)):
-            JtJ, Jty = factors.normal_equations(j, W, F[spread])
-            W[j] = _solve_normal(JtJ, Jty, options.ridge).reshape(W[j].shape)
-    x = torch.cat([w.flatten(1) for w in W], -1)
-    cost = factors.cost(x, F[spread])
-    if not rigid:
-        factors, spread = Factors(designs, weights), torch.arange(M, device=joints.device)
-    step(STAGES[1])
-    result = _solve(
-        lambda v, index: compress(factors.chunks(v, F[spread])),
-        x[cost.argsort()[:POLISHED]],
-        _floor(F[spread], weights),
-    )
-    best = int(result.cost.argmin())
-    iterations = SWEEPS * len(W) + int(result.iterations[best])
-    status = int(result.status[best])
     context_ranges = (
         None if context is None else torch.stack([context.amin(0), context.amax(0)], -1)
     )
     sample, sample_context = range_sample(ranges, context_ranges)
-    W = _rigidify([w[0] for w in factors.split(result.x[best : best + 1])], [
-        p.design(part_inputs(sample, g, sample_context)) for p, g in zip(psoms, groups, strict=True)
-    ])  # fmt: skip
-    for p, w in zip(psoms, W, strict=True):
-        p.assign(w.reshape(p.weights.shape))
-    empty = joints.new_zeros(0, 0)
     chain: LatentChain
-    if rigid:
-        twists, home = _to_rigid(psoms, centre)
-        chain = RigidChain.from_twists(twists, home, centre, types, position_weight, empty)
-        if sessions is not None:
-            chain = placed_sessions(chain, joints, F, sessions[0], seed, sessions[1])
+    prior = None if start is None else start.prior
+    if start is not None:  # from the nominal model: no relaxed starts, held toward it
+        step(STAGES[1])
+        chain, iterations, status = copy.deepcopy(start.chain), 0, int(Status.COST)
     else:
-        contexts = 0 if context is None else context.shape[1]
-        chain = FactorChain(psoms, groups, contexts, position_weight, empty)
+        designs = [
+            p.design(part_inputs(joints, g, context)) for p, g in zip(psoms, groups, strict=True)
+        ]
+        # The starts are found on a spread of the (largest session's) rows: the ALS costs rows
+        # x starts x P^2; a chain of factors is then polished on every row, a rigid chain in
+        # its own form.
+        step(STAGES[0])
+        spread = own[
+            _spread(own.shape[0], max(START_ROWS, math.ceil(2 * unknowns / 12)), own.device)
+        ]
+        factors = Factors([D[spread] for D in designs], weights)
+        centre = ranges.mean(-1)
+        scale = float(F[:, :3, 3].std(0).norm())
+        W = _starts(psoms, groups, types, centre, scale, STARTS)
+        for _ in range(SWEEPS):  # alternating least squares, every start at once
+            for j in range(len(W)):
+                JtJ, Jty = factors.normal_equations(j, W, F[spread])
+                W[j] = _solve_normal(JtJ, Jty, options.ridge).reshape(W[j].shape)
+        x = torch.cat([w.flatten(1) for w in W], -1)
+        cost = factors.cost(x, F[spread])
+        if not rigid:
+            factors, spread = Factors(designs, weights), torch.arange(M, device=joints.device)
+        step(STAGES[1])
+        result = _solve(
+            lambda v, index: compress(factors.chunks(v, F[spread])),
+            x[cost.argsort()[:POLISHED]],
+            _floor(F[spread], weights),
+        )
+        best = int(result.cost.argmin())
+        iterations = SWEEPS * len(W) + int(result.iterations[best])
+        status = int(result.status[best])
+        W = _rigidify([w[0] for w in factors.split(result.x[best : best + 1])], [
+            p.design(part_inputs(sample, g, sample_context))
+            for p, g in zip(psoms, groups, strict=True)
+        ])  # fmt: skip
+        for p, w in zip(psoms, W, strict=True):
+            p.assign(w.reshape(p.weights.shape))
+        empty = joints.new_zeros(0, 0)
+        if rigid:
+            twists, home = _to_rigid(psoms, centre)
+            chain = RigidChain.from_twists(twists, home, centre, types, position_weight, empty)
+        else:
+            contexts = 0 if context is None else context.shape[1]
+            chain = FactorChain(psoms, groups, contexts, position_weight, empty)
+    if sessions is not None:
+        assert isinstance(chain, RigidChain)
+        chain = placed_sessions(chain, joints, F, sessions[0], seed, sessions[1])
+        if prior is not None:  # nothing known before of the later sessions' frames
+            prior = torch.cat([prior, prior.new_zeros(chain.flat().shape[0] - prior.shape[0])])
     log = Log(joints, context, F, index)
     solved: list[LMResult] = []
+    P = chain.flat().shape[0]
+    eye = torch.eye(P, dtype=F.dtype, device=F.device)
+    known = None if prior is None else prior[:, None] * eye  # (P, P): the prior's rows
+    residual = (
+        (lambda v, rows: chain.residual(v, *log.rows(rows))) if known is None
+        else _with_prior(chain, log, known, known.new_zeros(P), known.new_zeros(P))
+    )  # fmt: skip
 
     def polish(rows: Tensor, previous: Tensor | None) -> Tensor:
         """The chain's parameters polished on the movements ``rows``, from ``previous`` (the
-        relaxed factors' where None; a chain of factors is fitted already)."""
+        start's where None; a chain of factors is fitted already)."""
         if previous is None and not rigid:
             return chain.flat()
-        chosen = log.rows(rows)
         start = chain.flat() if previous is None else previous
-        solved.append(_solve(lambda v, index: chain.residual(v, *chosen), start[None],
-                             _floor(chosen.F, weights)))  # fmt: skip
+        solved.append(_solve(lambda v, index: residual(v, rows), start[None],
+                             _floor(F[rows], weights)))  # fmt: skip
         return solved[-1].x[0]
 
     def information(x: Tensor, rows: Tensor) -> Tensor:
-        r, J = chain.residual(x[None], *log.rows(rows))
+        r, J = residual(x[None], rows)
         return torch.cat([J[0], r[0, :, None]], -1)
 
     step(STAGES[2])
@@ -448,6 +484,8 @@ def fit_chain(
         status = int(solved[-1].status[0])
     kept = log.rows(rows)
     chain.assign(x)  # the information at the chain as fitted (a rigid chain's frames moved)
+    if known is not None:  # the prior's residual is now the motion from the start
+        residual = _with_prior(chain, log, known, known @ x, known.new_zeros(P))
     x = chain.flat()
     held = information(x, rows)
     count = rows.shape[0]
@@ -507,15 +545,7 @@ def refit_chain(
     prior_J = root * old[:, :P]  # (P + 1, P): R over a zero row (a new session's zero)
     prior_r = root * old[:, P]  # z; rho
     log = Log(joints, context, F, index)
-
-    def residual(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
-        """The old information's and the movements ``rows``' residual, compressed."""
-        r, J = chain.residual(x, *log.rows(rows))
-        moved = prior_r + (x - x0) @ prior_J.mT  # (b, P + 1)
-        rows_J = torch.cat([prior_J.expand(x.shape[0], -1, -1), J], 1)
-        factor = triangular_factor(rows_J, torch.cat([moved, r], 1)[..., None])
-        return factor[..., -1], factor[..., :-1]
-
+    residual = _with_prior(chain, log, prior_J, prior_r, x0)
     weights = column_weights(chain.position_weight, joints)
     solved: list[LMResult] = []
 
@@ -553,6 +583,25 @@ def refit_chain(
         round((6 if chain.kind == "rigid" else 12) * count), tuple(i for i, _ in named),
         tuple(mm for _, mm in named), judged[5], count, session_reports(updated, kept),
     )  # fmt: skip
+
+
+def _with_prior(
+    chain: LatentChain, log: Log, prior_J: Tensor, prior_r: Tensor, x0: Tensor
+) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]:
+    """The residual of the movements ``rows`` of ``log`` with what was known before them (a
+    prior, or an earlier fit's information): rows ``prior_J (k, P)`` whose residual at ``x0
+    (P,)`` is ``prior_r (k,)``; at ``x (b, P)``, ``prior_r + (x - x0) prior_J^T``. Compressed
+    to the triangular factor, as :meth:`LatentChain.residual <torch_psom.ik.chain.LatentChain.
+    residual>`."""
+
+    def residual(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
+        r, J = chain.residual(x, *log.rows(rows))
+        moved = prior_r + (x - x0) @ prior_J.mT  # (b, k)
+        rows_J = torch.cat([prior_J.expand(x.shape[0], -1, -1), J], 1)
+        factor = triangular_factor(rows_J, torch.cat([moved, r], 1)[..., None])
+        return factor[..., -1], factor[..., :-1]
+
+    return residual
 
 
 def _screened(

@@ -1,126 +1,33 @@
 """What a log says changed: the learned rigid chain against the arm's nominal model.
 
-The learned chain is the probe in the tracker's frame; the nominal model is the flange in the
-robot's base frame. :func:`place` registers one on the other, ``learned(J) = B nominal(A J) T``
-in least squares over joints spread in the learned ranges: ``B`` the robot's base in the
-tracker's frame, ``T`` the probe in the flange's frame, ``A`` how the joints are read against
-the nominal's convention (as the nominal's, or one joint's sense reversed, or a joint read
-against the horizon as a FANUC's J3 is: the one of these that fits best). The
-:class:`Placement` answers in the robot's frames: targets given in the base frame, for another
-tool. :func:`register` does the same for any frames, a tracker log's too (a log read in another
-convention is named before a fit refuses it). :func:`what_changed` then compares joint by
+:func:`place` registers the learned chain on the nominal (:func:`~torch_psom.ik.nominal.
+register` at joints spread over the learned ranges); :func:`what_changed` then compares joint by
 joint at the learned ranges' centre, each axis in the DH frame of the one before it: its angle
 to the nominal's, how far it passes from where the nominal's meets the previous normal, and the
 joint's zero (its DH ``theta``): one link's change shows at one joint.
-
-Any nominal model with the :class:`Nominal` methods does (:class:`torch_psom.robot.Robot`
-has them): this module, on the learner's side, imports none.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from torch_psom._checks import check_frames, check_tensor
 from torch_psom.axes import dh_frames, nearest
 from torch_psom.ik.chain import RigidChain, joint_motions
 from torch_psom.ik.learned import LearnedIK
-from torch_psom.ik.sessions import hand_eye
+from torch_psom.ik.nominal import NOT_PARALLEL, Nominal, Placement, register
 from torch_psom.ik.urdf import rigid_chain
 from torch_psom.pose import (
-    POSITION_WEIGHT,
     frame_errors,
     invert_frames,
-    pose_vectors,
-    pose_weights,
-    rotation_matrix,
 )
-from torch_psom.solve import default_tolerances, levenberg_marquardt, rounding_floor
 
 # Joints at which the chains are compared (drawn uniformly in the learned ranges, seed 0).
 SAMPLES = 64
-# A reading convention other than the nominal's is named where it fits this many times better.
-BETTER = 10.0
-# Consecutive nominal axes less than this sine apart are compared as parallel (their DH normal
-# through the previous foot, in both chains): a small tilt of the learned pair is then a tilt.
-NOT_PARALLEL = 0.1
-
-
-class Nominal(Protocol):
-    """What :func:`place` and :func:`what_changed` read of a nominal model (as
-    :class:`torch_psom.robot.Robot` gives it)."""
-
-    name: str
-    joint_names: list[str]
-    joint_types: list[str]
-
-    @property
-    def dof(self) -> int:
-        """``n``."""
-
-    def fk(self, joints: Tensor) -> Tensor:
-        """``(..., 4, 4)`` the end frames at ``joints (..., n)``."""
-
-    def joint_axes(self, joints: Tensor) -> tuple[Tensor, Tensor]:
-        """Points ``(..., n, 3)`` on the axes and their directions at ``joints (..., n)``."""
-
-
-@dataclass(frozen=True)
-class Reading:
-    """How the model's joint values read against the nominal's: ``nominal joints = matrix @
-    model joints``.
-
-    Attributes:
-        matrix: ``(n, n)``.
-        label: what it means, e.g. ``"joint 3 reads opposite to the nominal's"``; empty for
-            the nominal's own reading.
-    """
-
-    matrix: Tensor
-    label: str
-
-
-@dataclass(frozen=True)
-class Placement:
-    """The learned chain registered on the nominal one: ``learned(J) = base @ nominal(A J) @
-    tool`` in least squares over the learned ranges.
-
-    Attributes:
-        base: ``(4, 4)`` the robot's base frame in the tracker's frame.
-        tool: ``(4, 4)`` the probe's frame in the nominal's end (flange) frame.
-        reading: how the joints read against the nominal's (``A``).
-        position_mm, orientation_deg: ``(S,)`` how far the nominal, so placed, is from the
-            learned chain at the compared joints: what changed beyond the base and tool.
-    """
-
-    base: Tensor
-    tool: Tensor
-    reading: Reading
-    position_mm: Tensor
-    orientation_deg: Tensor
-
-    def tcp_in_probe(self, tcp: Tensor) -> Tensor:
-        """A tool given in the flange frame (a gripper's TCP, ``tcp (4, 4)`` as the nominal
-        model's tool would be) in the probe's frame, ``tool^-1 @ tcp``: what
-        :meth:`CompositeIK.urdf <torch_psom.ik.models.CompositeIK.urdf>`'s ``tool=`` and
-        :meth:`probe_targets` take."""
-        tcp = _frame("tcp", tcp, self.tool)
-        return invert_frames(self.tool[None])[0] @ tcp
-
-    def probe_targets(self, targets: Tensor, tool: Tensor | None = None) -> Tensor:
-        """Targets given in the robot's base frame, of the probe or of ``tool`` (``(4, 4)`` in
-        the probe's frame, :meth:`tcp_in_probe`), as the model solves them: the probe's
-        frames in the tracker's, ``base @ targets @ tool^-1``, ``(..., 4, 4)``."""
-        check_tensor("targets", targets, ("...", 4, 4))
-        frames = self.base.to(targets) @ targets
-        if tool is not None:
-            frames = frames @ invert_frames(_frame("tool", tool, targets)[None])[0]
-        return frames
 
 
 @dataclass(frozen=True)
@@ -217,10 +124,6 @@ def _described(T: Tensor) -> str:
     return f"at ({x:.4f}, {y:.4f}, {z:.4f}) mm, turned {_angle_deg(T):.4f} deg"
 
 
-def _frame(name: str, T: object, like: Tensor) -> Tensor:
-    return check_frames(name, check_tensor(name, T, (4, 4))[None].to(like))[0]
-
-
 def _chain_and_ranges(
     model: LearnedIK | RigidChain, ranges: Tensor | None
 ) -> tuple[RigidChain, Tensor]:
@@ -231,95 +134,11 @@ def _chain_and_ranges(
     return rigid_chain(model), model.joint_ranges if ranges is None else ranges
 
 
-def _readings(nominal: Nominal, like: Tensor) -> list[Reading]:
-    """The conventions tried: the nominal's, each joint's sense reversed, and each joint after
-    a parallel one read against the horizon (its nominal value the reading plus or minus the
-    previous joint's)."""
-    n = nominal.dof
-    eye = torch.eye(n, dtype=like.dtype, device=like.device)
-    readings = [Reading(eye, "")]
-    for j in range(n):
-        A = eye.clone()
-        A[j, j] = -1.0
-        readings.append(Reading(A, f"joint {j + 1} reads opposite to the nominal's"))
-    _, directions = nominal.joint_axes(like.new_zeros(n))
-    sine = torch.linalg.cross(directions[:-1], directions[1:], dim=-1).norm(dim=-1)
-    for j in torch.nonzero(sine < NOT_PARALLEL)[:, 0].tolist():
-        for sign, word in ((1.0, "+"), (-1.0, "-")):
-            A = eye.clone()
-            A[j + 1, j] = sign
-            readings.append(Reading(A, (
-                f"joint {j + 2} is read against the horizon: the nominal's joint {j + 2} is "
-                f"J{j + 2} {word} J{j + 1} (as a FANUC reports J3)"
-            )))  # fmt: skip
-    return readings
-
-
-def _moved(T: Tensor, x: Tensor) -> Tensor:
-    """``T (4, 4)`` moved in its own axes by ``x = (w, p) (6,)``: turned by ``Exp(w)``, its
-    origin shifted by ``T_R p``."""
-    M = torch.cat([torch.cat([rotation_matrix(x[:3]), x[3:, None]], 1), T[3:]])
-    return T @ M
-
-
-def _polished(A: Tensor, C: Tensor, B: Tensor, T: Tensor) -> tuple[Tensor, Tensor]:
-    """``B``, ``T`` refined to the least squares of ``A ≈ B C T`` in the fit's metric (pose
-    vectors, squared metres weighted ``POSITION_WEIGHT``), by Levenberg–Marquardt."""
-    p = pose_weights(POSITION_WEIGHT, dtype=A.dtype, device=A.device).sqrt()
-    target = pose_vectors(A) * p
-
-    def residual_of(x: Tensor) -> Tensor:
-        return (pose_vectors(_moved(B, x[:6]) @ C @ _moved(T, x[6:])) * p - target).flatten()
-
-    def residual(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
-        J, r = torch.func.jacfwd(lambda v: (residual_of(v),) * 2, has_aux=True)(x[0])
-        return r[None], J[None]
-
-    floor = rounding_floor(pose_vectors(A).reshape(1, -1), p.square().repeat(A.shape[0]))
-    result = levenberg_marquardt(
-        residual, A.new_zeros(1, 12), cost_tolerance=floor, **default_tolerances(A.dtype)
-    )
-    x = result.x[0]
-    return _moved(B, x[:6]), _moved(T, x[6:])
-
-
 def _sample(ranges: Tensor) -> Tensor:
     """``(SAMPLES, n)`` joints drawn uniformly in ``ranges (n, 2)`` (seed 0)."""
     u = torch.rand(SAMPLES, ranges.shape[0], generator=torch.Generator().manual_seed(0),
                    dtype=ranges.dtype).to(ranges.device)  # fmt: skip
     return ranges[:, 0] + u * (ranges[:, 1] - ranges[:, 0])
-
-
-def register(nominal: Nominal, joints: Tensor, frames: Tensor) -> Placement:
-    """Register the probe's frames ``frames (M, 4, 4)`` (in the tracker's frame) at ``joints
-    (M, n)`` on ``nominal``: ``frames = B nominal(A joints) T`` in least squares, for the
-    reading ``A`` (the nominal's; each joint's sense reversed; each joint after a parallel one
-    read against the horizon, its nominal value the reading plus or minus the previous one's)
-    that fits best, named where it fits ten times better than the nominal's own.
-
-    A tracker log itself will do, before any fit: a log read in another convention than the
-    nominal's (which no rigid chain of the readings holds, so that the fit refuses it) is
-    named here, and ``joints @ placement.reading.matrix.mT`` are the joints to fit.
-
-    Raises:
-        ValueError: a nominal model of another joint count, or bad shapes or frames.
-    """
-    check_tensor("joints", joints, (None, nominal.dof))
-    frames = check_frames("frames", frames, joints.shape[0])
-
-    def fitted(reading: Reading) -> tuple[Reading, Tensor, Tensor, float]:
-        seen = nominal.fk(joints @ reading.matrix.mT)
-        B, T = hand_eye(seen, frames)
-        cost = (pose_vectors(B @ seen @ T) - pose_vectors(frames)).square().sum(-1).mean()
-        return reading, B, T, float(cost)
-
-    candidates = [fitted(reading) for reading in _readings(nominal, joints)]
-    best = min(candidates, key=lambda c: c[3])
-    reading, B, T, _ = best if best[3] * BETTER**2 < candidates[0][3] else candidates[0]
-    seen = nominal.fk(joints @ reading.matrix.mT)
-    B, T = _polished(frames, seen, B, T)
-    position_mm, orientation_deg = frame_errors(B @ seen @ T, frames)
-    return Placement(B, T, reading, position_mm, orientation_deg)
 
 
 def place(

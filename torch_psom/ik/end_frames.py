@@ -23,6 +23,7 @@ from torch_psom.grid import grid_points, paired_points
 from torch_psom.ik.chain import FactorChain, LatentChain
 from torch_psom.ik.chain_fit import STAGES, ChainFit, fit_chain, refit_chain
 from torch_psom.ik.fitting import ModelParts, Options, Update, fit_parts, prepare_fit
+from torch_psom.ik.nominal import Nominal, Placement, nominal_start
 from torch_psom.ik.relation import Relation, part_inputs, virtual_outputs
 from torch_psom.pose import frame_to_vector, invert_frames
 
@@ -115,6 +116,7 @@ def fit_end_frames(
     context: object,
     options: Mapping[str, Any],
     sessions: tuple[Tensor, Tensor] | None = None,
+    nominal: tuple[Nominal, Placement] | None = None,
 ) -> ModelParts:
     """The parts of a composite model learned from end frames ``F (M, 4, 4)`` alone: the chain
     (:func:`~torch_psom.ik.chain_fit.fit_chain`, a factor per joint, or per group of joints
@@ -122,7 +124,9 @@ def fit_end_frames(
     chain's own outputs (:func:`virtual_samples`; :func:`~torch_psom.ik.fitting.fit_parts`,
     which chooses their basis: exact for a rigid chain). A log in ``sessions`` (the movements'
     indices and the labels, :func:`~torch_psom.ik.sessions.check_sessions`): a base and tool
-    frame per session, the virtual robots the first session's."""
+    frame per session, the virtual robots the first session's. From a ``nominal`` model (and
+    its placement on the log, :func:`~torch_psom.ik.nominal.registered`) the rigid chain
+    starts from it and is held toward it (:func:`~torch_psom.ik.nominal.nominal_start`)."""
     n = joints.shape[1]
     types, table, fit_options, settings, values = prepare_fit(
         joints, [F], ranges, joint_types, context, options
@@ -131,9 +135,10 @@ def fit_end_frames(
     weight = settings["position_weight"]
     spans = None if values is None else torch.stack([values.amin(0), values.amax(0)], -1)
     columns = [slice(a, b) for a, b in itertools.pairwise((0, *split, n))]
+    start = None if nominal is None else nominal_start(*nominal, table.mean(-1), weight)
     with stages("fit from end frames", len(STAGES) + 1) as step:
         chain, fitted = fit_chain(
-            joints, F, factors, types, table, values, fit_options, weight, step, sessions
+            joints, F, factors, types, table, values, fit_options, weight, step, sessions, start
         )
         step("virtual robots")
         rows, row_context, outputs = virtual_samples(chain, split, table, spans)
@@ -142,7 +147,7 @@ def fit_end_frames(
             Options(outliers="ignore", unexplained=fit_options.unexplained), row_context,
             "chain",
         )  # fmt: skip
-    if ranges is None and chain.kind == "rigid":
+    if ranges is None and nominal is None and chain.kind == "rigid":
         widths = (table[:, 1] - table[:, 0]).tolist()
         turned = ", ".join(
             f"{math.degrees(w):.0f} deg" if t == "revolute" else f"{1000 * w:.0f} mm"

@@ -7,6 +7,7 @@ from __future__ import annotations
 import itertools
 import os
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -16,9 +17,11 @@ from typing_extensions import Self, Unpack
 from torch_psom._checks import check_cuts, check_like
 from torch_psom.fit import FitReport, Undetermined
 from torch_psom.ik.chain import LatentChain
+from torch_psom.ik.changes import what_changed
 from torch_psom.ik.end_frames import fit_end_frames
 from torch_psom.ik.fitting import FitAndSettings, check_measurements, fit_model, in_fit_dtype
 from torch_psom.ik.learned import LearnedIK
+from torch_psom.ik.nominal import Nominal, read_ranges, registered, started_from
 from torch_psom.ik.relation import virtual_outputs
 from torch_psom.ik.sessions import check_sessions
 from torch_psom.ik.settings import Settings
@@ -256,6 +259,7 @@ class CompositeIK(LearnedIK):
         joint_types: Sequence[str] | None = None,
         context: Tensor | None = None,
         sessions: Tensor | Sequence[int] | None = None,
+        nominal: Nominal | None = None,
         **options: Unpack[FitAndSettings],
     ) -> CompositeIK:
         """Learn every virtual robot from movements of the real arm: any set of them (a paired
@@ -303,6 +307,16 @@ class CompositeIK(LearnedIK):
                 label), the virtual robots in the first session's frames; :meth:`solve`
                 (``session=``), :meth:`validate` and :meth:`update` (``sessions=``) take the
                 labels.
+            nominal: the arm's nominal model (a :class:`~torch_psom.robot.Robot` from its
+                URDF or DH table), for a fit from ``F`` alone: the rigid chain starts from it
+                (registered on the log: the robot's base in the tracker's frame, the probe in
+                the flange's, the joints' reading, :func:`~torch_psom.ik.nominal.register`)
+                instead of relaxed starts, and is held toward it by a prior (each link within
+                about 1 mm and 0.1 deg of the nominal's, against movements measured to 0.001 mm
+                and 0.0001 deg), so that a few movements determine it; ``ranges`` and
+                ``joint_types`` default to the nominal's (as the log reads its joints).
+                :attr:`fit_reports` then hold what changed against it
+                (:func:`~torch_psom.ik.changes.what_changed`, as a table).
             options: the basis and the solve settings
                 (:class:`~torch_psom.ik.settings.Settings`). The basis:
                 ``basis=None`` (default) chooses per virtual robot by leave-one-out error among
@@ -340,11 +354,29 @@ class CompositeIK(LearnedIK):
                     f"cuts: a chain of factors over the groups {grouped} is cut only where a "
                     f"factor ends; got {split}"
                 )
+            start = None
+            if nominal is not None:  # registered on the (largest session's) movements
+                own = labelled[0] == labelled[0].bincount().argmax() if labelled else slice(None)
+                placement = registered(nominal, joints[own], frames["end_poses"][own])
+                ranges = read_ranges(nominal, placement.reading) if ranges is None else ranges
+                joint_types = _nominal_types(nominal, joint_types)
+                start = nominal, placement
             parts = fit_end_frames(
                 joints, frames["end_poses"], split, grouped, ranges, joint_types, context, options,
-                labelled,
+                labelled, start,
             )  # fmt: skip
-            return cls.from_parts(parts).to(dtype)
+            model = cls.from_parts(parts)
+            if nominal is not None:
+                table, source = what_changed(model, nominal).table(), started_from(nominal)
+                model.reports = [
+                    replace(r, changes=table, source=f"{r.source}, {source}") for r in model.reports
+                ]
+            return model.to(dtype)
+        if nominal is not None:
+            raise ValueError(
+                "nominal: a fit from a nominal model learns the rigid chain from the end frames "
+                "alone (mid_poses=None); with F_I the virtual robots are fitted to them directly"
+            )
         if groups is not None or sessions is not None:
             raise ValueError(
                 f"{'groups' if sessions is None else 'sessions'}: only for a fit from the end "
@@ -369,3 +401,13 @@ class CompositeIK(LearnedIK):
         return cls.from_parts(
             fit_model(joints, outputs, columns, ranges, joint_types, context, options)
         ).to(dtype)
+
+
+def _nominal_types(nominal: Nominal, joint_types: Sequence[str] | None) -> list[str]:
+    """The joint types of a fit from ``nominal``: its own, or ``joint_types`` where they agree."""
+    if joint_types is not None and list(joint_types) != list(nominal.joint_types):
+        raise ValueError(
+            f"joint_types: expected the nominal model's {nominal.joint_types} ({nominal.name}), "
+            f"got {list(joint_types)}"
+        )
+    return list(nominal.joint_types)
