@@ -18,17 +18,23 @@ evaluations per second and completions (pose -> joints) per second at batch 1, 1
 whole grid and 4-node LPSOM; and the peak memory of a best-match search of 10^5 queries
 against 10^4 nodes. Timings are medians of repeated runs; batch 1 is 20 targets one by one.
 
+End-frame fits (``--fit``): the sizes of a real arm's tracker log, with the time, the model's
+error and the peak memory.
+
     python scripts/benchmark.py [--device cpu|cuda] [--skip-baselines]
+    python scripts/benchmark.py --speed | --contention | --fit
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from functools import partial
 
@@ -36,14 +42,21 @@ import torch
 from torch import nn
 
 from torch_psom import PSOM, ClassicIK, CompositeIK, frame_to_vector, nodes
-from torch_psom.experiments import Method, draw_targets, learn, peak_memory_mb, pseudo_inverse_ik
+from torch_psom.experiments import (
+    Method,
+    draw_targets,
+    learn,
+    peak_memory_mb,
+    pseudo_inverse_ik,
+    surface_task,
+)
 from torch_psom.grid import grid_points
 from torch_psom.ik import IKResult, IKStatus
 from torch_psom.plan import paired_grid
-from torch_psom.pose import orientation_error_deg, position_error_mm
+from torch_psom.pose import orientation_error_deg, position_error_mm, rotation_matrix
 from torch_psom.robot import Robot
 from torch_psom.robots import load
-from torch_psom.virtual import VirtualSplit
+from torch_psom.virtual import VirtualSplit, add_sensor_noise
 
 # pytorch-kinematics' PseudoInverseIK (10 random restarts, inside the joint limits) as a user
 # would call it: with its defaults (tolerances 1 mm and 0.01 rad, 50 iterations, all restarts
@@ -529,6 +542,72 @@ def contention_table(repeats: int) -> None:
                 other.wait()
 
 
+def fit_table(repeats: int) -> None:
+    """End-frame fits of a real arm's log sizes (issue 29): a perturbed PUMA over its enlarged
+    workspace logged along five surface tasks with 0.03 mm / 0.0034 deg sensors (2,500 and
+    10,000 poses), the KUKA iiwa 14 from 200 random poses of its URDF limits, and 1,500 poses of
+    three sessions (the tracker moved between them); defaults, float64, ``ranges=`` the arm's.
+    Each: the median fit time of ``repeats`` (at most 3) fits, the model's mean and largest
+    position error against the arm at 300 random joint vectors, and, for 10,000 poses, the peak
+    resident memory above the process (in a fresh process, Linux). The load average says
+    whether the machine was quiet."""
+    puma = load("puma560", "enlarged").perturbed(seed=2)
+    iiwa = load("iiwa14")
+    rows: list[tuple[str, Robot, torch.Tensor, torch.Tensor, dict[str, object]]] = []
+    for count in (2_500, 10_000):
+        joints = torch.cat([surface_task(puma, count // 5, seed) for seed in range(5)])
+        F = add_sensor_noise(puma.fk(joints), 0.03, math.degrees(0.03 / 500), generator(0))
+        rows.append(("PUMA, five surface tasks, 0.03 mm sensors", puma, joints, F, {}))
+    joints = iiwa.random_joints(200, generator(0))
+    rows.append(("iiwa 14, random, noise-free", iiwa, joints, iiwa.fk(joints), {}))
+    joints = torch.cat([surface_task(puma, 500, seed) for seed in range(3)])
+    F = puma.fk(joints)
+    labels = torch.arange(3).repeat_interleave(500)
+    for label in (1, 2):  # the tracker moved 0.3-0.6 m and turned 20-35 deg
+        moved = torch.eye(4, dtype=F.dtype)
+        moved[:3, :3] = rotation_matrix(F.new_tensor([0.0, 0.35, 0.6]) * label / 2)
+        moved[:3, 3] = F.new_tensor([0.3, -0.2, 0.1]) * label
+        F[labels == label] = moved @ F[labels == label]
+    rows.append(("PUMA, three sessions, noise-free", puma, joints, F, {"sessions": labels}))
+    print(f"{'end-frame fit':42s} {'poses':>6s} {'fit (s)':>8s} {'mean (mm)':>10s} "
+          f"{'max (mm)':>9s}")  # fmt: skip
+    cpu = torch.device("cpu")
+    for name, robot, joints, F, extra in rows:
+        fit = partial(CompositeIK.fit, joints, F, ranges=robot.joint_ranges, **extra)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the task logs' amplification, said in README
+            model = fit()
+            seconds = median_seconds(fit, cpu, min(repeats, 3))
+        check = robot.random_joints(300, generator(5))
+        error = position_error_mm(robot.fk(check), model.forward_frames(check))
+        print(f"{name:42s} {joints.shape[0]:6d} {seconds:8.2f} {error.mean():10.3g} "
+              f"{error.max():9.3g}")  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, __file__, "--fit-memory"], capture_output=True, text=True, check=True
+    )
+    print(
+        f"peak resident memory of the 10,000-pose fit, above the process: {out.stdout.strip()} MB"
+    )
+    load1, load5, _ = os.getloadavg()
+    print(f"load average {load1:.2f} (1 min) {load5:.2f} (5 min)")
+
+
+def fit_memory() -> float:
+    """The peak resident memory (MB above the process) of the 10,000-pose fit of
+    :func:`fit_table`, in this (fresh) process."""
+    puma = load("puma560", "enlarged").perturbed(seed=2)
+    joints = torch.cat([surface_task(puma, 2_000, seed) for seed in range(5)])
+    F = add_sensor_noise(puma.fk(joints), 0.03, math.degrees(0.03 / 500), generator(0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fit = partial(CompositeIK.fit, joints, F, ranges=puma.joint_ranges)
+        return peak_memory_mb(fit, torch.device("cpu"))[1]
+
+
+def generator(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -546,6 +625,8 @@ def main() -> None:
         help="the table with and without another torch program only",
     )
     parser.add_argument("--contention-row", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--fit", action="store_true", help="the end-frame fit table only")
+    parser.add_argument("--fit-memory", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.manual_seed(0)
     if args.memory:
@@ -560,6 +641,12 @@ def main() -> None:
         return
     if args.contention:
         contention_table(args.repeats)
+        return
+    if args.fit_memory:
+        print(f"{fit_memory():.0f}")
+        return
+    if args.fit:
+        fit_table(args.repeats)
         return
     if args.speed:
         speed_table(args.repeats)
@@ -578,6 +665,8 @@ def main() -> None:
             redundant_arm_latency()
             print()
             contention_table(args.repeats)
+            print()
+            fit_table(args.repeats)
             print()
             unreachable_cost(args.repeats)
             print()

@@ -327,8 +327,9 @@ def test_the_readmes_walk_from_a_tracker_log_to_a_urdf(
     F = frames_from_quaternions(positions_mm / 1000, torch.round(quaternions, decimals=6),
                                 order="wxyz")  # fmt: skip
     assert register(nominal, joints, F).reading.label == ""
-    ik = CompositeIK.fit(joints, F, ranges=nominal.joint_ranges)
+    ik = CompositeIK.fit(joints, F, nominal=nominal)
     changes = what_changed(ik, nominal)
+    assert ik.fit_reports[0].changes == changes.table()
     base = changes.placement.base
     assert float((base[:3, 3] - tracker[:3, 3]).norm()) < 0.01  # the compromise: 4.5 mm
     assert "joints read: as the nominal" in changes.table()
