@@ -23,8 +23,8 @@ LEARNER = {
     "fit.reports", "fit.screening", "fit.selection",
     "ik", "ik.chain", "ik.chain_fit", "ik.compiled", "ik.context", "ik.criteria", "ik.driver",
     "ik.end_frames", "ik.fitting", "ik.judgement", "ik.learned", "ik.models", "ik.path",
-    "ik.relation", "ik.results", "ik.saved", "ik.sessions", "ik.settings", "ik.starts", "ik.stats",
-    "ik.updates",
+    "ik.relation", "ik.residual", "ik.results", "ik.saved", "ik.sessions", "ik.settings",
+    "ik.starts", "ik.stats", "ik.updates",
 }  # fmt: skip
 # Movement plans: torch and the learner's node layouts and grids only.
 PLAN = {"plan"}

@@ -132,6 +132,12 @@ class FitReport:
             told to (``unexplained="keep"``); its solves then come back not converged.
         sessions: for a rigid chain fitted to a log in sessions (``fit(..., sessions=)``),
             each session's frames and residual (:class:`Session`); empty otherwise.
+        residual: for a fit from end frames with ``residual="auto"``, what was tried beyond
+            the rigid chain, its held-out error against the chain's, and the decision
+            (:mod:`~torch_psom.ik.residual`); empty where nothing was tried.
+        residual_kept: the virtual robots are that residual model's, refitted to the log,
+            not the chain's outputs (``label``, ``candidates``, ``residual_rms``,
+            ``amplification``, ``unknowns`` and ``equations`` are then theirs).
     """
 
     label: str
@@ -151,6 +157,8 @@ class FitReport:
     outlier_residuals: tuple[float, ...] = ()
     explained: bool = True
     sessions: tuple[Session, ...] = ()
+    residual: str = ""
+    residual_kept: bool = False
 
     def with_outliers(self, named: Sequence[tuple[int, float]]) -> FitReport:
         """This report naming the movements a fit found far beyond the noise: ``(index,

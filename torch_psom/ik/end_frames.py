@@ -24,6 +24,7 @@ from torch_psom.ik.chain import FactorChain, LatentChain
 from torch_psom.ik.chain_fit import STAGES, ChainFit, fit_chain, refit_chain
 from torch_psom.ik.fitting import ModelParts, Options, Update, fit_parts, prepare_fit
 from torch_psom.ik.relation import Relation, part_inputs, virtual_outputs
+from torch_psom.ik.residual import refit_to_log
 from torch_psom.pose import frame_to_vector, invert_frames
 
 
@@ -122,7 +123,9 @@ def fit_end_frames(
     chain's own outputs (:func:`virtual_samples`; :func:`~torch_psom.ik.fitting.fit_parts`,
     which chooses their basis: exact for a rigid chain). A log in ``sessions`` (the movements'
     indices and the labels, :func:`~torch_psom.ik.sessions.check_sessions`): a base and tool
-    frame per session, the virtual robots the first session's."""
+    frame per session, the virtual robots the first session's. With ``residual="auto"`` the
+    virtual robots are then refitted to the log, and kept where they beat the chain on held-out
+    movements (:func:`~torch_psom.ik.residual.refit_to_log`)."""
     n = joints.shape[1]
     types, table, fit_options, settings, values = prepare_fit(
         joints, [F], ranges, joint_types, context, options
@@ -131,7 +134,8 @@ def fit_end_frames(
     weight = settings["position_weight"]
     spans = None if values is None else torch.stack([values.amin(0), values.amax(0)], -1)
     columns = [slice(a, b) for a, b in itertools.pairwise((0, *split, n))]
-    with stages("fit from end frames", len(STAGES) + 1) as step:
+    residual = fit_options.residual == "auto"
+    with stages("fit from end frames", len(STAGES) + 1 + residual) as step:
         chain, fitted = fit_chain(
             joints, F, factors, types, table, values, fit_options, weight, step, sessions
         )
@@ -142,6 +146,12 @@ def fit_end_frames(
             Options(outliers="ignore", unexplained=fit_options.unexplained), row_context,
             "chain",
         )  # fmt: skip
+        reports = chain_reports(reports, chain, fitted)
+        if residual:
+            step("residual")
+            psoms, reports = refit_to_log(
+                chain, psoms, columns, reports, fitted, joints, F, values, sessions, table, types
+            )
     if ranges is None and chain.kind == "rigid":
         widths = (table[:, 1] - table[:, 0]).tolist()
         turned = ", ".join(
@@ -155,7 +165,6 @@ def fit_end_frames(
             "(Robot.joint_ranges, its URDF or datasheet), or widen them later with update(..., "
             "ranges=)"
         )
-    reports = chain_reports(reports, chain, fitted)
     contexts = 0 if values is None else values.shape[1]
     return ModelParts(psoms, reports, None, types, contexts, settings, chain)
 

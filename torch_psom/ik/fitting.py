@@ -62,6 +62,7 @@ class FitOptions(TypedDict, total=False):
     tolerance: float
     outliers: str
     unexplained: str
+    residual: str
 
 
 class FitAndSettings(FitOptions, Settings, total=False):
@@ -71,15 +72,18 @@ class FitAndSettings(FitOptions, Settings, total=False):
 
 class Options(NamedTuple):
     """A fit's options, checked: the basis (resolved, :class:`~torch_psom.fit.BasisOptions`),
-    the ridge, the tolerance that groups grid nodes, what to do with bad rows, and with a fit
+    the ridge, the tolerance that groups grid nodes, what to do with bad rows, with a fit
     whose residual says it is not the arm (``"refuse"``, or ``"keep"`` it: its solves then
-    say so, :attr:`~torch_psom.ik.results.IKStatus.UNFIT`)."""
+    say so, :attr:`~torch_psom.ik.results.IKStatus.UNFIT`), and whether a fit from end
+    frames tries what its rigid chain leaves (``residual``: ``"off"`` or ``"auto"``,
+    :mod:`~torch_psom.ik.residual`)."""
 
     basis: BasisOptions = BasisOptions()
     ridge: float = 0.0
     tolerance: float = 1e-6
     outliers: str = "drop"
     unexplained: str = "refuse"
+    residual: str = "off"
 
 
 def split_options(options: Mapping[str, Any]) -> tuple[Options, dict[str, Any]]:
@@ -97,6 +101,7 @@ def split_options(options: Mapping[str, Any]) -> tuple[Options, dict[str, Any]]:
         float(given.get("tolerance", 1e-6)),
         check_outliers(given.get("outliers", "drop")),
         check_unexplained(given.get("unexplained", "refuse")),
+        check_residual(given.get("residual", "off")),
     )
     return checked, {k: v for k, v in options.items() if k not in fit_keys}
 
@@ -107,6 +112,14 @@ def check_unexplained(mode: object) -> str:
     ``unexplained``)."""
     if mode not in ("refuse", "keep"):
         raise ValueError(f"unexplained: expected 'refuse' or 'keep', got {mode!r}")
+    return str(mode)
+
+
+def check_residual(mode: object) -> str:
+    """``mode``, whether a fit from end frames tries a residual beyond its rigid chain:
+    ``"off"`` or ``"auto"`` (else a ``ValueError`` naming ``residual``)."""
+    if mode not in ("off", "auto"):
+        raise ValueError(f"residual: expected 'off' or 'auto', got {mode!r}")
     return str(mode)
 
 
@@ -244,7 +257,7 @@ def fit_parts(
     frame the tracker lost) are left out (:func:`~torch_psom.fit.screen`;
     ``options.outliers``: ``"drop"``, the default, ``"keep"`` or ``"ignore"``); the reports
     and a warning name them (index, residual)."""
-    n, M = joints.shape[1], joints.shape[0]
+    M = joints.shape[0]
     metric = pose_weights(position_weight, dtype=joints.dtype, device=joints.device)
     for c in columns:
         for axis in part_axes(ranges, types, c, context):
@@ -259,21 +272,9 @@ def fit_parts(
     def fitted(rows: Tensor, before: list[Fitted] | None) -> list[Fitted]:
         """Every part fitted on ``rows``; its basis chosen once (``before``: the first fit)."""
         context_rows = None if context is None else context[rows]
-        names = part_names(len(columns))
-        return [
-            fit_psom(
-                part_inputs(joints[rows], c, context_rows),
-                frame_to_vector(out[rows]),
-                part_axes(ranges, types, c, context),
-                what=names[j],
-                metric=metric,
-                options=options.basis.part(c, n),
-                ridge=options.ridge,
-                tolerance=options.tolerance,
-                again=None if before is None else before[j],
-            )
-            for j, (c, out) in enumerate(zip(columns, outputs, strict=True))
-        ]
+        return [fit_part(joints[rows], out[rows], columns, j, ranges, types, metric, options,
+                         context_rows, None if before is None else before[j], context)
+                for j, (_, out) in enumerate(zip(columns, outputs, strict=True))]  # fmt: skip
 
     def farthest(parts: list[Fitted], rows: Tensor) -> FarRow | None:
         return farthest_of(farthest_row(f.residuals, f.leverage) for f in parts)
@@ -286,6 +287,38 @@ def fit_parts(
             unexplained_fit(found, options.unexplained)
             reports[j] = replace(reports[j], explained=False, judgement=found)
     return [f.psom for f in parts], reports, [f.factor for f in parts]
+
+
+def fit_part(
+    joints: Tensor,
+    output: Tensor,
+    columns: Sequence[slice],
+    j: int,
+    ranges: Tensor,
+    types: Sequence[str],
+    metric: Tensor,
+    options: Options,
+    context: Tensor | None,
+    again: Fitted | None = None,
+    spans: Tensor | None = None,
+) -> Fitted:
+    """Virtual robot ``j`` of the parts over joints ``columns`` fitted to its ``output (M, 4,
+    4)`` at ``joints (M, n)`` (and ``context (M, p)``, whose axes span the values of ``spans
+    (S, p)``, ``context`` itself if None), over the learned ``ranges (n, 2)``, in the pose
+    ``metric (9,)``: :func:`~torch_psom.fit.fit_psom`, its basis chosen as ``options`` say, or
+    the one ``again`` chose fitted again."""
+    c = columns[j]
+    return fit_psom(
+        part_inputs(joints, c, context),
+        frame_to_vector(output),
+        part_axes(ranges, types, c, context if spans is None else spans),
+        what=part_names(len(columns))[j],
+        metric=metric,
+        options=options.basis.part(c, ranges.shape[0]),
+        ridge=options.ridge,
+        tolerance=options.tolerance,
+        again=again,
+    )
 
 
 class Prepared(NamedTuple):
@@ -455,6 +488,12 @@ def fit_model(
     types, table, fit_options, settings, values = prepare_fit(
         joints, outputs, ranges, joint_types, context, options
     )
+    if fit_options.residual != "off":
+        raise ValueError(
+            "residual: only for a fit from the end frame alone (CompositeIK.fit without F_I), "
+            "whose virtual robots a rigid chain gives; here they are fitted to their measured "
+            "outputs already"
+        )
     psoms, reports, factors = fit_parts(
         joints, outputs, columns, table, types, settings["position_weight"], fit_options, values
     )

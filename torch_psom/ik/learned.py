@@ -220,6 +220,14 @@ class LearnedIK(nn.Module):
         ``unexplained="keep"`` (its solves are then never ``converged``)."""
         return all(r.explained for r in self.reports)
 
+    @property
+    def residual_kept(self) -> bool:
+        """Whether the virtual robots are a residual model refitted to the log (``fit(...,
+        residual="auto")``, kept where it beat the rigid chain on held-out movements): they
+        then hold more than :attr:`chain`, and a rigid description of the chain is not the
+        model that solves."""
+        return any(r.residual_kept for r in self.reports)
+
     # ------------------------------------------------------------------ convergence
     def reach_defect(self) -> float:
         """How far the model's reach may differ from the arm's
@@ -518,10 +526,18 @@ class LearnedIK(nn.Module):
 
         Raises:
             ValueError: a model without factors (more than :data:`~torch_psom.fit.MAX_FACTOR`
-                functions, or built by hand), joints outside the ranges, bad shapes and frames.
+                functions, or built by hand), a model whose residual was kept
+                (:attr:`residual_kept`: refit it on the whole log), joints outside the ranges,
+                bad shapes and frames.
         """
         if not (isinstance(forget, (int, float)) and 0.0 <= forget <= 1.0):
             raise ValueError(f"forget: expected a number in [0, 1], got {forget!r}")
+        if self.residual_kept:
+            raise ValueError(
+                "update: this model's virtual robots were refitted to its log beyond the rigid "
+                "chain (residual kept, fit_reports[0].residual); an update would refit the "
+                "chain alone: fit again on the whole log with residual='auto'"
+            )
         ref = self.psoms[0].weights
         table = None if ranges is None else check_joint_ranges(
             torch.as_tensor(ranges, dtype=ref.dtype, device=ref.device), self.dof, "ranges"

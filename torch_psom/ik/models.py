@@ -264,11 +264,17 @@ class CompositeIK(LearnedIK):
                 ``ridge=`` regularises; ``tolerance=`` (radians) groups grid nodes. Without
                 ``F_I`` the options are the factors' (``fourier`` degree 1 by default; any other
                 basis, a ridge or context inputs keep the factors as fitted rather than rigid).
+                ``residual="auto"`` (without ``F_I`` only; default ``"off"``): the virtual
+                robots then refitted to the log beyond the chain, kept only where they predict
+                held-out movements better than it (:mod:`~torch_psom.ik.residual`;
+                :attr:`fit_reports` say what was tried and why, :attr:`residual_kept` whether
+                it was kept).
 
         Raises:
             ValueError: too few or badly placed movements (naming the joints or regions that
                 lack data, and how many movements the basis needs), a log that leaves the chain
-                undetermined (naming the joints), cuts out of range, or bad shapes and frames.
+                undetermined (naming the joints), cuts out of range, ``residual=`` other than
+                ``"off"``/``"auto"`` or with ``F_I``, or bad shapes and frames.
         """
         if mid_poses is None:
             joints, frames = check_measurements(joints, {"end_poses": end_poses})
