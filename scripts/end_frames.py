@@ -8,7 +8,8 @@ own FK. A surface task is a curved 2-D patch in joint space (the joints a tool's
 surface runs through). Then, on the same logs, the fit from the end frame beside geometric
 calibration from the nominal model (``calibration.calibrate``, then pytorch-kinematics'
 ``PseudoInverseIK`` on the calibrated arm) and the fit with ``F_I`` measured, and the fewest
-random movements each needs for 1e-3 mm.
+random movements each needs for 1e-3 mm. Last, past the rigid chain: ``residual="auto"`` on
+a flexible arm under payload (kept) and on a rigid arm with sensor noise (refused).
 
     python scripts/end_frames.py [--quick]
 
@@ -171,6 +172,50 @@ def comparison(count: int, quick: bool) -> list[str]:
     return lines
 
 
+def residual_rows(count: int) -> list[str]:
+    """A fit with ``residual="auto"`` beside one without, on 300 random movements: of a PUMA
+    560 whose joints yield under a 5 kg payload (elastostatic), and of the rigid PUMA with
+    0.05 mm sensors (and the matching angle). The model error is on 500 new random movements
+    against the true arm; the IK's answers judged with the true arm."""
+    flexible, puma = robots.load_flexible("puma560"), robots.load("puma560")
+    kg, sigma = 5.0, 0.05
+    cases: list[tuple[str, Robot, Callable[[torch.Tensor], torch.Tensor], float]] = [
+        (f"flexible PUMA 560, {kg:g} kg payload", flexible,
+         lambda q: flexible.fk(q, payload=kg), 0.0),
+        (f"PUMA 560 (rigid), {sigma} mm sensors", puma, puma.fk, sigma),
+    ]  # fmt: skip
+    lines = [
+        "| arm, log | movements | residual= | fit (s) | model error mean / max (mm) "
+        "| IK mean / max (mm) | converged | what the report says |",
+        "|:---|---:|:---|---:|:---|:---|---:|:---|",
+    ]
+    for name, robot, truth, noise in cases:
+        joints = robot.random_joints(300, torch.Generator().manual_seed(0))
+        F = truth(joints)
+        if noise:
+            g = torch.Generator().manual_seed(1)
+            F = add_sensor_noise(F, noise, math.degrees(noise / 1000 / 0.5), g)
+        held = robot.random_joints(500, torch.Generator().manual_seed(1))
+        targets = truth(robot.random_joints(count, torch.Generator().manual_seed(2)))
+        for mode in ("off", "auto"):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                start = time.perf_counter()
+                model = CompositeIK.fit(joints, F, ranges=robot.joint_ranges, residual=mode)
+                seconds = time.perf_counter() - start
+            model_mm = frame_errors(model.forward_frames(held), truth(held))[0]
+            result = model.solve(targets)
+            ik_mm = frame_errors(truth(result.joints), targets)[0]
+            said = model.fit_reports[0].residual or "(nothing tried)"
+            lines.append(
+                f"| {name} | 300 | {mode} | {seconds:.1f} "
+                f"| {model_mm.mean():.3g} / {model_mm.max():.3g} "
+                f"| {ik_mm.mean():.3g} / {ik_mm.max():.3g} "
+                f"| {100 * float(result.converged.double().mean()):.1f} % | {said} |"
+            )
+    return lines
+
+
 def _learned(model: CompositeIK, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     result = model.solve(targets)
     return result.joints, result.converged
@@ -225,7 +270,9 @@ def main(argv: list[str] | None = None) -> None:
     lines += ["", "## Beside calibration and the fit with F_I, on the same logs", "",
               *comparison(count, args.quick), "",
               "## The fewest random movements for 1e-3 mm (perturbed PUMA, noise-free)", "",
-              *fewest(args.quick)]  # fmt: skip
+              *fewest(args.quick), "",
+              "## Past the rigid chain: residual='auto' (virtual robots refitted to the log)",
+              "", *residual_rows(count)]  # fmt: skip
     text = write_report(
         args.out / "end_frames.md", "end_frames", argv, "Learning from the end frame alone",
         f"{count} random targets of the arm's ranges per row (seed 0), position errors against "
