@@ -108,6 +108,21 @@ def test_saved_model_keeps_the_residual_and_update_is_refused(flexible, flexible
             m.update(joints[:10], F[:10])
 
 
+def test_model_of_format_version_5_has_no_residual(flexible_models, tmp_path, monkeypatch):
+    from torch_psom import io
+    from torch_psom.ik import saved
+
+    rigid = flexible_models[0]
+    body = saved.body(rigid.psoms, rigid.factors, rigid.get_extra_state(), rigid.chain)
+    for report in body["state"]["reports"]:  # as version 5 wrote them
+        del report["residual"], report["residual_kept"]
+    monkeypatch.setattr(io, "VERSION", 5)
+    path = io.write(tmp_path / "old.psom", "CompositeIK", body)
+    monkeypatch.undo()
+    loaded = CompositeIK.load(path)
+    assert not loaded.residual_kept and loaded.fit_reports[0].residual == ""
+
+
 def test_residual_option_checked(puma):
     joints = puma.random_joints(40, torch.Generator().manual_seed(3))
     F = puma.fk(joints)

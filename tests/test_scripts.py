@@ -247,3 +247,16 @@ def test_end_frames_quick_meets_every_row_of_its_issue(tmp_path: Path) -> None:
     section = text.split("## The fewest")[1]
     fewest = dict(re.findall(r"^\| ([^|]+?) \| (\d+) \|", section, re.M))
     assert int(fewest["end-frame fit"]) <= 13 < int(fewest["fit with F_I"])
+    # Past the rigid chain: kept and 3 times closer on the flexible arm, refused on the rigid one.
+    residual = {
+        (cells[0], cells[2]): cells
+        for line in text.split("## Past the rigid chain")[1].splitlines()
+        if len(cells := [c.strip() for c in line.strip("|").split("|")]) == 8 and cells[1].isdigit()
+    }
+    flexible = next(name for name, _ in residual if name.startswith("flexible"))
+    noisy = next(name for name, _ in residual if "sensors" in name)
+    mean = {key: float(cells[4].split(" / ")[0]) for key, cells in residual.items()}
+    assert residual[flexible, "auto"][-1].endswith(": kept")
+    assert mean[flexible, "off"] >= 3 * mean[flexible, "auto"]
+    assert "refused" in residual[noisy, "auto"][-1]
+    assert mean[noisy, "auto"] == mean[noisy, "off"]

@@ -12,7 +12,10 @@ and the model's cuts, joint types and settings; 3 adds the number of context inp
 axes of every PSOM), which a reader of version 2 would take for joints; 4 adds the chain of a
 model learned from the end frame alone (which a reader of version 3 would drop, and then
 could not update the model); 5 holds a rigid chain as its fixed frames between unit joint axes
-(a reader of version 4 would look for twists). This version reads all five.
+(a reader of version 4 would look for twists); 6 adds to the fit reports whether the virtual
+robots are a residual model refitted to the log (``residual_kept``: a reader of version 5 would
+drop it, and an update would then silently replace them by the chain's). This version reads all
+six.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import torch
 from torch import Tensor
 
 FORMAT = "torch-psom model"
-VERSION = 5
+VERSION = 6
 
 
 def write(path: str | os.PathLike[str], kind: str, body: dict[str, Any]) -> Path:

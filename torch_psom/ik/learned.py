@@ -616,7 +616,7 @@ class LearnedIK(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args)
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the model to ``path`` (:mod:`torch_psom.io`, format version 5): per PSOM its
+        """Write the model to ``path`` (:mod:`torch_psom.io`, format version 6): per PSOM its
         bases, reference vectors, fit report and factor, and the joint types, the number of
         context inputs, the settings and the chain of a model learned from the end frame
         alone, as plain tensors and numbers that
@@ -627,7 +627,7 @@ class LearnedIK(nn.Module):
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> Self:
-        """A model written by :meth:`save` (format version 1 to 5), onto ``map_location``;
+        """A model written by :meth:`save` (format version 1 to 6), onto ``map_location``;
         its solutions are bit-identical to the saved model's.
 
         Raises:

@@ -168,9 +168,12 @@ def refit_to_log(
     context = None if context is None else context[rows]
     index = None if sessions is None else sessions[0][rows]
     rigid_mm = chain_loo_mm(chain, joints, context, F, index)
-    if sessions is not None:  # the first session's frames: the chain's and the parts'
-        B, T = session_frames(chain, sessions[1][index], F.shape[0], F)  # type: ignore[misc]
-        F = invert_frames(B) @ F @ invert_frames(T)
+    measured = F
+    placed = None if sessions is None else session_frames(
+        chain, sessions[1][index], F.shape[0], F
+    )  # fmt: skip
+    if placed is not None:  # the first session's frames: the chain's and the parts'
+        F = invert_frames(placed[0]) @ F @ invert_frames(placed[1])
     metric = pose_weights(chain.position_weight, dtype=F.dtype, device=F.device)
 
     def fitter(at: Tensor, again: Sequence[Fitted] | None) -> PartFit:
@@ -202,11 +205,15 @@ def refit_to_log(
                 parts, _, _ = alternate(F[train], frames_at(psoms, train),
                                         fitter(train, fits), metric, used)  # fmt: skip
                 reached = end_frames(frames_at([p.psom for p in parts], test))
-                held_mm[test] = 1000 * (reached[:, :3, 3] - F[test, :3, 3]).norm(dim=-1)
+                if placed is not None:  # as its session measures it, as the chain's error
+                    reached = placed[0][test] @ reached @ placed[1][test]
+                off = reached[:, :3, 3] - measured[test, :3, 3]
+                held_mm[test] = 1000 * off.norm(dim=-1)
     except ValueError as error:
         said = f"{tried}: refused: {error}"
         return list(psoms), [replace(r, residual=said) for r in reports]
-    amplification = max((p.report.amplification for p in fits), default=math.nan)
+    judged = [p.report.amplification for p in fits if not math.isnan(p.report.amplification)]
+    amplification = max(judged, default=math.nan)  # nan: a grid's, spread by construction
     labels = ", ".join(p.report.label for p in fits)
     numbers = (
         f"{tried} ({labels}; {used} round(s) of alternating least squares): held-out "

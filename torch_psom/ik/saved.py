@@ -1,15 +1,17 @@
 """A model's saved form (the body :mod:`torch_psom.io` writes, versioned, checksummed): built
 from a model, and parsed back into one, older versions migrated.
 
-Version 5 holds per PSOM its bases' configurations (:meth:`~torch_psom.basis.Basis.config`),
-its reference vectors and its least-squares factor, the model's state
-(:meth:`~torch_psom.ik.learned.LearnedIK.get_extra_state`: settings, joint types, the number
-of context inputs, fit reports), and the chain of a model learned from the end frame alone
-(:class:`~torch_psom.ik.chain.LatentChain`: its kind and extra state, its buffers, a rigid
-chain's sessions among them, a factor chain's PSOMs), or None. Version 4 held a rigid chain
-as twists and a home frame: it loads as the chain of unit axes nearest it
-(:meth:`~torch_psom.ik.chain.RigidChain.from_twists`), its virtual robots (what a solve
-reads) as saved, without the information an update folds into (that was of the twists).
+Version 6 is version 5 whose fit reports say whether a residual was tried and kept
+(:attr:`~torch_psom.fit.FitReport.residual`, ``residual_kept``); an older report reads as none
+tried. Version 5 holds per PSOM its bases' configurations
+(:meth:`~torch_psom.basis.Basis.config`), its reference vectors and its least-squares factor,
+the model's state (:meth:`~torch_psom.ik.learned.LearnedIK.get_extra_state`: settings, joint
+types, the number of context inputs, fit reports), and the chain of a model learned from the
+end frame alone (:class:`~torch_psom.ik.chain.LatentChain`: its kind and extra state, its
+buffers, a rigid chain's sessions among them, a factor chain's PSOMs), or None. Version 4
+held a rigid chain as twists and a home frame: it loads as the chain of unit axes nearest it
+(:meth:`~torch_psom.ik.chain.RigidChain.from_twists`), its virtual robots (what a solve reads)
+as saved, without the information an update folds into (that was of the twists).
 Version 3 is version 4 without a chain; version 2 is version 3 without context inputs;
 version 1 held per PSOM its Lagrange nodes, reference vectors (pose, then the joints) and
 ``local``, and the settings.
