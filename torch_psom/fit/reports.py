@@ -135,6 +135,12 @@ class FitReport:
         changes: for a rigid chain fitted from a nominal model (``fit(..., nominal=)``), what
             changed against it, as a table (:meth:`Changes.table
             <torch_psom.ik.changes.Changes.table>`); empty otherwise.
+        residual: for a fit from end frames with ``residual="auto"``, what was tried beyond
+            the rigid chain, its held-out error against the chain's, and the decision
+            (:mod:`~torch_psom.ik.residual`); empty where nothing was tried.
+        residual_kept: the virtual robots are that residual model's, refitted to the log,
+            not the chain's outputs (``label``, ``candidates``, ``residual_rms``,
+            ``amplification``, ``unknowns`` and ``equations`` are then theirs).
     """
 
     label: str
@@ -155,6 +161,8 @@ class FitReport:
     explained: bool = True
     sessions: tuple[Session, ...] = ()
     changes: str = ""
+    residual: str = ""
+    residual_kept: bool = False
 
     def with_outliers(self, named: Sequence[tuple[int, float]]) -> FitReport:
         """This report naming the movements a fit found far beyond the noise: ``(index,

@@ -48,8 +48,9 @@ def rigid_chain(model: LearnedIK) -> RigidChain:
     """The rigid chain ``model`` learned, refused where it has none.
 
     A chain that leaves at its movements what no rigid chain of its joints should (kept with
-    ``unexplained="keep"``) is returned with a warning that says so: the rigid chain is all a
-    URDF can hold.
+    ``unexplained="keep"``), or a model whose virtual robots hold a residual beyond it
+    (:attr:`~torch_psom.ik.learned.LearnedIK.residual_kept`), is returned with a warning that
+    says so: the rigid chain is all a URDF can hold.
 
     Raises:
         ValueError: a model learned with ``F_I`` (its virtual robots hold no chain), or one
@@ -77,6 +78,12 @@ def rigid_chain(model: LearnedIK) -> RigidChain:
         warn(
             f"model: the rigid chain is kept although {left[0]}; what it leaves at the "
             "movements is not in the chain, nor in anything written of it"
+        )
+    if model.residual_kept:
+        warn(
+            "model: its virtual robots hold a residual beyond the rigid chain (fit with "
+            f"residual='auto': {model.reports[0].residual}); this is the rigid chain alone, "
+            "without it"
         )
     return chain
 
