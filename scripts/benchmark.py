@@ -48,12 +48,13 @@ from torch_psom.experiments import (
     learn,
     peak_memory_mb,
     pseudo_inverse_ik,
+    session_log,
     surface_task,
 )
 from torch_psom.grid import grid_points
 from torch_psom.ik import IKResult, IKStatus
 from torch_psom.plan import paired_grid
-from torch_psom.pose import orientation_error_deg, position_error_mm, rotation_matrix
+from torch_psom.pose import orientation_error_deg, position_error_mm
 from torch_psom.robot import Robot
 from torch_psom.robots import load
 from torch_psom.virtual import VirtualSplit, add_sensor_noise
@@ -545,8 +546,9 @@ def contention_table(repeats: int) -> None:
 def fit_table(repeats: int) -> None:
     """End-frame fits of a real arm's log sizes (issue 29): a perturbed PUMA over its enlarged
     workspace logged along five surface tasks with 0.03 mm / 0.0034 deg sensors (2,500 and
-    10,000 poses), the KUKA iiwa 14 from 200 random poses of its URDF limits, and 1,500 poses of
-    three sessions (the tracker moved between them); defaults, float64, ``ranges=`` the arm's.
+    10,000 poses), the KUKA iiwa 14 from 200 random poses of its URDF limits, and 1,500 poses
+    of three sessions (:func:`~torch_psom.experiments.session_log`); defaults, float64,
+    ``ranges=`` the arm's.
     Each: the median fit time of ``repeats`` (at most 3) fits, the model's mean and largest
     position error against the arm at 300 random joint vectors, and, for 10,000 poses, the peak
     resident memory above the process (in a fresh process, Linux). The load average says
@@ -560,14 +562,7 @@ def fit_table(repeats: int) -> None:
         rows.append(("PUMA, five surface tasks, 0.03 mm sensors", puma, joints, F, {}))
     joints = iiwa.random_joints(200, generator(0))
     rows.append(("iiwa 14, random, noise-free", iiwa, joints, iiwa.fk(joints), {}))
-    joints = torch.cat([surface_task(puma, 500, seed) for seed in range(3)])
-    F = puma.fk(joints)
-    labels = torch.arange(3).repeat_interleave(500)
-    for label in (1, 2):  # the tracker moved 0.3-0.6 m and turned 20-35 deg
-        moved = torch.eye(4, dtype=F.dtype)
-        moved[:3, :3] = rotation_matrix(F.new_tensor([0.0, 0.35, 0.6]) * label / 2)
-        moved[:3, 3] = F.new_tensor([0.3, -0.2, 0.1]) * label
-        F[labels == label] = moved @ F[labels == label]
+    joints, F, labels = session_log(puma, 500, task=True)  # the tracker moved 0.3-0.6 m
     rows.append(("PUMA, three sessions, noise-free", puma, joints, F, {"sessions": labels}))
     print(f"{'end-frame fit':42s} {'poses':>6s} {'fit (s)':>8s} {'mean (mm)':>10s} "
           f"{'max (mm)':>9s}")  # fmt: skip

@@ -33,9 +33,12 @@ from tqdm import tqdm
 from torch_psom import CompositeIK, robots
 from torch_psom.calibration import calibrate
 from torch_psom.experiments import (
+    SESSION_BASES,
+    SESSION_TOOLS,
     TEST_COUNT,
     draw_targets,
     pseudo_inverse_ik,
+    session_log,
     surface_task,
     write_report,
 )
@@ -174,6 +177,53 @@ def comparison(count: int, quick: bool) -> list[str]:
     return lines
 
 
+def session_rows(quick: bool) -> list[str]:
+    """Logs in three sessions (:func:`~torch_psom.experiments.session_log`: the tracker moved
+    0.3 and 0.6 m, 20 and 35 deg, the tool remounted half a turn in the last) of the perturbed
+    PUMA over its enlarged workspace, noise-free: the fit without ``sessions=`` (refused;
+    kept with ``unexplained="keep"`` to show how far off it is) beside the fit with them. The
+    model error is at 300 new random movements in each session's own frames."""
+    arm = robots.load("puma560", "enlarged").perturbed(seed=2)
+    count = 20 if quick else 60
+    lines = [
+        "| log | sessions= | fit (s) | held-out max, sessions 1 / 2 / 3 (mm) | what the fit says |",
+        "|:---|:---|---:|:---|:---|",
+    ]
+    anywhere = arm.random_joints(300, torch.Generator().manual_seed(99))
+    for task in (False, True):
+        joints, F, labels = session_log(arm, count, task)
+        name = f"3 x {count} {'surface-task' if task else 'random'} movements"
+        for given in (False, True):
+            options = {"sessions": labels} if given else {"unexplained": "keep"}
+            said = ""
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the refusal says it
+                if not given:
+                    try:
+                        CompositeIK.fit(joints, F, ranges=arm.joint_ranges)
+                    except ValueError as error:
+                        said = f"refused: {str(error).split(' (')[0]} ..."
+                start = time.perf_counter()
+                model = CompositeIK.fit(joints, F, ranges=arm.joint_ranges, **options)
+                seconds = time.perf_counter() - start
+            errors = []
+            for s in range(3):
+                truth = SESSION_BASES[s] @ arm.fk(anywhere) @ SESSION_TOOLS[s]
+                session = {"sessions": s} if given else {}
+                errors.append(float(model.validate(anywhere, truth, **session).position_mm.max()))
+            if given:
+                said = "; ".join(
+                    f"session {r.label}: base {r.moved[0]:.0f} mm, {r.moved[1]:.0f} deg, "
+                    f"tool {r.moved[2]:.0f} mm, {r.moved[3]:.0f} deg"
+                    for r in model.fit_reports[0].sessions[1:]
+                )  # fmt: skip
+            lines.append(
+                f"| {name} | {'given' if given else 'none'} | {seconds:.1f} "
+                f"| {' / '.join(f'{e:.3g}' for e in errors)} | {said} |"
+            )
+    return lines
+
+
 def residual_rows(count: int) -> list[str]:
     """A fit with ``residual="auto"`` beside one without, on 300 random movements: of a PUMA
     560 whose joints yield under a 5 kg payload (elastostatic), and of the rigid PUMA with
@@ -263,7 +313,9 @@ def fewest(quick: bool) -> list[str]:
             F, F_I = split.measure(joints)
             start = time.perf_counter()
             try:
-                fk = build(joints, F, F_I)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # few movements: the error below says it
+                    fk = build(joints, F, F_I)
             except ValueError:  # too few movements for it
                 continue
             seconds = time.perf_counter() - start
@@ -286,6 +338,8 @@ def main(argv: list[str] | None = None) -> None:
               *comparison(count, args.quick), "",
               "## The fewest random movements for 1e-3 mm (perturbed PUMA, noise-free)", "",
               *fewest(args.quick), "",
+              "## A log in sessions (the tracker moved, the tool remounted; noise-free)", "",
+              *session_rows(args.quick), "",
               "## Past the rigid chain: residual='auto' (virtual robots refitted to the log)",
               "", *residual_rows(count)]  # fmt: skip
     text = write_report(

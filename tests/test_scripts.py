@@ -247,6 +247,13 @@ def test_end_frames_quick_meets_every_row_of_its_issue(tmp_path: Path) -> None:
     section = text.split("## The fewest")[1]
     fewest = dict(re.findall(r"^\| ([^|]+?) \| (\d+) \|", section, re.M))
     assert int(fewest["end-frame fit"]) <= 13 < int(fewest["fit with F_I"])
+    assert int(fewest["end-frame fit from the nominal model (`nominal=`)"]) <= 10
+    # A log in sessions: refused without the labels, exact with them in every session's frames.
+    for line in text.split("## A log in sessions")[1].split("## ")[0].splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) == 5 and cells[1] in ("none", "given"):
+            worst = max(float(e) for e in cells[3].split(" / "))
+            assert cells[4].startswith("refused") if cells[1] == "none" else worst < 1e-6, cells
     # Past the rigid chain: kept and 3 times closer on the flexible arm, refused on the rigid one.
     residual = {
         (cells[0], cells[2]): cells

@@ -4,54 +4,23 @@ says what it sees."""
 
 from __future__ import annotations
 
-import math
 import warnings
 
 import pytest
 import torch
 
 from torch_psom import CompositeIK, robots
-from torch_psom.experiments import surface_task
-from torch_psom.pose import frame_errors, rotation_matrix
+from torch_psom.experiments import SESSION_BASES as BASES
+from torch_psom.experiments import SESSION_TOOLS as TOOLS
+from torch_psom.experiments import session_log
+from torch_psom.pose import frame_errors
 
 DTYPE = torch.float64
-
-
-def moved(mm: float, deg: float, seed: int) -> torch.Tensor:
-    """A frame ``mm`` from the identity along a random direction, turned ``deg`` about a random
-    axis."""
-    g = torch.Generator().manual_seed(seed)
-    axis, direction = torch.randn(2, 3, generator=g, dtype=DTYPE)
-    T = torch.eye(4, dtype=DTYPE)
-    T[:3, :3] = rotation_matrix(math.radians(deg) * axis / axis.norm())
-    T[:3, 3] = mm / 1000 * direction / direction.norm()
-    return T
-
-
-# Three setups: the tracker moved by 0.3 and 0.6 m, 20 and 35 deg; in the last the tool
-# remounted half a turn about the flange, 50 mm off.
-EYE = torch.eye(4, dtype=DTYPE)
-BASES = [EYE, moved(300, 20, 1), moved(600, 35, 2)]
-TOOLS = [EYE, EYE, moved(50, 180, 3)]
 
 
 @pytest.fixture(scope="module")
 def arm():  # a PUMA 560 off its nominal geometry, over its enlarged workspace
     return robots.load("puma560", "enlarged").perturbed(seed=2)
-
-
-def session_log(arm, count: int, task: bool, labels=(0, 1, 2)):
-    """``count`` movements per session (random, or one surface task each), measured in each
-    session's frames, and their labels."""
-    joints, F, sessions = [], [], []
-    for s, label in enumerate(labels):
-        q = surface_task(arm, count, s) if task else arm.random_joints(
-            count, torch.Generator().manual_seed(10 + s)
-        )  # fmt: skip
-        joints.append(q)
-        F.append(BASES[s] @ arm.fk(q) @ TOOLS[s])
-        sessions += [label] * count
-    return torch.cat(joints), torch.cat(F), torch.tensor(sessions)
 
 
 @pytest.fixture(scope="module")

@@ -9,10 +9,11 @@ the rotation angle in degrees. See ``DESIGN.md``.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -26,7 +27,7 @@ from torch.utils._pytree import tree_leaves
 from torch_psom.basis import Layout
 from torch_psom.ik import ClassicIK, CompositeIK, Errors, IKResult, Stats
 from torch_psom.plan import full_grid, paired_grid
-from torch_psom.pose import orientation_error_deg, position_error_mm
+from torch_psom.pose import orientation_error_deg, position_error_mm, rotation_matrix
 from torch_psom.robot import Robot
 from torch_psom.virtual import VirtualSplit, add_sensor_noise
 
@@ -90,6 +91,43 @@ def surface_task(robot: Robot, count: int, seed: int) -> Tensor:
     u, v = (2 * torch.rand(count, 1, generator=g, dtype=span.dtype) - 1 for _ in range(2))
     joints = centre + u * a + v * b + u * v * c + (u.square() - v.square()) * d
     return torch.minimum(torch.maximum(joints, lower), upper)
+
+
+def moved_frame(mm: float, deg: float, seed: int) -> Tensor:
+    """A frame ``(4, 4)`` (float64) ``mm`` from the identity along a random direction, turned
+    ``deg`` about a random axis, both from ``seed``."""
+    g = torch.Generator().manual_seed(seed)
+    axis, direction = torch.randn(2, 3, generator=g, dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = rotation_matrix(math.radians(deg) * axis / axis.norm())
+    T[:3, 3] = mm / 1000 * direction / direction.norm()
+    return T
+
+
+# Three setups of a log in sessions, as ``scripts/end_frames.py`` and ``scripts/benchmark.py``
+# log them: the tracker moved by 0.3 and 0.6 m, 20 and 35 deg; in the last the tool remounted
+# half a turn about a random axis, 50 mm off. Bases ``(3, 4, 4)``, tools ``(3, 4, 4)``.
+SESSION_BASES = torch.stack([torch.eye(4, dtype=torch.float64), moved_frame(300, 20, 1),
+                             moved_frame(600, 35, 2)])  # fmt: skip
+SESSION_TOOLS = torch.stack([torch.eye(4, dtype=torch.float64)] * 2 + [moved_frame(50, 180, 3)])
+
+
+def session_log(
+    robot: Robot, count: int, task: bool, labels: Sequence[int] = (0, 1, 2)
+) -> tuple[Tensor, Tensor, Tensor]:
+    """A log in the three sessions :data:`SESSION_BASES` and :data:`SESSION_TOOLS`: ``count``
+    movements per session (random, seeds 10, 11, 12, or one :func:`surface_task` each, seeds
+    0, 1, 2), noise-free, measured in each session's frames: joints ``(3 count, n)``, end
+    frames ``(3 count, 4, 4)`` and each movement's label from ``labels`` ``(3 count,)``."""
+    joints, frames = [], []
+    for s in range(len(labels)):
+        q = surface_task(robot, count, s) if task else robot.random_joints(
+            count, torch.Generator().manual_seed(10 + s)
+        )  # fmt: skip
+        joints.append(q)
+        frames.append(SESSION_BASES[s] @ robot.fk(q) @ SESSION_TOOLS[s])
+    sessions = torch.tensor(list(labels)).repeat_interleave(count)
+    return torch.cat(joints), torch.cat(frames), sessions
 
 
 def draw_targets(
