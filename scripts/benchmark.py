@@ -546,9 +546,9 @@ def contention_table(repeats: int) -> None:
 def fit_table(repeats: int) -> None:
     """End-frame fits of a real arm's log sizes (issue 29): a perturbed PUMA over its enlarged
     workspace logged along five surface tasks with 0.03 mm / 0.0034 deg sensors (2,500 and
-    10,000 poses), the KUKA iiwa 14 from 200 random poses of its URDF limits, and 1,500 poses
-    of three sessions (:func:`~torch_psom.experiments.session_log`); defaults, float64,
-    ``ranges=`` the arm's.
+    10,000 poses) and along one (1,750 poses, as the real log's surface task), the KUKA iiwa 14
+    from 200 random poses of its URDF limits, and 1,500 poses of three sessions
+    (:func:`~torch_psom.experiments.session_log`); defaults, float64, ``ranges=`` the arm's.
     Each: the median fit time of ``repeats`` (at most 3) fits, the model's mean and largest
     position error against the arm at 300 random joint vectors, and, for 10,000 poses, the peak
     resident memory above the process (in a fresh process, Linux). The load average says
@@ -560,6 +560,9 @@ def fit_table(repeats: int) -> None:
         joints = torch.cat([surface_task(puma, count // 5, seed) for seed in range(5)])
         F = add_sensor_noise(puma.fk(joints), 0.03, math.degrees(0.03 / 500), generator(0))
         rows.append(("PUMA, five surface tasks, 0.03 mm sensors", puma, joints, F, {}))
+    joints = surface_task(puma, 1_750, 0)  # as the real log's surface task
+    F = add_sensor_noise(puma.fk(joints), 0.03, math.degrees(0.03 / 500), generator(0))
+    rows.append(("PUMA, one surface task, 0.03 mm sensors", puma, joints, F, {}))
     joints = iiwa.random_joints(200, generator(0))
     rows.append(("iiwa 14, random, noise-free", iiwa, joints, iiwa.fk(joints), {}))
     joints, F, labels = session_log(puma, 500, task=True)  # the tracker moved 0.3-0.6 m
@@ -580,9 +583,8 @@ def fit_table(repeats: int) -> None:
     out = subprocess.run(
         [sys.executable, __file__, "--fit-memory"], capture_output=True, text=True, check=True
     )
-    print(
-        f"peak resident memory of the 10,000-pose fit, above the process: {out.stdout.strip()} MB"
-    )
+    peak = out.stdout.split()[-1]  # after the "$ argv" line
+    print(f"peak resident memory of the 10,000-pose fit, above the process: {peak} MB")
     load1, load5, _ = os.getloadavg()
     print(f"load average {load1:.2f} (1 min) {load5:.2f} (5 min)")
 

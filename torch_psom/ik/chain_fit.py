@@ -92,6 +92,11 @@ REFACTORISATIONS = 8
 # step's gain is too slow to go on for (a minimum of nonzero cost).
 ITERATIONS = 200
 SLOW = 1e-4
+# Iterations of the relaxed polish where it is only the start of a rigid chain's: it ranks the
+# starts and brings the best near a rigid chain, which the rigid polish then converges from on
+# every row (a one-task log, whose relaxed polish crawls for a hundred steps, fits 3-4 times
+# faster, to the same digits).
+RELAXED_ITERATIONS = 10
 # Points of the learned ranges the coverage is judged at.
 _RANGE_SAMPLES = 2048
 # Equations per unknown below which a log's bad rows cannot be told from the rest.
@@ -307,13 +312,17 @@ def _to_rigid(psoms: Sequence[PSOM], centre: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _solve(
-    residual: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]], x0: Tensor, floor: Tensor
+    residual: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]],
+    x0: Tensor,
+    floor: Tensor,
+    iterations: int = ITERATIONS,
 ) -> LMResult:
     """Levenberg-Marquardt from ``x0 (b, P)`` on a compressed residual, down to the cost
     ``floor`` (``()``: rounding), or until a step gains less than ``SLOW`` of the cost (a
-    minimum of nonzero cost: what the chain cannot hold, or the sensors' noise)."""
+    minimum of nonzero cost: what the chain cannot hold, or the sensors' noise), for at most
+    ``iterations``."""
     return levenberg_marquardt(
-        residual, x0, max_iterations=ITERATIONS, cost_tolerance=floor.expand(x0.shape[0]),
+        residual, x0, max_iterations=iterations, cost_tolerance=floor.expand(x0.shape[0]),
         reduction_tolerance=SLOW, **default_tolerances(x0.dtype),
     )  # fmt: skip
 
@@ -430,6 +439,7 @@ def fit_chain(
             lambda v, index: compress(factors.chunks(v, F[spread])),
             x[cost.argsort()[:POLISHED]],
             _floor(F[spread], weights),
+            RELAXED_ITERATIONS if rigid else ITERATIONS,
         )
         best = int(result.cost.argmin())
         iterations = SWEEPS * len(W) + int(result.iterations[best])
