@@ -11,7 +11,7 @@ import torch
 import torch_psom.ik.chain
 from torch_psom.experiments import peak_tensor_mb
 from torch_psom.ik.chain import Factors, column_weights
-from torch_psom.ik.chain_fit import _solve_normal
+from torch_psom.ik.chain_starts import solve_normal
 
 
 def random_factors(
@@ -78,7 +78,7 @@ def test_the_normal_equations_are_solved_by_cholesky_raising_the_damping_where_i
     JtJ = Q @ torch.diag_embed(e) @ Q.mT
     JtJ[2, 5, 7] = JtJ[2, 7, 5] = torch.nan
     Jty = torch.randn(3, 200, generator=generator, dtype=torch.float64)
-    x = _solve_normal(JtJ, Jty, 0.0)
+    x = solve_normal(JtJ, Jty, 0.0)
     assert bool(x[:2].isfinite().all()) and bool(x[2].isnan().all())
     eye = torch.eye(200, dtype=JtJ.dtype)
     floor = 100 * torch.finfo(JtJ.dtype).eps * JtJ[:2].diagonal(dim1=-2, dim2=-1).mean(-1)
@@ -93,7 +93,8 @@ def test_the_rigid_chains_jacobian_is_autograds_with_sessions_and_prismatic_join
     """The analytic Jacobian of a rigid chain's residual (its fixed frames, and each session's
     base and tool after the first) against forward-mode autograd, away from the chain's own
     parameters (rotations of up to a radian) and across three sessions."""
-    from torch_psom.ik.chain import RigidChain, column_weights
+    from torch_psom.ik.chain import column_weights
+    from torch_psom.ik.rigid import RigidChain
     from torch_psom.pose import rotation_matrix
 
     g = torch.Generator().manual_seed(3)

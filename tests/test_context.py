@@ -248,7 +248,7 @@ def test_the_models_kept_per_context_follow_the_settings_and_stay_right() -> Non
     # More context values than are kept: the least recently used are dropped (0.9, asked
     # between the others, stays), and the answers do not change.
     def at(c: float) -> object:
-        return model._at(torch.tensor([c], dtype=torch.float64))
+        return model._contexts().at(torch.tensor([c], dtype=torch.float64))
 
     kept, oldest = at(0.9), at(0.0)
     for c in torch.linspace(0.0, 1.5, 20).tolist():

@@ -19,7 +19,8 @@ from torch_psom.basis import nodes
 from torch_psom.dh import robot_dh
 from torch_psom.export import learned_robot
 from torch_psom.ik import CompositeIK, place, register, what_changed
-from torch_psom.ik.chain import FactorChain, RigidChain
+from torch_psom.ik.chain import FactorChain
+from torch_psom.ik.rigid import RigidChain
 from torch_psom.ik.urdf import rpy
 from torch_psom.pose import frame_errors, invert_frames, rotation_matrix, rotation_vector
 from torch_psom.psom import PSOM

@@ -15,16 +15,20 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "torch_psom"
 # Shared numerics: both sides may use them.
-SHARED = {"_batch", "_checks", "_progress", "axes", "distance", "pose", "solve", "tracker"}
+SHARED = {
+    "_batch", "_checks", "_progress", "axes", "distance", "multistart", "pose", "solve", "tracker"
+}  # fmt: skip
 # The learner: learns from measurements alone.
 LEARNER = {
     "basis", "grid", "io", "logs", "pairs", "psom",
     "fit", "fit.bases", "fit.checks", "fit.coverage", "fit.least_squares", "fit.precision",
     "fit.reports", "fit.screening", "fit.selection",
-    "ik", "ik.chain", "ik.chain_fit", "ik.changes", "ik.compiled", "ik.context", "ik.criteria",
-    "ik.driver", "ik.end_frames", "ik.fitting", "ik.judgement", "ik.learned", "ik.models",
-    "ik.nominal", "ik.path", "ik.relation", "ik.residual", "ik.results", "ik.saved",
-    "ik.sessions", "ik.settings", "ik.starts", "ik.stats", "ik.updates", "ik.urdf",
+    "ik", "ik.arguments", "ik.chain", "ik.chain_fit", "ik.chain_starts", "ik.changes",
+    "ik.compiled", "ik.context", "ik.criteria", "ik.driver", "ik.end_frames", "ik.fitting",
+    "ik.judgement", "ik.learned", "ik.models", "ik.nominal", "ik.path", "ik.relation",
+    "ik.requests", "ik.residual", "ik.results", "ik.rigid", "ik.saved", "ik.sessions",
+    "ik.settings",
+    "ik.starts", "ik.stats", "ik.updates", "ik.urdf",
 }  # fmt: skip
 # Movement plans: torch and the learner's node layouts and grids only.
 PLAN = {"plan"}

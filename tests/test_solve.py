@@ -3,12 +3,12 @@ from __future__ import annotations
 import pytest
 import torch
 
+from torch_psom.multistart import multistart
 from torch_psom.solve import (
     LMState,
     Status,
     _unrolled_cholesky_solve,
     levenberg_marquardt,
-    multistart,
 )
 
 

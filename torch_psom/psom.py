@@ -30,7 +30,8 @@ from torch_psom._checks import check_like, check_positive_int, check_tensor
 from torch_psom.basis import Basis, LagrangeBasis, Stacked, stack
 from torch_psom.distance import augmented, squared_distances
 from torch_psom.grid import grid_points
-from torch_psom.solve import default_tolerances, multistart, rounding_floor
+from torch_psom.multistart import multistart
+from torch_psom.solve import default_tolerances, rounding_floor
 
 # Elements of the largest intermediate one evaluation chunk may hold: small enough to stay in
 # cache.

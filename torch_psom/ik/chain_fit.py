@@ -36,29 +36,33 @@ import torch
 from torch import Tensor
 
 from torch_psom._checks import warn
-from torch_psom.basis import nodes
-from torch_psom.fit import FarRow, Session, basis_of, farthest_row, screen, triangular_factor
+from torch_psom.fit import FarRow, Session, farthest_row, screen, triangular_factor
+from torch_psom.ik.arguments import Options
 from torch_psom.ik.chain import (
     FactorChain,
     Factors,
     LatentChain,
-    RigidChain,
     column_weights,
     compress,
-    homogeneous,
-    products,
 )
-from torch_psom.ik.fitting import Options, part_axes
+from torch_psom.ik.chain_starts import (
+    START_ROWS,
+    SWEEPS,
+    factor_psoms,
+    relaxed_starts,
+    rigidify,
+    spread_rows,
+    to_rigid,
+)
 from torch_psom.ik.judgement import Log, judge_chain
 from torch_psom.ik.relation import part_inputs
+from torch_psom.ik.rigid import RigidChain
 from torch_psom.ik.sessions import (
     joined_sessions,
     placed_sessions,
     session_hint,
     session_reports,
 )
-from torch_psom.pose import invert_frames, rotation_matrix
-from torch_psom.psom import PSOM
 from torch_psom.solve import (
     LMResult,
     Status,
@@ -67,11 +71,7 @@ from torch_psom.solve import (
     rounding_floor,
 )
 
-# Starts of the alternating least squares (the first: every joint turning about z with no
-# frame between; the others: random frames between), their sweeps, and how many of the best
-# are polished.
-STARTS = 16
-SWEEPS = 10
+# How many of the best relaxed starts are polished.
 POLISHED = 3
 # What a chain fit does, in order (the stages of its progress bar).
 STAGES = (
@@ -80,14 +80,6 @@ STAGES = (
     "the rigid chain and bad rows",
     "judgement",
 )
-# The rows of a log the starts are found on, at most (and at least twice the factors' unknowns
-# over 12 numbers a frame).
-START_ROWS = 400
-# A sweep's normal equations that rounding leaves short of positive definite are factored
-# again with the damping raised this much, at most this many times (from the floor of 100
-# rounding units of the mean diagonal to far above the mean diagonal itself).
-DAMPING_STEP = 100.0
-REFACTORISATIONS = 8
 # Levenberg-Marquardt iterations of each polish, and the fraction of the cost below which a
 # step's gain is too slow to go on for (a minimum of nonzero cost).
 ITERATIONS = 200
@@ -103,66 +95,11 @@ _RANGE_SAMPLES = 2048
 REDUNDANCY = 2.0
 
 
-def _solve_normal(JtJ: Tensor, Jty: Tensor, ridge: float) -> Tensor:
-    """``(J^T J + lambda I)^-1 J^T y`` batched, ``JtJ (b, P, P)``, ``Jty (b, P)`` -> ``(b,
-    P)``, by Cholesky: ``lambda`` the ridge relative to the mean of ``diag(J^T J)`` (at least a
-    rounding-level floor, for directions nothing determines). Where rounding leaves ``J^T J +
-    lambda I`` short of positive definite, its ``lambda`` is raised ``DAMPING_STEP``-fold and
-    it is factored again, up to ``REFACTORISATIONS`` times; a start whose matrix is still not
-    positive definite (not finite, or ``J^T J`` zero) gets NaN coefficients, and its cost ranks
-    it last."""
-    scale = JtJ.diagonal(dim1=-2, dim2=-1).mean(-1)  # (b,)
-    lam = max(ridge, 100 * torch.finfo(JtJ.dtype).eps) * scale
-
-    def factored(index: Tensor | slice) -> tuple[Tensor, Tensor]:
-        A = JtJ[index].clone()
-        A.diagonal(dim1=-2, dim2=-1).add_(lam[index, None])
-        L, info = torch.linalg.cholesky_ex(A)
-        return torch.cholesky_solve(Jty[index, :, None], L)[..., 0], info
-
-    x, info = factored(slice(None))
-    for _ in range(REFACTORISATIONS):
-        failed = info.nonzero()[:, 0]
-        if failed.numel() == 0:
-            break
-        lam[failed] *= DAMPING_STEP
-        x[failed], info[failed] = factored(failed)
-    return torch.where((info == 0)[:, None], x, torch.nan)
-
-
-def _rigid_start(
-    psom: PSOM, columns: slice, types: Sequence[str], frames: Tensor, centre: Tensor
-) -> Tensor:
-    """Coefficients ``(P, 3, 4)`` of ``psom`` (a factor of joints ``columns``) that hold the
-    chain ``G_1 Z_1 G_2 Z_2 ...`` over its joints, ``Z_i`` the joint's motion about (or along)
-    ``z`` from the range centre ``centre (n,)`` and ``G_i`` the rigid ``frames (m, 4, 4)``: a
-    least-squares fit at a grid of points (exact where the basis holds the chain)."""
-    lower, upper = psom.bounds()
-    m = psom.dim
-    joints = range(columns.start, columns.stop)
-    axes = [nodes(float(lo), float(hi), 5, dtype=lower.dtype, device=lower.device)
-            for lo, hi in zip(lower, upper, strict=True)]  # fmt: skip
-    points = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, m)
-    T = torch.eye(4, dtype=lower.dtype, device=lower.device).expand(points.shape[0], 4, 4)
-    for i, j in enumerate(joints):
-        q = points[:, i] - centre[j]
-        Z = torch.eye(4, dtype=q.dtype, device=q.device).repeat(q.shape[0], 1, 1)
-        if types[j] == "revolute":
-            c, s = torch.cos(q), torch.sin(q)
-            Z[:, 0, 0], Z[:, 0, 1], Z[:, 1, 0], Z[:, 1, 1] = c, -s, s, c
-        else:
-            Z[:, 2, 3] = q
-        T = T @ frames[i] @ Z
-    design = psom.design(points)
-    W = torch.linalg.lstsq(design, T[:, :3, :].flatten(1)).solution
-    return W.reshape(-1, 3, 4)
-
-
 class Start(NamedTuple):
     """A rigid chain to fit from instead of the relaxed factors' (a nominal model's, placed in
     the tracker's frame) and the prior that holds the fit toward it: ``prior (P,)`` the weight
     of each of the chain's parameters (:meth:`RigidChain.flat
-    <torch_psom.ik.chain.RigidChain.flat>`) as a residual row of its motion from the start."""
+    <torch_psom.ik.rigid.RigidChain.flat>`) as a residual row of its motion from the start."""
 
     chain: RigidChain
     prior: Tensor
@@ -209,106 +146,6 @@ class ChainFit:
     explained: bool
     movements: float
     sessions: tuple[Session, ...] = ()
-
-
-def _factor_psoms(
-    joints: Tensor,
-    groups: Sequence[slice],
-    types: Sequence[str],
-    ranges: Tensor,
-    context: Tensor | None,
-    options: Options,
-) -> tuple[list[PSOM], list[str]]:
-    """A factor PSOM (12 outputs, zero coefficients) per group of joints, on the basis the
-    options ask (``fourier`` degree 1 by default), and their labels."""
-    psoms, labels = [], []
-    n = joints.shape[1]
-    for g in groups:
-        bases, label = basis_of(
-            part_axes(ranges, types, g, context),
-            part_inputs(joints, g, context),
-            options.basis.part(g, n),
-        )
-        psoms.append(PSOM(bases, joints.new_zeros(*[b.size for b in bases], 12)))
-        labels.append(label)
-    return psoms, labels
-
-
-def _starts(
-    psoms: Sequence[PSOM],
-    groups: Sequence[slice],
-    types: Sequence[str],
-    centre: Tensor,
-    scale: float,
-    count: int,
-) -> list[Tensor]:
-    """Per factor the coefficients ``(count, P_j, 3, 4)`` of ``count`` starts: the first with
-    every joint turning about ``z`` and no frame between, the others with random frames
-    between (rotations of any angle, offsets of ``scale``), drawn from a fixed seed."""
-    generator = torch.Generator().manual_seed(0)
-    dtype, device = centre.dtype, centre.device
-    n = centre.shape[0]
-    eye = torch.eye(4, dtype=dtype)
-    frames = [eye.expand(n, 4, 4)]
-    for _ in range(count - 1):
-        rotvec = 2.0 * torch.randn(n, 3, generator=generator, dtype=dtype)
-        offset = scale / n * torch.randn(n, 3, generator=generator, dtype=dtype)
-        G = eye.repeat(n, 1, 1)
-        G[:, :3, :3] = rotation_matrix(rotvec)
-        G[:, :3, 3] = offset
-        frames.append(G)
-    return [
-        torch.stack([_rigid_start(p, g, types, G[g].to(device), centre) for G in frames])
-        for p, g in zip(psoms, groups, strict=True)
-    ]
-
-
-def _rigidify(W: Sequence[Tensor], sample: Sequence[Tensor]) -> list[Tensor]:
-    """The coefficients ``W`` (per factor ``(P_j, 3, 4)``) with every interface between
-    factors made as rigid as it can be: the product of the factors up to it takes the constant
-    linear map ``S^(1/2)`` off its rotation block, ``S`` the mean of ``A^T A`` over the
-    ``sample`` (per factor its design at points of the ranges), and hands it to the next
-    factor (the product is unchanged)."""
-    W = [w.clone() for w in W]
-    before = None
-    for j in range(len(W) - 1):
-        M = homogeneous(torch.einsum("mp,pxy->mxy", sample[j], W[j]))
-        before = M if before is None else before @ M
-        A = before[:, :3, :3]
-        e, V = torch.linalg.eigh((A.mT @ A).mean(0))
-        root = V @ torch.diag(e.clamp_min(0).sqrt()) @ V.mT
-        inverse = V @ torch.diag(e.clamp_min(torch.finfo(e.dtype).tiny).rsqrt()) @ V.mT
-        W[j] = torch.cat([W[j][..., :3] @ inverse, W[j][..., 3:]], -1)
-        W[j + 1] = root @ W[j + 1]
-        before = before @ torch.block_diag(inverse, inverse.new_ones(1, 1))
-    return W
-
-
-def _to_rigid(psoms: Sequence[PSOM], centre: Tensor) -> tuple[Tensor, Tensor]:
-    """The product of exponentials of a chain of one-joint factor PSOMs (fitted): the twists
-    ``(n, 6)`` and the home frame ``(4, 4)`` at the joints' ``centre (n,)``, each twist
-    ``dF/dtheta_i F^-1`` there (its rotation part made skew)."""
-    Ms, dMs = [], []
-    for i, p in enumerate(psoms):
-        value, slope = p.value_and_jacobian(centre[i : i + 1][None])  # (1, 12), (1, 12, 1)
-        Ms.append(homogeneous(value.reshape(1, 3, 4)))
-        dMs.append(torch.cat([slope[..., 0].reshape(1, 3, 4), torch.zeros_like(Ms[-1][:, :1])], 1))
-    before, after = products(Ms)
-    F0 = (before[-1] @ Ms[-1])[0]
-    U, _, Vh = torch.linalg.svd(F0[:3, :3])
-    R = U @ Vh
-    if torch.linalg.det(R) < 0:
-        R = U @ torch.diag(R.new_tensor([1.0, 1.0, -1.0])) @ Vh
-    home = F0.clone()
-    home[:3, :3] = R
-    inverse = invert_frames(home)
-    twists = []
-    for i in range(len(psoms)):
-        X = (before[i] @ dMs[i] @ after[i])[0] @ inverse
-        skewed = 0.5 * (X[:3, :3] - X[:3, :3].mT)
-        w = torch.stack([skewed[2, 1], skewed[0, 2], skewed[1, 0]])
-        twists.append(torch.cat([w, X[:3, 3]]))
-    return torch.stack(twists), home
 
 
 def _solve(
@@ -372,7 +209,7 @@ def fit_chain(
             (the joints named), sessions for a chain of factors.
     """
     M = joints.shape[0]
-    psoms, labels = _factor_psoms(joints, groups, types, ranges, context, options)
+    psoms, labels = factor_psoms(joints, groups, types, ranges, context, options)
     unknowns = 12 * sum(p.size for p in psoms) - 12 * (len(psoms) - 1)
     rigid = (
         all(g.stop - g.start == 1 for g in groups)
@@ -420,18 +257,11 @@ def fit_chain(
         # its own form.
         step(STAGES[0])
         spread = own[
-            _spread(own.shape[0], max(START_ROWS, math.ceil(2 * unknowns / 12)), own.device)
+            spread_rows(own.shape[0], max(START_ROWS, math.ceil(2 * unknowns / 12)), own.device)
         ]
         factors = Factors([D[spread] for D in designs], weights)
         centre = ranges.mean(-1)
-        scale = float(F[:, :3, 3].std(0).norm())
-        W = _starts(psoms, groups, types, centre, scale, STARTS)
-        for _ in range(SWEEPS):  # alternating least squares, every start at once
-            for j in range(len(W)):
-                JtJ, Jty = factors.normal_equations(j, W, F[spread])
-                W[j] = _solve_normal(JtJ, Jty, options.ridge).reshape(W[j].shape)
-        x = torch.cat([w.flatten(1) for w in W], -1)
-        cost = factors.cost(x, F[spread])
+        x, cost = relaxed_starts(psoms, groups, types, factors, F[spread], centre, options.ridge)
         if not rigid:
             factors, spread = Factors(designs, weights), torch.arange(M, device=joints.device)
         step(STAGES[1])
@@ -442,9 +272,9 @@ def fit_chain(
             RELAXED_ITERATIONS if rigid else ITERATIONS,
         )
         best = int(result.cost.argmin())
-        iterations = SWEEPS * len(W) + int(result.iterations[best])
+        iterations = SWEEPS * len(psoms) + int(result.iterations[best])
         status = int(result.status[best])
-        W = _rigidify([w[0] for w in factors.split(result.x[best : best + 1])], [
+        W = rigidify([w[0] for w in factors.split(result.x[best : best + 1])], [
             p.design(part_inputs(sample, g, sample_context))
             for p, g in zip(psoms, groups, strict=True)
         ])  # fmt: skip
@@ -452,7 +282,7 @@ def fit_chain(
             p.assign(w.reshape(p.weights.shape))
         empty = joints.new_zeros(0, 0)
         if rigid:
-            twists, home = _to_rigid(psoms, centre)
+            twists, home = to_rigid(psoms, centre)
             chain = RigidChain.from_twists(twists, home, centre, types, position_weight, empty)
         else:
             contexts = 0 if context is None else context.shape[1]
@@ -644,14 +474,6 @@ def _screened(
         return farthest_row(residuals, leverage, slice(3, None, 4), chain.position_weight**-0.5)
 
     return screen(M, fit, farthest, mode, log[0].device)
-
-
-def _spread(M: int, count: int, device: torch.device) -> Tensor:
-    """``(min(M, count),)`` rows spread evenly over a log of ``M`` (a log in the order it was
-    recorded keeps every task)."""
-    if M <= count:
-        return torch.arange(M, device=device)
-    return torch.linspace(0, M - 1, count, device=device).round().long().unique()
 
 
 def _floor(F: Tensor, weights: Tensor) -> Tensor:

@@ -17,9 +17,9 @@ import torch
 from torch import Tensor
 
 from torch_psom.axes import dh_frames, nearest
-from torch_psom.ik.chain import RigidChain, joint_motions
 from torch_psom.ik.learned import LearnedIK
 from torch_psom.ik.nominal import NOT_PARALLEL, Nominal, Placement, register
+from torch_psom.ik.rigid import RigidChain, joint_motions
 from torch_psom.ik.urdf import rigid_chain
 from torch_psom.pose import (
     frame_errors,

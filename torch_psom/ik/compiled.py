@@ -22,7 +22,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torch_psom._checks import check_frames, frame_faults, warn
+from torch_psom._checks import check_frames, check_positive_int, frame_faults, warn
 from torch_psom.ik.criteria import COVER_SAFETY, Criteria, explained_cost, floors, verdict
 from torch_psom.ik.driver import COLD_DAMPING, WARM_DAMPING, Posture, Setup, solve_chunk, toward
 from torch_psom.ik.relation import Relation
@@ -122,6 +122,28 @@ def compile_graph(
         options.update(isolate_recompiles=True, recompile_limit=4 * sizes)
     graph = block(iterations, setup.max_iterations, setup.criteria.given)
     return torch.compile(graph, fullgraph=True, dynamic=False, backend=backend, **options)
+
+
+def compiled_solve(
+    max_batch: int, iterations: int, posture: bool | None, contexts: int
+) -> CompiledSolve | None:
+    """The :class:`CompiledSolve` that :meth:`~torch_psom.ik.learned.LearnedIK.compile_solver`
+    asks for (None for ``max_batch=0``), of a model of ``contexts`` context inputs.
+
+    Raises:
+        ValueError: a negative ``max_batch``, ``iterations`` below 1, a model with context
+            inputs (each context value is a model of its own) and ``max_batch > 0``.
+        TypeError: ``posture`` neither a bool nor None."""
+    check_positive_int("max_batch", max_batch, minimum=0)
+    check_positive_int("iterations", iterations)
+    if posture is not None and not isinstance(posture, bool):
+        raise TypeError(f"posture: expected a bool or None, got {type(posture).__name__}")
+    if contexts and max_batch:
+        raise ValueError(
+            "compile_solver: a model with context inputs solves eagerly (each context value is "
+            "a model of its own); max_batch must be 0"
+        )
+    return CompiledSolve(max_batch, iterations) if max_batch else None
 
 
 class CompiledSolve:

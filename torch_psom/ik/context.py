@@ -134,3 +134,9 @@ class ContextSetups:
             relation = build(fixed, 0, self._settings["position_weight"], self._right)
             self._kept[key] = Setup.of(relation, self._reports, self._settings)
         return self._kept[key]
+
+    def groups(self, values: Tensor) -> list[tuple[Setup, Tensor]]:
+        """The targets of context ``values (N, p)`` grouped by value: per distinct value its
+        setup (:meth:`at`) and the rows ``(r,)`` that have it."""
+        unique, which = torch.unique(values, dim=0, return_inverse=True)
+        return [(self.at(v), torch.nonzero(which == g).squeeze(1)) for g, v in enumerate(unique)]

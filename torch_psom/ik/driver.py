@@ -39,12 +39,12 @@ from torch_psom.ik.results import IKResult
 from torch_psom.ik.settings import Settings
 from torch_psom.ik.starts import StoredPoses
 from torch_psom.logs import SolveLog
+from torch_psom.multistart import multistart
 from torch_psom.solve import (
     LMResult,
     ResidualFn,
     default_tolerances,
     levenberg_marquardt,
-    multistart,
 )
 
 # Targets solved together. Memory grows with the chunk, not the batch (about 7 kB per target

@@ -20,9 +20,10 @@ from torch_psom._progress import stages
 from torch_psom.basis import nodes
 from torch_psom.fit import FitReport
 from torch_psom.grid import grid_points, paired_points
+from torch_psom.ik.arguments import Options, prepare_fit
 from torch_psom.ik.chain import FactorChain, LatentChain
 from torch_psom.ik.chain_fit import STAGES, ChainFit, fit_chain, refit_chain
-from torch_psom.ik.fitting import ModelParts, Options, Update, fit_parts, prepare_fit
+from torch_psom.ik.fitting import ModelParts, Update, fit_parts
 from torch_psom.ik.nominal import Nominal, Placement, nominal_start
 from torch_psom.ik.relation import Relation, part_inputs, virtual_outputs
 from torch_psom.ik.residual import refit_to_log

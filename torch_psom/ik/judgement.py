@@ -20,8 +20,9 @@ from torch import Tensor
 
 from torch_psom._checks import warn
 from torch_psom.fit.coverage import WARN_AMPLIFICATION, coverage
-from torch_psom.ik.chain import LatentChain, RigidChain
-from torch_psom.ik.fitting import unexplained_fit
+from torch_psom.ik.arguments import unexplained_fit
+from torch_psom.ik.chain import LatentChain
+from torch_psom.ik.rigid import RigidChain
 from torch_psom.pose import frame_errors, pose_vectors, pose_weights
 
 # A chain that leaves more than this at its own movements (RMS) is not a rigid chain of these
@@ -102,7 +103,7 @@ def judge_chain(
     over the learned ranges (``sample (S, n)``, ``sample_context``; in every session's frames,
     for a log in sessions), what it leaves poorly determined (warned about where it matters),
     and whether the residual is one a rigid chain of these joints leaves: where not, the fit is
-    refused or kept as ``unexplained`` says (:func:`~torch_psom.ik.fitting.unexplained_fit`;
+    refused or kept as ``unexplained`` says (:func:`~torch_psom.ik.arguments.unexplained_fit`;
     ``hint`` added to its message). Nothing is changed.
 
     Raises:

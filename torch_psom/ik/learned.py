@@ -1,10 +1,8 @@
 """What :class:`~torch_psom.ik.models.ClassicIK` and :class:`~torch_psom.ik.models.CompositeIK`
 share: a module of PSOMs with settings, fit reports and factors, and the public methods that
-solve, compile, measure, update and save it. The work is done in the package's modules: the
-relation (:mod:`~torch_psom.ik.relation`), the criteria (:mod:`~torch_psom.ik.criteria`), the
-start search (:mod:`~torch_psom.ik.starts`), the driver (:mod:`~torch_psom.ik.driver`), the
-compiled path (:mod:`~torch_psom.ik.compiled`), context inputs (:mod:`~torch_psom.ik.context`),
-fitting (:mod:`~torch_psom.ik.fitting`) and the saved form (:mod:`~torch_psom.ik.saved`).
+solve, compile, measure, update and save it. The work is done in :mod:`torch_psom.ik`'s other
+modules: ``requests`` (a solve's arguments), ``relation``, ``criteria``, ``starts``, ``driver``,
+``compiled``, ``context``, ``fitting`` (the movements' checks), ``updates`` and ``saved``.
 """
 
 from __future__ import annotations
@@ -33,10 +31,10 @@ from torch_psom._checks import (
 from torch_psom.fit import FitReport
 from torch_psom.ik import saved
 from torch_psom.ik.chain import LatentChain
-from torch_psom.ik.compiled import ITERATIONS, CompiledSolve
+from torch_psom.ik.compiled import ITERATIONS, CompiledSolve, compiled_solve
 from torch_psom.ik.context import ContextSetups, check_context, check_contexts
 from torch_psom.ik.criteria import reach_defect
-from torch_psom.ik.driver import Setup, solve_batch, target_joints
+from torch_psom.ik.driver import Setup, solve_batch
 from torch_psom.ik.fitting import (
     ModelParts,
     Update,
@@ -46,12 +44,12 @@ from torch_psom.ik.fitting import (
 )
 from torch_psom.ik.path import PathResult, solve_path
 from torch_psom.ik.relation import Relation, build
+from torch_psom.ik.requests import solve_request
 from torch_psom.ik.results import IKResult, Validation
 from torch_psom.ik.sessions import check_sessions, session_frames
 from torch_psom.ik.settings import Settings, check_settings, default_starts
 from torch_psom.ik.updates import updated
 from torch_psom.logs import SolveLog, write_solve
-from torch_psom.pose import invert_frames
 from torch_psom.psom import PSOM
 
 
@@ -87,11 +85,7 @@ class LearnedIK(nn.Module):
         **settings: Unpack[Settings],
     ) -> None:
         super().__init__()
-        checked = check_settings(settings)
-        self.position_weight = checked["position_weight"]
-        self._given_starts = checked["starts"]
-        self.max_iterations = checked["max_iterations"]
-        self._given_tolerance = checked["residual_tolerance"]
+        self._take_settings(settings)
         self.parts = nn.ModuleList(psoms)
         ref = psoms[0].weights
         if reports is not None and len(reports) != len(psoms):
@@ -150,6 +144,14 @@ class LearnedIK(nn.Module):
         relation = self.relation
         return torch.stack([relation.lower, relation.upper], -1)
 
+    def _take_settings(self, settings: Settings) -> None:
+        """Hold ``settings`` (as the constructor takes them), checked, the defaults filled in."""
+        checked = check_settings(settings)
+        self.position_weight = checked["position_weight"]
+        self._given_starts = checked["starts"]
+        self.max_iterations = checked["max_iterations"]
+        self._given_tolerance = checked["residual_tolerance"]
+
     def _settings(self) -> Settings:
         """The solve settings, as the constructor takes them."""
         return Settings(
@@ -199,13 +201,12 @@ class LearnedIK(nn.Module):
             "setup", lambda: Setup.of(self.relation, self.reports, self._solve_settings())
         )
 
-    def _at(self, values: Tensor) -> Setup:
-        """The solve setup at context ``values: (p,)``, kept for the values last asked."""
-        setups: ContextSetups = self._cached(
+    def _contexts(self) -> ContextSetups:
+        """The solve setups at context values, kept for the values last asked."""
+        return self._cached(
             "at",
             lambda: ContextSetups(self.psoms, self.reports, self._solve_settings(), self.right),
         )
-        return setups.at(values)
 
     @property
     def sessions(self) -> tuple[int, ...]:
@@ -296,41 +297,24 @@ class LearnedIK(nn.Module):
             far from every pair of stored poses); it is never an exception. A model whose fit
             said it is not the arm (kept, :attr:`explained` False) converges on no target.
         """
-        ref = self.psoms[0].weights
-        check_tensor("targets", targets, ("...", 4, 4), finite=False)  # check_frames: finite
-        flat, batch = flatten_batch(targets, 2)
-        check_like("targets", flat, ref, "the model's buffers")
-        joints = {
-            name: target_joints(name, value, batch, self.joint_ranges, ref)
-            for name, value in (("initial", initial), ("posture", posture))
-            if value is not None
-        }
-        if not (isinstance(posture_weight, (int, float)) and posture_weight > 0):
-            raise ValueError(f"posture_weight: expected a positive number, got {posture_weight!r}")
-        values = check_context(context, batch, self.context_ranges, ref)  # (N, p) or None
-        placed = session_frames(self.chain, session, flat.shape[0], ref)
-        given = flat
-        if placed is not None:  # into the first session's frames, the chain's own
-            flat = invert_frames(placed[0]) @ flat @ invert_frames(placed[1])
-        # A redundant arm's solutions come in families: from initial, seek its nearest. A
-        # 6-joint arm's are isolated: the solver's steps (damped least squares) keep to the one
-        # whose basin holds the start, so no regulariser is needed.
-        prefer = joints.get("posture", joints.get("initial") if self.dof > 6 else None)
-        begin = joints.get("initial", joints.get("posture"))  # a posture is a start too
+        asked = solve_request(
+            targets, initial, posture, posture_weight, context, session,
+            ref=self.psoms[0].weights, ranges=self.joint_ranges,
+            context_ranges=self.context_ranges, chain=self.chain,
+        )  # fmt: skip
         log = SolveLog() if writer is not None and trace else None
-        weighted = None if prefer is None else (prefer, float(posture_weight))
-        out = self._solve_flat(flat, values, log, begin, weighted)
-        if placed is not None:
-            reached = self.relation.end_frames(out.joints, values)
-            out = out.measured(placed[0] @ reached @ placed[1], given)
+        out = self._solve_flat(asked.targets, asked.context, log, asked.begin, asked.weighted)
+        if asked.placed is not None:
+            reached = self.relation.end_frames(out.joints, asked.context)
+            out = out.measured(asked.placed[0] @ reached @ asked.placed[1], asked.given)
         if not self.explained:
             out = out.unfit()
         if writer is not None:
-            judged = None if fk is None else (flat, fk(out.joints))
+            judged = None if fk is None else (asked.targets, fk(out.joints))
             write_solve(writer, tag, out, global_step, judged)
             if log is not None:
                 log.write_trace(writer, tag)
-        return out.reshaped(batch)
+        return out.reshaped(asked.batch)
 
     def solve_path(
         self,
@@ -356,10 +340,8 @@ class LearnedIK(nn.Module):
         Returns:
             :class:`~torch_psom.ik.path.PathResult`: each target's ``IKResult``, step, jump.
         """
-        ranges = self.context_ranges
-        return solve_path(
-            self.solve, self.forward_frames, targets, initial, max_step, context, ranges, self.dof
-        )
+        return solve_path(self.solve, self.forward_frames, targets, initial, max_step, context,
+                          self.context_ranges, self.dof)  # fmt: skip
 
     def _solve_flat(
         self,
@@ -381,9 +363,7 @@ class LearnedIK(nn.Module):
         if values is None:
             groups = [(self._setup(), torch.arange(flat.shape[0], device=flat.device))]
         else:  # one setup per context value, the context fixed
-            unique, which = torch.unique(values, dim=0, return_inverse=True)
-            groups = [(self._at(v), torch.nonzero(which == g).squeeze(1))
-                      for g, v in enumerate(unique)]  # fmt: skip
+            groups = self._contexts().groups(values)
         return solve_batch(groups, flat, log, begin, weighted)
 
     def compile_solver(
@@ -423,16 +403,7 @@ class LearnedIK(nn.Module):
         Returns:
             ``self``.
         """
-        check_positive_int("max_batch", max_batch, minimum=0)
-        check_positive_int("iterations", iterations)
-        if posture is not None and not isinstance(posture, bool):
-            raise TypeError(f"posture: expected a bool or None, got {type(posture).__name__}")
-        if self.contexts and max_batch:
-            raise ValueError(
-                "compile_solver: a model with context inputs solves eagerly (each context "
-                "value is a model of its own); max_batch must be 0"
-            )
-        self._compiled = CompiledSolve(max_batch, iterations) if max_batch else None
+        self._compiled = compiled_solve(max_batch, iterations, posture, self.contexts)
         if self._compiled is not None:
             self._compiled.warm_up(
                 self.solve, self.forward_frames, self.joint_ranges,
@@ -530,14 +501,6 @@ class LearnedIK(nn.Module):
                 (:attr:`residual_kept`: refit it on the whole log), joints outside the ranges,
                 bad shapes and frames.
         """
-        if not (isinstance(forget, (int, float)) and 0.0 <= forget <= 1.0):
-            raise ValueError(f"forget: expected a number in [0, 1], got {forget!r}")
-        if self.residual_kept:
-            raise ValueError(
-                "update: this model's virtual robots were refitted to its log beyond the rigid "
-                "chain (residual kept, fit_reports[0].residual); an update would refit the "
-                "chain alone: fit again on the whole log with residual='auto'"
-            )
         ref = self.psoms[0].weights
         table = None if ranges is None else check_joint_ranges(
             torch.as_tensor(ranges, dtype=ref.dtype, device=ref.device), self.dof, "ranges"
@@ -547,7 +510,7 @@ class LearnedIK(nn.Module):
             self.psoms, self.factors, self.reports, self.chain, contexts=self.contexts,
             position_weight=self.position_weight, right=self.right,
             joint_types=self.joint_types, joints=joints, F=F, F_I=F_I, context=values,
-            forget=float(forget), ranges=table,
+            forget=forget, ranges=table,
             sessions=None if sessions is None else check_sessions(sessions, len(F), F.device),
         )  # fmt: skip
         self._take(update)
@@ -585,25 +548,17 @@ class LearnedIK(nn.Module):
     # ------------------------------------------------------------------ state and files
     def get_extra_state(self) -> dict[str, Any]:
         """The settings, joint types and fit reports, carried by ``state_dict()``."""
-        return {
-            **self._settings(),
-            "joint_types": list(self.joint_types),
-            "contexts": self.contexts,
-            "reports": [r.to_dict() for r in self.reports],
-        }
+        return saved.extra_state(self._settings(), self.joint_types, self.contexts, self.reports)
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`get_extra_state` returned."""
-        self.position_weight = float(state["position_weight"])
-        self._given_starts = None if state["starts"] is None else int(state["starts"])
-        self.max_iterations = int(state["max_iterations"])
-        self._given_tolerance = state["residual_tolerance"]
-        self.joint_types = list(state.get("joint_types", self.joint_types))
         if int(state.get("contexts", 0)) != self.contexts:
             raise ValueError(
                 f"state_dict: holds a model of {state.get('contexts', 0)} context input(s), this "
                 f"one has {self.contexts}"
             )
+        self._take_settings(saved.settings_of(state))
+        self.joint_types = list(state.get("joint_types", self.joint_types))
         self.reports = [FitReport.from_dict(r) for r in state.get("reports", [])]
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:

@@ -16,10 +16,11 @@ from typing_extensions import Self, Unpack
 
 from torch_psom._checks import check_cuts, check_like
 from torch_psom.fit import FitReport, Undetermined
+from torch_psom.ik.arguments import FitAndSettings, check_measurements, in_fit_dtype
 from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.changes import what_changed
 from torch_psom.ik.end_frames import fit_end_frames
-from torch_psom.ik.fitting import FitAndSettings, check_measurements, fit_model, in_fit_dtype
+from torch_psom.ik.fitting import fit_model
 from torch_psom.ik.learned import LearnedIK
 from torch_psom.ik.nominal import Nominal, read_ranges, registered, started_from
 from torch_psom.ik.relation import virtual_outputs

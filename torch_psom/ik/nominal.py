@@ -21,8 +21,8 @@ import torch
 from torch import Tensor
 
 from torch_psom._checks import check_frames, check_tensor
-from torch_psom.ik.chain import RigidChain, moved_links
 from torch_psom.ik.chain_fit import Start
+from torch_psom.ik.rigid import RigidChain, moved_links
 from torch_psom.ik.sessions import hand_eye
 from torch_psom.pose import (
     POSITION_WEIGHT,
@@ -147,7 +147,7 @@ def _readings(nominal: Nominal, like: Tensor) -> list[Reading]:
 
 
 def _moved(T: Tensor, x: Tensor) -> Tensor:
-    """``T (4, 4)`` moved by ``x (6,)`` (:func:`~torch_psom.ik.chain.moved_links`)."""
+    """``T (4, 4)`` moved by ``x (6,)`` (:func:`~torch_psom.ik.rigid.moved_links`)."""
     return moved_links(T[None], x[None])[0]
 
 

@@ -33,9 +33,10 @@ from torch import Tensor
 
 from torch_psom.fit import FitReport, Fitted
 from torch_psom.fit.coverage import WARN_AMPLIFICATION
+from torch_psom.ik.arguments import Options
 from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.chain_fit import ChainFit
-from torch_psom.ik.fitting import Options, fit_part
+from torch_psom.ik.fitting import fit_part
 from torch_psom.ik.relation import part_inputs
 from torch_psom.ik.sessions import session_frames
 from torch_psom.pose import invert_frames, pose_frames, pose_vectors, pose_weights

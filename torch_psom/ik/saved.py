@@ -11,7 +11,7 @@ types, the number of context inputs, fit reports), and the chain of a model lear
 end frame alone (:class:`~torch_psom.ik.chain.LatentChain`: its kind and extra state, its
 buffers, a rigid chain's sessions among them, a factor chain's PSOMs), or None. Version 4
 held a rigid chain as twists and a home frame: it loads as the chain of unit axes nearest it
-(:meth:`~torch_psom.ik.chain.RigidChain.from_twists`), its virtual robots (what a solve reads)
+(:meth:`~torch_psom.ik.rigid.RigidChain.from_twists`), its virtual robots (what a solve reads)
 as saved, without the information an update folds into (that was of the twists).
 Version 3 is version 4 without a chain; version 2 is version 3 without context inputs;
 version 1 held per PSOM its Lagrange nodes, reference vectors (pose, then the joints) and
@@ -28,8 +28,9 @@ from torch import Tensor
 from torch_psom._checks import check_joint_types
 from torch_psom.basis import basis_from_config
 from torch_psom.fit import FitReport
-from torch_psom.ik.chain import FactorChain, LatentChain, RigidChain
+from torch_psom.ik.chain import FactorChain, LatentChain
 from torch_psom.ik.fitting import ModelParts
+from torch_psom.ik.rigid import RigidChain
 from torch_psom.ik.settings import Settings, check_settings
 from torch_psom.pose import POSE_DIM
 from torch_psom.psom import PSOM
@@ -52,6 +53,25 @@ def body(
         "state": state,
         "chain": None if chain is None else _chain_body(chain),
     }
+
+
+def extra_state(
+    settings: Settings, joint_types: Sequence[str], contexts: int, reports: Sequence[FitReport]
+) -> dict[str, Any]:
+    """What ``state_dict()`` carries of a model beside its buffers
+    (:meth:`~torch_psom.ik.learned.LearnedIK.get_extra_state`): its settings, joint types,
+    number of context inputs and fit reports, as plain numbers and strings."""
+    return {
+        **settings,
+        "joint_types": list(joint_types),
+        "contexts": contexts,
+        "reports": [r.to_dict() for r in reports],
+    }
+
+
+def settings_of(state: dict[str, Any]) -> Settings:
+    """The settings an :func:`extra_state` holds, checked (the defaults where it has none)."""
+    return check_settings({k: state[k] for k in Settings.__annotations__ if k in state})
 
 
 def _psom_body(psom: PSOM) -> dict[str, Any]:
@@ -106,6 +126,6 @@ def parse(version: int, saved: dict[str, Any]) -> ModelParts:
         [p["factor"] for p in saved["psoms"]],
         check_joint_types(state["joint_types"], sum(p.dim - contexts for p in psoms)),
         contexts,
-        check_settings({k: state[k] for k in Settings.__annotations__ if k in state}),
+        settings_of(state),
         None if chain is None else _chain_of(chain, state["joint_types"]),
     )

@@ -1,7 +1,7 @@
 """Sessions of a log: the setups its movements were recorded in (the tracker's placement, the
 tool's mounting). A movement of session ``s`` measures the arm's end frame ``F`` as ``B_s F
 T_s``; a rigid chain learns ``B_s`` and ``T_s`` per session with the chain shared
-(:class:`~torch_psom.ik.chain.RigidChain`).
+(:class:`~torch_psom.ik.rigid.RigidChain`).
 
 Here: the labels checked (:func:`check_sessions`), the closed-form start of a session's frames
 (:func:`hand_eye`), what a fit says of its sessions (:func:`session_reports`), and of rows it
@@ -18,8 +18,9 @@ from torch import Tensor
 
 from torch_psom._checks import warn
 from torch_psom.fit import Session
-from torch_psom.ik.chain import LatentChain, RigidChain
+from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.judgement import Log
+from torch_psom.ik.rigid import RigidChain
 from torch_psom.pose import frame_errors, invert_frames, nearest_rotation, rotation_vector
 
 # Rows whose frames hand_eye pairs, at most (their pairs' rotations give the base's).

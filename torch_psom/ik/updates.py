@@ -52,9 +52,19 @@ def updated(
     Nothing is changed.
 
     Raises:
-        ValueError: the movements (with what ``forget`` leaves of the old information) do not
-            determine the model, or it keeps no factor to fold into; new ranges or sessions
-            for a model whose parts hold only where they were learned."""
+        ValueError: ``forget`` not in ``[0, 1]``; the movements (with what ``forget`` leaves of
+            the old information) do not determine the model, or it keeps no factor to fold
+            into; a model whose residual was kept; new ranges or sessions for a model whose
+            parts hold only where they were learned."""
+    if not (isinstance(forget, (int, float)) and 0.0 <= forget <= 1.0):
+        raise ValueError(f"forget: expected a number in [0, 1], got {forget!r}")
+    forget = float(forget)
+    if any(r.residual_kept for r in reports):
+        raise ValueError(
+            "update: this model's virtual robots were refitted to its log beyond the rigid "
+            "chain (residual kept, fit_reports[0].residual); an update would refit the chain "
+            "alone: fit again on the whole log with residual='auto'"
+        )
     dtype = psoms[0].weights.dtype
 
     def wide(t: Tensor | None) -> Tensor | None:

@@ -28,8 +28,9 @@ from torch_psom._checks import (
     check_tensor,
     warn,
 )
-from torch_psom.ik.chain import FactorChain, RigidChain, joint_motions
+from torch_psom.ik.chain import FactorChain
 from torch_psom.ik.learned import LearnedIK
+from torch_psom.ik.rigid import RigidChain, joint_motions
 from torch_psom.pose import invert_frames
 
 
