@@ -530,7 +530,8 @@ def contention_table(repeats: int) -> None:
                         [sys.executable, __file__, "--contention-row", "--repeats", str(repeats)],
                         env={**os.environ, **env}, capture_output=True, text=True, check=True,
                     )  # fmt: skip
-                    rows[name].append([float(v) for v in out.stdout.split()])
+                    figures = out.stdout.strip().splitlines()[-1]  # past the header
+                    rows[name].append([float(v) for v in figures.split()])
             for name, runs in rows.items():
                 threads, *figures = (statistics.median(c) for c in zip(*runs, strict=True))
                 label = f"{name} ({threads:.0f})"

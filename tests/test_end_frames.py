@@ -10,6 +10,7 @@ import functools
 import math
 import warnings
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -18,6 +19,7 @@ import torch_psom.ik.compiled
 from torch_psom import ClassicIK, CompositeIK, robots
 from torch_psom.experiments import draw_targets, surface_task
 from torch_psom.ik.chain import FactorChain
+from torch_psom.ik.fitting import unexplained_part
 from torch_psom.pose import frame_errors
 from torch_psom.robot import Robot
 from torch_psom.virtual import add_sensor_noise
@@ -162,6 +164,24 @@ def test_factors_grouped_by_links_are_exact_for_a_rigid_arm(worn_puma) -> None:
     assert float(model_error_mm(model, worn_puma).max()) < 1e-8
     _, converged = solved_mm(model, worn_puma, 200)
     assert converged >= 0.999
+
+
+def test_k_alone_places_the_virtual_robots_and_keeps_the_rigid_chain(puma) -> None:
+    # k= (or cuts=) is where the virtual robots are split; the chain's factors are grouped only
+    # by groups=: 30 movements, too few for factors grouped at 3 (53 needed), fit it exactly.
+    model = CompositeIK.fit(*random_log(puma, 30, seed=0), k=2, ranges=puma.joint_ranges)
+    assert model.chain is not None and model.chain.kind == "rigid" and model.cuts == (2,)
+    assert model.chain.unknowns == 4 * puma.dof + 6  # a unit axis and a point per joint
+    assert float(model_error_mm(model, puma).max()) < 1e-9
+
+
+def test_virtual_robots_that_miss_the_chain_blame_the_basis_not_swapped_frames() -> None:
+    # A virtual robot fitted to a chain's outputs has no F_I that could have been swapped.
+    missed = SimpleNamespace(residuals=torch.full((10, 9), 0.1), report=SimpleNamespace(label="x"))
+    said = unexplained_part(missed, slice(0, 3), "robot A", 2, "chain")  # type: ignore[arg-type]
+    assert "does not hold the chain's outputs" in said and "swapped" not in said
+    measured = unexplained_part(missed, slice(0, 3), "robot A", 2, "measured")  # type: ignore[arg-type]
+    assert "F and F_I swapped" in measured
 
 
 def test_a_prismatic_joint_is_a_translation_of_the_chain() -> None:
