@@ -21,8 +21,13 @@ against 10^4 nodes. Timings are medians of repeated runs; batch 1 is 20 targets 
 End-frame fits (``--fit``): the sizes of a real arm's tracker log, with the time, the model's
 error and the peak memory.
 
+Arms over their real ranges (``--wide``, issue 28): end-frame models of the UR5 (+-360 deg), the
+iiwa 14 and the Panda over their limits, and the PUMA over its paper ranges, 1000 random
+targets against pytorch-kinematics tuned, with the fraction converged, that needed further
+starts and the mean iterations.
+
     python scripts/benchmark.py [--device cpu|cuda] [--skip-baselines]
-    python scripts/benchmark.py --speed | --contention | --fit
+    python scripts/benchmark.py --speed | --contention | --fit | --wide
 """
 
 from __future__ import annotations
@@ -590,6 +595,48 @@ def fit_table(repeats: int) -> None:
     print(f"load average {load1:.2f} (1 min) {load5:.2f} (5 min)")
 
 
+# Arms over the ranges they really turn (issue 28), beside the PUMA over its paper ranges: (label,
+# shipped robot, its range set).
+WIDE_ARMS = (
+    ("UR5, controller limits (+-360 deg every joint)", "ur5", "limits"),
+    ("KUKA iiwa 14, URDF limits (7 joints)", "iiwa14", "limits"),
+    ("Franka Panda, URDF limits (7 joints)", "panda", "limits"),
+    ("PUMA 560, the paper's ranges (115 deg per joint)", "puma560", None),
+)
+# pytorch-kinematics as issue 28 tuned it: stopped at its first converged retry, 50 iterations.
+PK_WIDE = {**PK_CONFIGS["pk early stop"], "max_iterations": 50}
+
+
+def wide_table(repeats: int) -> None:
+    """Solves over the arms' real ranges (issue 28): each arm learned from 200 random end frames
+    with its ranges given, 1000 random targets of those ranges solved in one batch (the median
+    of ``repeats``) against pytorch-kinematics' ``PseudoInverseIK`` tuned (``PK_WIDE``, 10
+    retries) on the exact arm, the same targets, this run; the fraction converged, that needed
+    further starts, the mean iterations, and how many converged targets the arm's own FK puts
+    more than 1 mm off."""
+    cpu = torch.device("cpu")
+    print(f"{'arm':50s} {'ours (/s)':>10s} {'pk (/s)':>8s} {'ratio':>6s} {'converged':>10s} "
+          f"{'further':>8s} {'iterations':>10s} {'>1 mm':>6s}")  # fmt: skip
+    for label, name, ranges in WIDE_ARMS:
+        arm = load(name, ranges)
+        joints = arm.random_joints(200, generator(0))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the fit's notes on the log, not measured here
+            model = CompositeIK.fit(joints, arm.fk(joints), ranges=arm.joint_ranges)
+        _, targets = draw_targets(arm, 1000, seed=1)
+        model.solve(targets[:50])  # one-time costs
+        rate = 1000 / median_seconds(partial(model.solve, targets), cpu, repeats)
+        result = model.solve(targets)
+        off = position_error_mm(targets, arm.fk(result.joints))[result.converged] > 1.0
+        pk = partial(pseudo_inverse_ik, arm, targets, **PK_WIDE)
+        pk()  # its warm-up
+        pk_rate = 1000 / median_seconds(pk, cpu, 1)
+        print(f"{label:50s} {rate:10.0f} {pk_rate:8.0f} {rate / pk_rate:5.2f}x "
+              f"{100 * result.converged.double().mean():9.2f}% "
+              f"{100 * result.restarted.double().mean():7.1f}% "
+              f"{result.iterations.double().mean():10.1f} {int(off.sum()):6d}")  # fmt: skip
+
+
 def fit_memory() -> float:
     """The peak resident memory (MB above the process) of the 10,000-pose fit of
     :func:`fit_table`, in this (fresh) process."""
@@ -625,6 +672,9 @@ def main() -> None:
     parser.add_argument("--contention-row", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--fit", action="store_true", help="the end-frame fit table only")
     parser.add_argument("--fit-memory", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--wide", action="store_true", help="solves over real arms' ranges against pk only"
+    )
     args = parser.parse_args()
     torch.manual_seed(0)
     if args.memory:
@@ -646,6 +696,9 @@ def main() -> None:
     if args.fit:
         fit_table(args.repeats)
         return
+    if args.wide:
+        wide_table(args.repeats)
+        return
     if args.speed:
         speed_table(args.repeats)
         redundant_arm_latency()
@@ -665,6 +718,8 @@ def main() -> None:
             contention_table(args.repeats)
             print()
             fit_table(args.repeats)
+            print()
+            wide_table(args.repeats)
             print()
             unreachable_cost(args.repeats)
             print()
