@@ -12,6 +12,7 @@ however long the log), which :mod:`torch_psom.ik.chain_fit` fits and updates wit
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
 
@@ -365,12 +366,10 @@ class FactorChain(LatentChain):
         ends = [c.stop for c in self.columns]
         if cut not in ends:
             raise ValueError(f"cut: expected the end of a factor {ends}, got {cut}")
-        out = None
-        for p, c in zip(self.psoms[: ends.index(cut) + 1], self.columns, strict=False):
-            M = homogeneous(p(part_inputs(joints, c, context)).unflatten(-1, (3, 4)))
-            out = M if out is None else out @ M
-        assert out is not None
-        return out
+        return functools.reduce(torch.matmul, [
+            homogeneous(p(part_inputs(joints, c, context)).unflatten(-1, (3, 4)))
+            for p, c in zip(self.psoms[: ends.index(cut) + 1], self.columns, strict=False)
+        ])  # fmt: skip
 
     def chunks(
         self,

@@ -12,6 +12,7 @@ and tool), whose Jacobian is analytic (:class:`~torch_psom.ik.chain.LatentChain`
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator, Sequence
 from typing import Any
 
@@ -219,19 +220,12 @@ class RigidChain(LatentChain):
         """``F (M, 4, 4)`` at parameters ``x`` and ``joints (M, n)``: the chain's own, or with
         ``sessions (M,)`` (each movement's session index) as each session measures it."""
         G, B, T = self._moved(x)
-        out = None
-        for L in self._links(G, joints):
-            out = L if out is None else out @ L
-        assert out is not None
+        out = functools.reduce(torch.matmul, self._links(G, joints))
         return out if sessions is None else B[sessions] @ out @ T[sessions]
 
     def cut_frames(self, joints: Tensor, context: Tensor | None, cut: int) -> Tensor:
         """``G_1 Z_1 ... G_k Z_k`` at ``joints (M, n)``: the frame of link ``k = cut``."""
-        out = None
-        for L in self._links(self.links, joints)[:cut]:
-            out = L if out is None else out @ L
-        assert out is not None
-        return out
+        return functools.reduce(torch.matmul, self._links(self.links, joints)[:cut])
 
     def chunks(
         self,
