@@ -611,7 +611,8 @@ def wide_table(repeats: int) -> None:
     """Solves over the arms' real ranges (issue 28): each arm learned from 200 random end frames
     with its ranges given, 1000 random targets of those ranges solved in one batch (the median
     of ``repeats``) against pytorch-kinematics' ``PseudoInverseIK`` tuned (``PK_WIDE``, 10
-    retries) on the exact arm, the same targets, this run; the fraction converged, that needed
+    retries; one timed run after a warm-up, as the other tables time it) on the exact arm, the
+    same targets, this run; the fraction converged, that needed
     further starts, the mean iterations, and how many converged targets the arm's own FK puts
     more than 1 mm off."""
     cpu = torch.device("cpu")

@@ -55,6 +55,14 @@ def test_an_update_the_movements_cannot_determine_is_refused_and_changes_nothing
     assert unchanged(model, before) and model.fit_reports[0].updates == 0
 
 
+def test_an_updates_own_arguments_are_checked_before_its_movements(puma, puma_27) -> None:
+    outside = torch.full((3, 6), 100.0, dtype=torch.float64)  # joints far outside the ranges
+    frames = torch.eye(4, dtype=torch.float64).expand(3, 4, 4)
+    for forget in (2.0, -1, "x"):
+        with pytest.raises(ValueError, match=r"forget: expected a number in \[0, 1\]"):
+            puma_27.update(outside, frames, frames, forget=forget)  # type: ignore[arg-type]
+
+
 def test_an_update_a_part_cannot_take_changes_no_part(puma, puma_27) -> None:
     first, second = puma_27.psoms
     model = CompositeIK(

@@ -25,17 +25,25 @@ module        holds
 ============  ===================================================================================
 models        ``ClassicIK``, ``CompositeIK`` and their ``fit``
 learned       ``LearnedIK``, their shared base: settings, caches, the public methods
+requests      a solve's arguments checked and put in the model's terms
 relation      the relation ``N_1 ... N_c = T N_(c+1)``: poses, residual, end frame
 criteria      when a target is reached or out of reach; the verdict on a solve
 starts        the start search over the stored poses
 driver        chunks, first and further starts, posture phases, targets out of reach
 compiled      the compiled small-batch solve
 context       context inputs and the setups at fixed values
-fitting       checks of a log, the fit of each PSOM, the fold of an update
+path          a path of targets solved in order, long steps followed, jumps flagged
+arguments     a fit's options split and checked once, the log's checks, the learned ranges
+fitting       the fit of each PSOM, the movements' checks, validation, the fold of an update
+updates       the whole new state of a model after an update, computed before it is taken
 end_frames    a model learned from the end frame alone: its chain, then its virtual robots
 chain_fit     the chain's fit to end frames, and its refit by an update (tensors in, chain out)
+chain_starts  where that fit starts: factor PSOMs, rigid starts, alternating least squares
 judgement     what a log of end frames determines of a chain
-chain         the chain such a model learns (rigid, or factor PSOMs)
+chain         the chain such a model learns (``LatentChain``; ``FactorChain``: factor PSOMs)
+rigid         ``RigidChain``: a fixed frame before every joint and after the last, unit axes
+sessions      a log in sessions: each session's base and tool, reported; rows that are one
+residual      past the rigid chain: the virtual robots refitted to the log, kept if better
 urdf          the rigid chain written as a URDF (plain XML), refused where there is none
 nominal       a nominal model registered on a log (base, tool, reading); a fit's start from it
 changes       the chain against a nominal model: what changed, joint by joint

@@ -12,11 +12,11 @@ are determined up to a constant transform between neighbours (a gauge that cance
 product); each interface is then made as rigid as it can be.
 
 With a factor per joint of degree 1 (the default) the factors are a rigid chain, and the fit
-goes on in its own form, the product of exponentials ``F = exp(xi_1 (theta_1 - c_1)) ...
-exp(xi_n (theta_n - c_n)) M_0`` (a twist per joint, the home frame ``M_0``; no gauge): the
-relaxed factors give its start (each twist is ``dF/dtheta_i F^-1`` at the ranges' centre), and a
-Levenberg-Marquardt polish over the twists and the home frame holds it to a rigid motion per
-joint, which a log of tasks cannot pull away from.
+goes on in its own form (:class:`~torch_psom.ik.rigid.RigidChain`: a fixed frame before every
+joint and after the last, each joint turning about or sliding along its own unit ``z`` axis; no
+gauge): the relaxed factors give its start (each joint's twist ``dF/dtheta_i F^-1`` at the
+ranges' centre), and a Levenberg-Marquardt polish over the fixed frames holds it to a rigid
+motion per joint, which a log of tasks cannot pull away from.
 
 What the log determines is judged (:func:`~torch_psom.ik.judgement.judge_chain`), and the
 movements that disagree with the rest far beyond the noise are left out
@@ -261,7 +261,10 @@ def fit_chain(
         ]
         factors = Factors([D[spread] for D in designs], weights)
         centre = ranges.mean(-1)
-        x, cost = relaxed_starts(psoms, groups, types, factors, F[spread], centre, options.ridge)
+        scale = float(F[:, :3, 3].std(0).norm())  # the whole log's spread, as before the split
+        x, cost = relaxed_starts(
+            psoms, groups, types, factors, F[spread], centre, scale, options.ridge
+        )
         if not rigid:
             factors, spread = Factors(designs, weights), torch.arange(M, device=joints.device)
         step(STAGES[1])

@@ -203,13 +203,14 @@ def relaxed_starts(
     factors: Factors,
     F: Tensor,
     centre: Tensor,
+    scale: float,
     ridge: float,
 ) -> tuple[Tensor, Tensor]:
     """``STARTS`` fits of the factors ``psoms`` (one per group of joints) to the frames ``F (M,
     4, 4)`` of ``factors``' rows, by ``SWEEPS`` sweeps of alternating least squares from
-    :func:`starts` about the ranges' ``centre (n,)``, every start at once: their coefficients
-    ``(STARTS, sum_j 12 P_j)`` and costs ``(STARTS,)``."""
-    scale = float(F[:, :3, 3].std(0).norm())
+    :func:`starts` about the ranges' ``centre (n,)`` (their frames' offsets of ``scale``, the
+    spread of the whole log's positions), every start at once: their coefficients ``(STARTS,
+    sum_j 12 P_j)`` and costs ``(STARTS,)``."""
     W = starts(psoms, groups, types, centre, scale, STARTS)
     for _ in range(SWEEPS):
         for j in range(len(W)):

@@ -48,7 +48,7 @@ from torch_psom.ik.requests import solve_request
 from torch_psom.ik.results import IKResult, Validation
 from torch_psom.ik.sessions import check_sessions, session_frames
 from torch_psom.ik.settings import Settings, check_settings, default_starts
-from torch_psom.ik.updates import updated
+from torch_psom.ik.updates import check_update, updated
 from torch_psom.logs import SolveLog, write_solve
 from torch_psom.psom import PSOM
 
@@ -501,6 +501,7 @@ class LearnedIK(nn.Module):
                 (:attr:`residual_kept`: refit it on the whole log), joints outside the ranges,
                 bad shapes and frames.
         """
+        check_update(forget, self.reports)
         ref = self.psoms[0].weights
         table = None if ranges is None else check_joint_ranges(
             torch.as_tensor(ranges, dtype=ref.dtype, device=ref.device), self.dof, "ranges"

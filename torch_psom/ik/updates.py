@@ -25,6 +25,24 @@ from torch_psom.ik.relation import build
 from torch_psom.psom import PSOM
 
 
+def check_update(forget: object, reports: Sequence[FitReport]) -> float:
+    """``forget`` as a float, checked before anything else of an update: in ``[0, 1]``, and a
+    model (of fit ``reports``) whose residual was not kept.
+
+    Raises:
+        ValueError: ``forget`` not a number in ``[0, 1]``; a model whose virtual robots were
+            refitted to its log beyond the rigid chain (``residual="auto"``, kept)."""
+    if not (isinstance(forget, (int, float)) and 0.0 <= forget <= 1.0):
+        raise ValueError(f"forget: expected a number in [0, 1], got {forget!r}")
+    if any(r.residual_kept for r in reports):
+        raise ValueError(
+            "update: this model's virtual robots were refitted to its log beyond the rigid "
+            "chain (residual kept, fit_reports[0].residual); an update would refit the chain "
+            "alone: fit again on the whole log with residual='auto'"
+        )
+    return float(forget)
+
+
 def updated(
     psoms: Sequence[PSOM],
     factors: Sequence[Tensor],
@@ -56,15 +74,7 @@ def updated(
             the old information) do not determine the model, or it keeps no factor to fold
             into; a model whose residual was kept; new ranges or sessions for a model whose
             parts hold only where they were learned."""
-    if not (isinstance(forget, (int, float)) and 0.0 <= forget <= 1.0):
-        raise ValueError(f"forget: expected a number in [0, 1], got {forget!r}")
-    forget = float(forget)
-    if any(r.residual_kept for r in reports):
-        raise ValueError(
-            "update: this model's virtual robots were refitted to its log beyond the rigid "
-            "chain (residual kept, fit_reports[0].residual); an update would refit the chain "
-            "alone: fit again on the whole log with residual='auto'"
-        )
+    forget = check_update(forget, reports)
     dtype = psoms[0].weights.dtype
 
     def wide(t: Tensor | None) -> Tensor | None:
