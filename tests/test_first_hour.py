@@ -64,6 +64,15 @@ def test_joints_that_turn_as_far_as_real_wrists_are_not_taken_for_degrees() -> N
     assert not any("degrees" in str(w.message) for w in caught)
 
 
+def test_ranges_given_in_degrees_are_refused_naming_them() -> None:
+    """Joints in radians but the datasheet's limits passed in degrees: no arm turns 115 times,
+    so the fit is refused (a fit over them would answer joints dozens of turns out)."""
+    ur5 = robots.load("ur5", "limits")
+    joints = ur5.random_joints(40, torch.Generator().manual_seed(3))
+    with pytest.raises(ValueError, match=r"ranges: the ranges given for joint 1, .*\(115 turns\)"):
+        CompositeIK.fit(joints, ur5.fk(joints), ranges=torch.rad2deg(ur5.joint_ranges))
+
+
 def test_frames_in_millimetres_are_warned_about(log) -> None:
     joints, F, F_I = log
     F, F_I = F.clone(), F_I.clone()

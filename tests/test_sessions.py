@@ -162,3 +162,21 @@ def test_bad_sessions_are_refused_by_name(arm, fitted):
         ValueError, match=r"sessions: the model learned sessions \[3, 7, 9\], got label\(s\) \[4\]"
     ):
         fitted.solve(F[:2], session=4)
+
+
+def test_a_session_of_few_movements_is_named_where_the_log_determines_it_poorly() -> None:
+    """Three of 160 movements in a second session: its base and tool are what the log leaves
+    poorly determined, not the chain's joints, and the warning says so."""
+    ur5 = robots.load("ur5", "limits")
+    joints = ur5.random_joints(160, torch.Generator().manual_seed(1))
+    F = ur5.fk(joints)
+    F[-3:] = BASES[1] @ F[-3:]  # the tracker moved 0.3 m and 20 deg
+    F[:, :3, 3] += 3e-5 * torch.randn(
+        160, 3, generator=torch.Generator().manual_seed(5), dtype=DTYPE
+    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        CompositeIK.fit(joints, F, ranges=ur5.joint_ranges, sessions=[0] * 157 + [1] * 3)
+    said = " ".join(str(w.message) for w in caught)
+    assert "session 1's base and tool frames" in said and "(3 now)" in said
+    assert "determine the chain" not in said

@@ -211,10 +211,10 @@ def prepare_fit(
     options: Mapping[str, Any],
 ) -> Prepared:
     """Check a fit's arguments (joints ``(M, n)``, the frames it fits ``(M, 4, 4)`` each) and
-    warn of units that look wrong (:func:`warn_of_units`)."""
+    refuse or warn of units that look wrong (:func:`check_units`)."""
     types = check_joint_types(joint_types, joints.shape[1])
     table = learned_ranges(joints, ranges)
-    warn_of_units(joints, types, frames, table if ranges is not None else None)
+    check_units(joints, types, frames, table if ranges is not None else None)
     fit_options, given = split_options(options)
     return Prepared(
         types, table, fit_options, check_settings(given), check_fit_context(context, joints)
@@ -228,25 +228,34 @@ FAR_POSITION_M = 100.0
 DEGREES_TURNS = 3
 
 
-def warn_of_units(
+def check_units(
     joints: Tensor, types: Sequence[str], frames: Sequence[Tensor], ranges: Tensor | None = None
 ) -> None:
-    """Warn where the movements look measured in other units than the fit takes (radians,
-    metres): a revolute joint (or its given range, ``ranges (n, 2)``) spanning more than
-    ``DEGREES_TURNS`` turns, which no arm's joint does (degrees?), a prismatic one or a frame's
-    position over ``FAR_POSITION_M`` (millimetres?)."""
+    """Refuse or warn where the movements look measured in other units than the fit takes
+    (radians, metres): a revolute joint's given range (``ranges (n, 2)``) spanning more than
+    ``DEGREES_TURNS`` turns, which no arm's joint does, is refused (degrees?); a joint of the
+    log that spans so much (without ``ranges``), a prismatic one or a frame's position over
+    ``FAR_POSITION_M`` (millimetres?) is warned about.
+
+    Raises:
+        ValueError: ``ranges`` given of a revolute joint spanning more than ``DEGREES_TURNS``
+            turns."""
     table = ranges if ranges is not None else torch.stack([joints.amin(0), joints.amax(0)], -1)
     spans = (table[:, 1] - table[:, 0]).tolist()
     kinds = list(enumerate(zip(types, spans, strict=True)))
     turns = [j for j, (t, v) in kinds if t == "revolute" and v > DEGREES_TURNS * 2 * math.pi]
     if turns:
         widest = max(spans[j] for j in turns)
-        given = "the ranges given for" if ranges is not None else ""
-        warn(
-            f"joints: {given}{' ' if given else ''}{_joints_named(turns)} span(s) up to "
-            f"{widest:.4g} rad ({widest / (2 * math.pi):.0f} turns), more than any arm's joint "
-            "turns: joints are in radians (were degrees given?)"
+        spanned = (
+            f"{_joints_named(turns)} span(s) up to {widest:.4g} rad "
+            f"({widest / (2 * math.pi):.0f} turns), more than any arm's joint turns"
         )
+        if ranges is not None:  # a range no arm has is a unit, not a measurement
+            raise ValueError(
+                f"ranges: the ranges given for {spanned}: ranges are in radians (were degrees "
+                "given?)"
+            )
+        warn(f"joints: {spanned}: joints are in radians (were degrees given?)")
     long = [j for j, (t, v) in kinds if t == "prismatic" and v > FAR_POSITION_M]
     if long:
         warn(

@@ -161,7 +161,17 @@ def judge_chain(
             f"their ranges and in other combinations (for instance near joints {worst})"
         )
     judgement = ""
-    if seen.amplification > WARN_AMPLIFICATION:
+    if seen.amplification > WARN_AMPLIFICATION and session is not None:
+        assert isinstance(chain, RigidChain) and log.sessions is not None
+        rows = int((log.sessions == chain.labels.tolist().index(session)).sum())
+        judgement = (
+            f"the {movements} determine session {session}'s base and tool frames "
+            f"{seen.amplification:.0f} times worse over the learned ranges than at its "
+            f"movements: its answers (solve(session={session}), validate) can be that much "
+            f"further off than the residual (now {position_rms:.3g} mm RMS); give session "
+            f"{session} more movements ({rows} now), turning the tool about several axes"
+        )
+    elif seen.amplification > WARN_AMPLIFICATION:
         judgement = (
             f"the {movements} determine the chain {seen.amplification:.0f} times worse "
             f"over the learned ranges than at the movements ({named} the least): errors at "
