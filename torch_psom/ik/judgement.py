@@ -161,7 +161,14 @@ def judge_chain(
             f"their ranges and in other combinations (for instance near joints {worst})"
         )
     judgement = ""
-    if seen.amplification > WARN_AMPLIFICATION and session is not None:
+    if seen.amplification > WARN_AMPLIFICATION and session is None:
+        judgement = (
+            f"the {movements} determine the chain {seen.amplification:.0f} times worse "
+            f"over the learned ranges than at the movements ({named} the least): errors at "
+            f"the movements (now {position_rms:.3g} mm RMS) can grow that much elsewhere; add "
+            f"movements away from the log's tasks, for instance near joints {worst}"
+        )
+    elif seen.amplification > WARN_AMPLIFICATION:  # the worst direction is a session's frames
         assert isinstance(chain, RigidChain) and log.sessions is not None
         rows = int((log.sessions == chain.labels.tolist().index(session)).sum())
         judgement = (
@@ -170,13 +177,6 @@ def judge_chain(
             f"movements: its answers (solve(session={session}), validate) can be that much "
             f"further off than the residual (now {position_rms:.3g} mm RMS); give session "
             f"{session} more movements ({rows} now), turning the tool about several axes"
-        )
-    elif seen.amplification > WARN_AMPLIFICATION:
-        judgement = (
-            f"the {movements} determine the chain {seen.amplification:.0f} times worse "
-            f"over the learned ranges than at the movements ({named} the least): errors at "
-            f"the movements (now {position_rms:.3g} mm RMS) can grow that much elsewhere; add "
-            f"movements away from the log's tasks, for instance near joints {worst}"
         )
     if judgement:
         warn(f"fit from end frames: {judgement}")

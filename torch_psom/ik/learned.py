@@ -85,7 +85,7 @@ class LearnedIK(nn.Module):
         **settings: Unpack[Settings],
     ) -> None:
         super().__init__()
-        self._take_settings(settings)
+        self._take_settings(check_settings(settings))
         self.parts = nn.ModuleList(psoms)
         ref = psoms[0].weights
         if reports is not None and len(reports) != len(psoms):
@@ -144,9 +144,8 @@ class LearnedIK(nn.Module):
         relation = self.relation
         return torch.stack([relation.lower, relation.upper], -1)
 
-    def _take_settings(self, settings: Settings) -> None:
-        """Hold ``settings`` (as the constructor takes them), checked, the defaults filled in."""
-        checked = check_settings(settings)
+    def _take_settings(self, checked: Settings) -> None:
+        """Hold ``checked`` settings (:func:`~torch_psom.ik.settings.check_settings`'s)."""
         self.position_weight = checked["position_weight"]
         self._given_starts = checked["starts"]
         self.max_iterations = checked["max_iterations"]
@@ -501,7 +500,7 @@ class LearnedIK(nn.Module):
                 (:attr:`residual_kept`: refit it on the whole log), joints outside the ranges,
                 bad shapes and frames.
         """
-        check_update(forget, self.reports)
+        forget = check_update(forget, self.residual_kept)
         ref = self.psoms[0].weights
         table = None if ranges is None else check_joint_ranges(
             torch.as_tensor(ranges, dtype=ref.dtype, device=ref.device), self.dof, "ranges"

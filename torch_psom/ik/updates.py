@@ -25,16 +25,17 @@ from torch_psom.ik.relation import build
 from torch_psom.psom import PSOM
 
 
-def check_update(forget: object, reports: Sequence[FitReport]) -> float:
+def check_update(forget: object, residual_kept: bool) -> float:
     """``forget`` as a float, checked before anything else of an update: in ``[0, 1]``, and a
-    model (of fit ``reports``) whose residual was not kept.
+    model whose residual was not kept (``residual_kept``, its
+    :attr:`~torch_psom.ik.learned.LearnedIK.residual_kept`).
 
     Raises:
         ValueError: ``forget`` not a number in ``[0, 1]``; a model whose virtual robots were
             refitted to its log beyond the rigid chain (``residual="auto"``, kept)."""
     if not (isinstance(forget, (int, float)) and 0.0 <= forget <= 1.0):
         raise ValueError(f"forget: expected a number in [0, 1], got {forget!r}")
-    if any(r.residual_kept for r in reports):
+    if residual_kept:
         raise ValueError(
             "update: this model's virtual robots were refitted to its log beyond the rigid "
             "chain (residual kept, fit_reports[0].residual); an update would refit the chain "
@@ -70,11 +71,10 @@ def updated(
     Nothing is changed.
 
     Raises:
-        ValueError: ``forget`` not in ``[0, 1]``; the movements (with what ``forget`` leaves of
-            the old information) do not determine the model, or it keeps no factor to fold
-            into; a model whose residual was kept; new ranges or sessions for a model whose
-            parts hold only where they were learned."""
-    forget = check_update(forget, reports)
+        ValueError: the movements (with what ``forget``, checked by :func:`check_update`,
+            leaves of the old information) do not determine the model, or it keeps no factor
+            to fold into; new ranges or sessions for a model whose parts hold only where they
+            were learned."""
     dtype = psoms[0].weights.dtype
 
     def wide(t: Tensor | None) -> Tensor | None:
