@@ -261,7 +261,7 @@ def fit_chain(
         ]
         factors = Factors([D[spread] for D in designs], weights)
         centre = ranges.mean(-1)
-        scale = float(F[:, :3, 3].std(0).norm())  # the whole log's spread, as before the split
+        scale = float(F[:, :3, 3].std(0).norm())  # of the whole log, not the spread rows
         x, cost = relaxed_starts(
             psoms, groups, types, factors, F[spread], centre, scale, options.ridge
         )
