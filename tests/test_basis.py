@@ -143,6 +143,26 @@ def test_fourier_basis_spans_trigonometric_polynomials(generator) -> None:
     torch.testing.assert_close(basis(s + 2 * math.pi), basis(s), atol=1e-12, rtol=0)
 
 
+@pytest.mark.parametrize(("low", "high"), [(-2.9, 2.9), (-2 * math.pi, 2 * math.pi), (-4.0, 5.5)])
+def test_fourier_anchors_leave_no_angle_of_the_axis_far_from_one(low: float, high: float) -> None:
+    """Evenly spaced angles inside the domain: its ends and between where it is under a turn;
+    one turn of distinct angles where it is a turn or more (ends a turn apart are one pose),
+    so no angle the axis takes is farther than half their spacing from one."""
+    from torch_psom.basis import FourierBasis
+
+    anchors = FourierBasis(low, high, 1).anchors(8)
+    assert anchors.shape == (8,) and bool((anchors >= low).all() and (anchors <= high).all())
+    spacing = anchors.diff()
+    torch.testing.assert_close(spacing, spacing[:1].expand(7), atol=1e-12, rtol=0)
+    wide = high - low >= 2 * math.pi
+    expected = 2 * math.pi / 8 if wide else (high - low) / 7
+    assert math.isclose(float(spacing[0]), expected, rel_tol=1e-12)
+    angles = torch.linspace(low, high, 2001, dtype=torch.float64)
+    apart = torch.remainder(angles[:, None] - anchors + math.pi, 2 * math.pi) - math.pi
+    farthest = float(apart.abs().amin(1).max())  # on the circle: the functions repeat each turn
+    assert farthest <= expected / 2 + 1e-9
+
+
 def test_polynomial_basis_is_chebyshev_on_its_domain() -> None:
     from torch_psom.basis import PolynomialBasis
 

@@ -64,6 +64,22 @@ def test_joints_that_turn_as_far_as_real_wrists_are_not_taken_for_degrees() -> N
     assert not any("degrees" in str(w.message) for w in caught)
 
 
+def test_wrists_beyond_a_turn_are_mostly_solved_from_the_first_start() -> None:
+    """A UR5 over +-360 deg on every joint, learned from 200 random end frames: the first start
+    (the closest pair of stored poses) reaches most targets (with Chebyshev-Lobatto anchors,
+    dense at the ends of each two-turn range, 40 % needed further starts), and every converged
+    solve is the arm's pose to 1 mm by the arm's own FK."""
+    ur5 = robots.load("ur5", "limits")
+    joints = ur5.random_joints(200, torch.Generator().manual_seed(0))
+    model = CompositeIK.fit(joints, ur5.fk(joints), ranges=ur5.joint_ranges)
+    _, targets = draw_targets(ur5, 300, seed=1)
+    result = model.solve(targets)
+    assert float(result.converged.double().mean()) >= 0.995
+    assert float(result.restarted.double().mean()) < 0.2
+    off = (ur5.fk(result.joints)[:, :3, 3] - targets[:, :3, 3]).norm(dim=-1)[result.converged]
+    assert float(off.max()) < 1e-3
+
+
 def test_ranges_given_in_degrees_are_refused_naming_them() -> None:
     """Joints in radians but the datasheet's limits passed in degrees: no arm turns 115 times,
     so the fit is refused (a fit over them would answer joints dozens of turns out)."""

@@ -277,6 +277,34 @@ def test_spreading_further_starts_is_bounded_in_memory() -> None:
     assert peak < 100  # 48 MB; at 1024 targets a block it took 1 GB
 
 
+def test_further_starts_are_searched_as_many_as_a_round_asks_for(
+    puma, puma_27, monkeypatch
+) -> None:
+    """A target's further starts are searched when a round asks for them, that round's count
+    (times SPREAD, to spread them), not all the starts it may ever use: the exact search of 4 x
+    128 pairs per target cost more than the solve over wide ranges."""
+    from torch_psom.ik.starts import SPREAD, StoredPoses
+    from torch_psom.pairs import PairIndex
+
+    asked: list[int] = []
+    search = PairIndex.search
+
+    def counted(self: PairIndex, transforms: torch.Tensor, k: int):
+        asked.append(k)
+        return search(self, transforms, k)
+
+    monkeypatch.setattr(PairIndex, "search", counted)
+    relation = puma_27.relation
+    starts = StoredPoses.of(relation).search(draw_targets(puma, 20)[1], relation.root_p, 128)
+    rows = torch.arange(5)
+    assert starts.starts(rows, 1)[0].shape == (5, 1, 6) and asked == [1]
+    points, distance = starts.starts(rows, 4)
+    assert points.shape == (5, 4, 6) and asked == [1, 4 * SPREAD]
+    assert bool((distance[:, 1:] >= distance[:, :1]).all())  # the closest pair stays first
+    starts.starts(rows[:3], 4)  # found already: no search
+    assert starts.starts(rows, 16)[0].shape == (5, 16, 6) and asked == [1, 4 * SPREAD, 16 * SPREAD]
+
+
 def test_the_cover_of_a_fine_classic_grid_is_bounded_in_memory(puma) -> None:
     model = learn("classic", puma, 5, basis="lagrange")  # 15625 anchors, 4096 cell centres
     _, peak = peak_tensor_mb(lambda: model._setup().cover)

@@ -36,8 +36,12 @@ from torch_psom.solve import default_tolerances, rounding_floor
 # Elements of the largest intermediate one evaluation chunk may hold: small enough to stay in
 # cache.
 _CHUNK_ELEMENTS = 2**20
-# Anchors per axis of a basis without nodes: 8 for PSOMs of up to 4 axes, fewer beyond, so that
-# a grid of anchors stays near 4096 points.
+# Anchors per axis of a basis without nodes: 8 for PSOMs of up to 3 axes, 6 for 4 (a composite
+# search scores every anchor of one virtual robot against every one of the other: 8^4 made a
+# 7-joint arm's 8 times the work of a 6-joint arm's, for starts hardly better; measured on the
+# iiwa 14 and the Panda over their limits, 2.2-2.4x the solves per second at 6), fewer beyond,
+# so that a grid of anchors stays near 4096 points.
+_ANCHORS_PER_AXIS = {1: 8, 2: 8, 3: 8, 4: 6}
 _ANCHOR_BUDGET = 4096
 
 
@@ -298,9 +302,9 @@ class PSOM(nn.Module):
     # ------------------------------------------------------------------ anchors and search
     def anchor_axes(self) -> list[Tensor]:
         """Per axis the points ``(a_i,)`` a search starts from: a Lagrange basis's nodes, else
-        Chebyshev–Lobatto points (8 per axis up to 4 axes, so that the grid stays near 4096
-        points beyond)."""
-        count = max(3, min(8, round(_ANCHOR_BUDGET ** (1 / self.dim))))
+        the basis's anchors (:meth:`~torch_psom.basis.Basis.anchors`), 8 per axis up to 3
+        axes, 6 for 4, then so that the grid stays near 4096 points."""
+        count = _ANCHORS_PER_AXIS.get(self.dim, max(3, round(_ANCHOR_BUDGET ** (1 / self.dim))))
         return [b.anchors(count) for b in self.axes]
 
     def anchor_values(self, weights: Tensor | None = None) -> Tensor:

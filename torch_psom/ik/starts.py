@@ -62,9 +62,10 @@ class StoredPoses(NamedTuple):
 
 class StartSearch:
     """The start search of one chunk of targets ``(b, 4, 4)``: every target's closest pairs,
-    searched once, when first asked for (a warm start that reaches its target needs none): the
-    best for all at first, then all the starts a target may use the first time it needs more
-    than one."""
+    searched when first asked for (a warm start that reaches its target needs none): the best
+    for all at first, then as many as a round of further starts asks for (most targets need
+    one round of 3: searching all the starts a target may use made the search cost more than
+    the solve over wide ranges)."""
 
     def __init__(self, stored: StoredPoses, targets: Tensor, root_p: Tensor, most: int) -> None:
         self._stored = stored
@@ -87,9 +88,9 @@ class StartSearch:
 
     def _search(self, rows: Tensor, count: int) -> tuple[Tensor, Tensor, Tensor]:
         scaled, found, pairs_a, pairs_b, distance = self._prepared()
-        lacking = rows[found[rows] < count]
+        want = min(count, self._most)
+        lacking = rows[found[rows] < want]
         if lacking.numel() > 0:
-            want = 1 if count == 1 else self._most
             index = self._stored.pairs
             if want == 1:
                 ia, ib, d2 = index.search(scaled[lacking], 1)
@@ -98,8 +99,7 @@ class StartSearch:
             pairs_a[lacking, : ia.shape[1]], pairs_b[lacking, : ia.shape[1]] = ia, ib
             distance[lacking, : ia.shape[1]] = d2.to(distance.dtype)
             found[lacking] = want  # all the pairs there are, if fewer
-        take = min(count, self._most)
-        return pairs_a[rows, :take], pairs_b[rows, :take], distance[rows, :take]
+        return pairs_a[rows, :want], pairs_b[rows, :want], distance[rows, :want]
 
     def starts(self, rows: Tensor, count: int) -> tuple[Tensor, Tensor]:
         """The starting joints of the targets ``rows (r,)`` from their ``count`` closest
