@@ -24,7 +24,8 @@ error and the peak memory.
 Arms over their real ranges (``--wide``, issue 28): end-frame models of the UR5 (+-360 deg), the
 iiwa 14 and the Panda over their limits, and the PUMA over its paper ranges, 1000 random
 targets against pytorch-kinematics tuned, with the fraction converged, that needed further
-starts and the mean iterations.
+starts and the mean iterations; and batch 1 on the same arms, cold and warm, eager and
+compiled, against pytorch-kinematics in the same run.
 
     python scripts/benchmark.py [--device cpu|cuda] [--skip-baselines]
     python scripts/benchmark.py --speed | --contention | --fit | --wide
@@ -612,19 +613,22 @@ def wide_table(repeats: int) -> None:
     with its ranges given, 1000 random targets of those ranges solved in one batch (the median
     of ``repeats``) against pytorch-kinematics' ``PseudoInverseIK`` tuned (``PK_WIDE``, 10
     retries; one timed run after a warm-up, as the other tables time it) on the exact arm, the
-    same targets, this run; the fraction converged, that needed
-    further starts, the mean iterations, and how many converged targets the arm's own FK puts
-    more than 1 mm off."""
+    same targets, this run; the fraction converged, that needed further starts, the mean
+    iterations, and how many converged targets the arm's own FK puts more than 1 mm off. Then
+    batch 1 on the same arms: 20 targets one by one, cold (the start search included) and
+    warm-started 0.01 rad from a solution (pk from the same start, that one only), eager and
+    after ``compile_solver()``."""
     cpu = torch.device("cpu")
     print(f"{'arm':50s} {'ours (/s)':>10s} {'pk (/s)':>8s} {'ratio':>6s} {'converged':>10s} "
           f"{'further':>8s} {'iterations':>10s} {'>1 mm':>6s}")  # fmt: skip
+    models = []
     for label, name, ranges in WIDE_ARMS:
         arm = load(name, ranges)
         joints = arm.random_joints(200, generator(0))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the fit's notes on the log, not measured here
             model = CompositeIK.fit(joints, arm.fk(joints), ranges=arm.joint_ranges)
-        _, targets = draw_targets(arm, 1000, seed=1)
+        truth, targets = draw_targets(arm, 1000, seed=1)
         model.solve(targets[:50])  # one-time costs
         rate = 1000 / median_seconds(partial(model.solve, targets), cpu, repeats)
         result = model.solve(targets)
@@ -636,6 +640,33 @@ def wide_table(repeats: int) -> None:
               f"{100 * result.converged.double().mean():9.2f}% "
               f"{100 * result.restarted.double().mean():7.1f}% "
               f"{result.iterations.double().mean():10.1f} {int(off.sum()):6d}")  # fmt: skip
+        models.append((label, arm, model, truth[:20], targets[:20]))
+    print(f"\nbatch 1 (ms): {'arm':36s} {'cold':>7s} {'compiled':>8s} {'pk':>7s} {'ratios':>11s}"
+          f"  {'warm':>7s} {'compiled':>8s} {'pk':>7s} {'ratios':>11s}  compile (s)")  # fmt: skip
+    for label, arm, model, truth, few in models:
+        near = truth + 0.01 * (2 * torch.randint(0, 2, truth.shape, generator=generator(2)) - 1)
+
+        def warm(t: torch.Tensor, j: torch.Tensor, model: CompositeIK = model) -> object:
+            return model.solve(t, initial=j)
+
+        cold_pk = _one_by_one(lambda t, a=arm: pseudo_inverse_ik(a, t[None], **PK_WIDE), few)
+        warm_pk = _one_by_one(partial(_warm_pk, arm, PK_WIDE), few, near)
+        eager = (_one_by_one(model.solve, few), _one_by_one(warm, few, near))
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # keep_slower's note where a graph is slower
+            model.compile_solver(keep_slower=True)
+        compile_s = time.perf_counter() - start
+        compiled = (_one_by_one(model.solve, few), _one_by_one(warm, few, near))
+        cells = []
+        for (ours, fast), theirs in zip(zip(eager, compiled, strict=True), (cold_pk, warm_pk),
+                                        strict=True):  # fmt: skip
+            cells.append(f"{1e3 * ours:7.2f} {1e3 * fast:8.2f} {1e3 * theirs:7.2f} "
+                         f"{theirs / ours:4.1f}/{theirs / fast:4.1f}x")  # fmt: skip
+        print(f"batch 1 (ms): {label[:36]:36s} {cells[0]}  {cells[1]}  {compile_s:9.0f}")
+    load1, load5, _ = os.getloadavg()
+    threads = torch.get_num_threads()
+    print(f"threads {threads}, load average {load1:.2f} (1 min) {load5:.2f} (5 min)")
 
 
 def fit_memory() -> float:
