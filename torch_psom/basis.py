@@ -351,7 +351,7 @@ class FourierBasis(_DomainBasis):
         functions repeat every turn: ends a turn apart are one pose, and evenly spaced angles
         of one turn leave no pose of the axis farther than half their spacing from one). A
         search from Chebyshev–Lobatto points, dense at the ends, left 40 % of a UR5's targets
-        over +-360 deg to further starts; from these, 8 %."""
+        over +-360 deg to further starts; from these, 6-9 %."""
         low, high = float(self.low), float(self.high)
         dtype, device = self.low.dtype, self.low.device
         if high - low < 2 * math.pi:
