@@ -663,7 +663,8 @@ def wide_table(repeats: int) -> None:
                                         strict=True):  # fmt: skip
             cells.append(f"{1e3 * ours:7.2f} {1e3 * fast:8.2f} {1e3 * theirs:7.2f} "
                          f"{theirs / ours:4.1f}/{theirs / fast:4.1f}x")  # fmt: skip
-        print(f"batch 1 (ms): {label[:36]:36s} {cells[0]}  {cells[1]}  {compile_s:9.0f}")
+        short = label.split(",")[0]  # the arm's name
+        print(f"batch 1 (ms): {short:36s} {cells[0]}  {cells[1]}  {compile_s:9.0f}")
     load1, load5, _ = os.getloadavg()
     threads = torch.get_num_threads()
     print(f"threads {threads}, load average {load1:.2f} (1 min) {load5:.2f} (5 min)")

@@ -143,24 +143,58 @@ def test_fourier_basis_spans_trigonometric_polynomials(generator) -> None:
     torch.testing.assert_close(basis(s + 2 * math.pi), basis(s), atol=1e-12, rtol=0)
 
 
-@pytest.mark.parametrize(("low", "high"), [(-2.9, 2.9), (-2 * math.pi, 2 * math.pi), (-4.0, 5.5)])
-def test_fourier_anchors_leave_no_angle_of_the_axis_far_from_one(low: float, high: float) -> None:
-    """Evenly spaced angles inside the domain: its ends and between where it is under a turn;
-    one turn of distinct angles where it is a turn or more (ends a turn apart are one pose),
-    so no angle the axis takes is farther than half their spacing from one."""
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("count", [6, 8])
+@pytest.mark.parametrize(
+    ("low", "high"),
+    [(-1.0, 2.0), (-2.9, 2.9), (-math.pi + 1e-9, math.pi - 1e-9), (0.3, 0.3 + 2 * math.pi),
+     (-2 * math.pi, 2 * math.pi), (-4.0, 5.5)],
+)  # fmt: skip
+def test_fourier_anchors_leave_no_angle_of_the_axis_far_from_one(
+    low: float, high: float, count: int, dtype: torch.dtype
+) -> None:
+    """Evenly spaced angles inside the domain: its ends and between where it is narrow, a
+    1/count turn apart about its centre where it spans (count - 1)/count of a turn or more (ends
+    a turn apart are one pose), distinct around the circle, so no angle the axis takes is
+    farther than half their spacing from one."""
     from torch_psom.basis import FourierBasis
 
-    anchors = FourierBasis(low, high, 1).anchors(8)
-    assert anchors.shape == (8,) and bool((anchors >= low).all() and (anchors <= high).all())
+    anchors = FourierBasis(low, high, 1, dtype=dtype).anchors(count).double()
+    slack = 1e-5 if dtype == torch.float32 else 1e-12
+    assert anchors.shape == (count,)
+    assert bool((anchors >= low - slack).all() and (anchors <= high + slack).all())
     spacing = anchors.diff()
-    torch.testing.assert_close(spacing, spacing[:1].expand(7), atol=1e-12, rtol=0)
-    wide = high - low >= 2 * math.pi
-    expected = 2 * math.pi / 8 if wide else (high - low) / 7
-    assert math.isclose(float(spacing[0]), expected, rel_tol=1e-12)
-    angles = torch.linspace(low, high, 2001, dtype=torch.float64)
-    apart = torch.remainder(angles[:, None] - anchors + math.pi, 2 * math.pi) - math.pi
-    farthest = float(apart.abs().amin(1).max())  # on the circle: the functions repeat each turn
-    assert farthest <= expected / 2 + 1e-9
+    around = high - low >= 2 * math.pi * (count - 1) / count
+    expected = 2 * math.pi / count if around else (high - low) / (count - 1)
+    torch.testing.assert_close(spacing, torch.full_like(spacing, expected), atol=slack, rtol=0)
+    if around:
+        torch.testing.assert_close(anchors.mean(), torch.tensor((low + high) / 2).double())
+
+    def apart(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:  # on the circle
+        return (torch.remainder(x[:, None] - y + math.pi, 2 * math.pi) - math.pi).abs()
+
+    distinct = apart(anchors, anchors) + 10 * torch.eye(count, dtype=torch.float64)
+    assert float(distinct.min()) >= min(expected, 2 * math.pi / count) - 1e-4
+    angles = torch.linspace(low, high, 4001, dtype=torch.float64)
+    assert float(apart(angles, anchors).amin(1).max()) <= expected / 2 + 1e-4
+
+
+@pytest.mark.parametrize(
+    ("kind", "counts"),
+    [("fourier", [8, 8, 6, 6, 5, 4, 3]), ("polynomial", [8, 8, 8, 8, 5, 4, 3])],
+)
+def test_a_grid_takes_fewer_anchors_per_axis_as_it_has_more_axes(kind: str, counts) -> None:
+    """Evenly spaced angles: 8 per axis up to 2 axes, 6 for 3 and 4 (a composite search scores
+    both virtual robots' anchors against each other); Chebyshev-Lobatto points 8 up to 4 axes;
+    then a grid near 4096 points."""
+    from torch_psom import PSOM
+    from torch_psom.basis import FourierBasis, PolynomialBasis
+
+    kinds = {"fourier": FourierBasis, "polynomial": PolynomialBasis}
+    for dim, count in enumerate(counts, start=1):
+        axes = [kinds[kind](-1.0, 1.0, 1) for _ in range(dim)]
+        psom = PSOM(axes, torch.zeros(*[a.size for a in axes], 2, dtype=torch.float64))
+        assert [a.shape[0] for a in psom.anchor_axes()] == [count] * dim
 
 
 def test_polynomial_basis_is_chebyshev_on_its_domain() -> None:

@@ -298,11 +298,14 @@ def test_further_starts_are_searched_as_many_as_a_round_asks_for(
     starts = StoredPoses.of(relation).search(draw_targets(puma, 20)[1], relation.root_p, 128)
     rows = torch.arange(5)
     assert starts.starts(rows, 1)[0].shape == (5, 1, 6) and asked == [1]
-    points, distance = starts.starts(rows, 4)
-    assert points.shape == (5, 4, 6) and asked == [1, 4 * SPREAD]
-    assert bool((distance[:, 1:] >= distance[:, :1]).all())  # the closest pair stays first
+    four = starts.starts(rows, 4)[0]
+    assert four.shape == (5, 4, 6) and asked == [1, 4 * SPREAD]
     starts.starts(rows[:3], 4)  # found already: no search
-    assert starts.starts(rows, 16)[0].shape == (5, 16, 6) and asked == [1, 4 * SPREAD, 16 * SPREAD]
+    sixteen = starts.starts(rows, 16)[0]
+    assert sixteen.shape == (5, 16, 6) and asked == [1, 4 * SPREAD, 16 * SPREAD]
+    # The starts handed out keep their places: a round takes the ones after those it tried.
+    assert torch.equal(sixteen[:, :4], four)
+    assert all(len({tuple(p.tolist()) for p in row}) == 16 for row in sixteen)  # none twice
 
 
 def test_the_cover_of_a_fine_classic_grid_is_bounded_in_memory(puma) -> None:

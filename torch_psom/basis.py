@@ -128,6 +128,10 @@ def lagrange(s: Tensor, nodes: Tensor, derivative: bool = False) -> tuple[Tensor
     return _lagrange_values(s, nodes, denom, D if derivative else None)
 
 
+# Anchors of a grid of axes without nodes: at most this many points beyond a few axes.
+_ANCHOR_BUDGET = 4096
+
+
 class Basis(nn.Module):
     """One axis of a PSOM: :attr:`size` functions of a coordinate on ``[low, high]``.
 
@@ -161,6 +165,16 @@ class Basis(nn.Module):
     def forward(self, s: Tensor) -> Tensor:
         """The functions' values at ``s: (N,)``: ``(N, P)``."""
         return self.values_and_derivatives(s, derivative=False)[0]
+
+    @property
+    def period(self) -> float | None:
+        """The period of the functions (a turn for the Fourier basis), or None."""
+        return None
+
+    def anchor_count(self, dim: int) -> int:
+        """How many anchors this axis takes in a grid of ``dim`` axes: 8 up to 4 axes, then
+        so that the grid stays near 4096 points."""
+        return max(3, min(8, round(_ANCHOR_BUDGET ** (1 / dim))))
 
     def anchors(self, count: int) -> Tensor:
         """``(a,)`` points along the axis where a search may start: ``count`` Chebyshev–Lobatto
@@ -345,19 +359,36 @@ class FourierBasis(_DomainBasis):
         slopes = torch.stack([-k * sin, k * cos], -1).flatten(1)
         return values, torch.cat([torch.zeros_like(one), slopes], 1)
 
+    @property
+    def period(self) -> float:
+        return 2 * math.pi
+
+    def anchor_count(self, dim: int) -> int:
+        """8 up to 2 axes, 6 for 3 and 4, then so that the grid stays near 4096 points. A
+        composite search scores every anchor of one virtual robot against every one of the
+        other's; 6 evenly spaced angles leave no angle of the axis farther from one than 8
+        Chebyshev–Lobatto points did, and 8^3 x 8^4 made a 7-joint arm's search most of its
+        solve (1000 targets over the arms' limits, 6 against 8 evenly spaced, two runs on a
+        noisy machine: the iiwa 14 2.9-3.2x the solves per second, the Panda 2.5-3.4x, the UR5
+        0.8-1.9x; mean iterations 8.7 -> 9.2, 16.9 -> 20.2 and 10.5 -> 11.7)."""
+        return 8 if dim <= 2 else max(3, min(6, round(_ANCHOR_BUDGET ** (1 / dim))))
+
     def anchors(self, count: int) -> Tensor:
-        """``count`` evenly spaced angles, ``(count,)``: the domain's ends and the points
-        between, or, where the domain is a turn or more, one turn about its centre (the
-        functions repeat every turn: ends a turn apart are one pose, and evenly spaced angles
-        of one turn leave no pose of the axis farther than half their spacing from one). A
-        search from Chebyshev–Lobatto points, dense at the ends, left 40 % of a UR5's targets
-        over +-360 deg to further starts; from these, 6-9 %."""
+        """``count`` evenly spaced angles inside the domain, ``(count,)``: its ends and the
+        points between, or, where the domain spans ``(count - 1) / count`` of a turn or more,
+        angles a ``1 / count`` turn apart about its centre (the functions repeat every turn:
+        ends a turn apart are one pose, and angles evenly spaced around the circle leave no
+        pose of the axis farther than half their spacing from one). A search from
+        Chebyshev–Lobatto points, dense at the ends, left 40 % of a UR5's targets over +-360
+        deg to further starts; from these, 6-9 %."""
+        count = check_positive_int("count", count)
         low, high = float(self.low), float(self.high)
         dtype, device = self.low.dtype, self.low.device
-        if high - low < 2 * math.pi:
+        step = 2 * math.pi / count
+        if high - low < step * (count - 1):
             return torch.linspace(low, high, count, dtype=dtype, device=device)
-        turn = torch.arange(count, dtype=dtype, device=device) * (2 * math.pi / count)
-        return 0.5 * (low + high) - math.pi + turn
+        turn = (torch.arange(count, dtype=dtype, device=device) - (count - 1) / 2) * step
+        return 0.5 * (low + high) + turn
 
 
 class PolynomialBasis(_DomainBasis):

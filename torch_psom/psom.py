@@ -36,15 +36,6 @@ from torch_psom.solve import default_tolerances, rounding_floor
 # Elements of the largest intermediate one evaluation chunk may hold: small enough to stay in
 # cache.
 _CHUNK_ELEMENTS = 2**20
-# Anchors per axis of a basis without nodes: 8 for PSOMs of up to 2 axes, 6 for 3 and 4, fewer
-# beyond, so that a grid of anchors stays near 4096 points. A composite search scores every
-# anchor of one virtual robot against every one of the other: with evenly spaced angles, 6 per
-# axis leave no angle farther from an anchor than 8 Chebyshev-Lobatto points did, and 8^3 x 8^4
-# made a 7-joint arm's search most of its solve (1000 targets over the arms' limits, 6 against 8
-# evenly spaced, two runs: the iiwa 14 3.2-3.5x the solves per second, the Panda 3.3-3.4x, the
-# UR5 1.7-2.2x, with 14 %, 24 % and -3 % more iterations).
-_ANCHORS_PER_AXIS = 6
-_ANCHOR_BUDGET = 4096
 
 
 @dataclass
@@ -304,13 +295,9 @@ class PSOM(nn.Module):
     # ------------------------------------------------------------------ anchors and search
     def anchor_axes(self) -> list[Tensor]:
         """Per axis the points ``(a_i,)`` a search starts from: a Lagrange basis's nodes, else
-        the basis's anchors (:meth:`~torch_psom.basis.Basis.anchors`), 8 per axis up to 2
-        axes, 6 for 3 and 4, then so that the grid stays near 4096 points."""
-        if self.dim <= 2:
-            count = 8
-        else:
-            count = max(3, min(_ANCHORS_PER_AXIS, round(_ANCHOR_BUDGET ** (1 / self.dim))))
-        return [b.anchors(count) for b in self.axes]
+        the basis's anchors, as many as it takes in a grid of this PSOM's axes
+        (:meth:`~torch_psom.basis.Basis.anchor_count`)."""
+        return [b.anchors(b.anchor_count(self.dim)) for b in self.axes]
 
     def anchor_values(self, weights: Tensor | None = None) -> Tensor:
         """``w`` at every anchor, row-major over the anchor grid: ``(A, d)`` (the reference

@@ -199,10 +199,15 @@ def reach_defect(psoms: Sequence[PSOM], reports: Sequence[FitReport]) -> float:
 
 
 def cell_centres(psom: PSOM) -> Tensor:
-    """The centres of the anchor grid's cells (at most 16 per axis): ``(S, m)``."""
+    """The centres of the anchor grid's cells (at most 16 per axis): ``(S, m)``. On an axis
+    that turns a full period, also the cell from its last anchor round to its first."""
     centres = []
-    for a in psom.anchor_axes():
+    for basis, a in zip(psom.axes, psom.anchor_axes(), strict=True):
         mid = (a[1:] + a[:-1]) / 2
+        if basis.period is not None and a.numel() > 1:
+            wrap = a[-1:] + (basis.period - (a[-1] - a[0])) / 2
+            if bool(wrap <= basis.high):
+                mid = torch.cat([mid, wrap])
         pick = torch.linspace(0, mid.shape[0] - 1, min(mid.shape[0], _CENTRES)).long()
         centres.append(mid[pick])
     return grid_points(centres).reshape(-1, psom.dim)

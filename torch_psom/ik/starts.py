@@ -63,9 +63,10 @@ class StoredPoses(NamedTuple):
 class StartSearch:
     """The start search of one chunk of targets ``(b, 4, 4)``: every target's closest pairs,
     searched when first asked for (a warm start that reaches its target needs none): the best
-    for all at first, then as many as a round of further starts asks for (most targets need
-    one round of 3: searching all the starts a target may use made the search cost more than
-    the solve over wide ranges)."""
+    for all at first, then as many as a round of further starts asks for, after the ones
+    handed out already, which keep their places (most targets need one round of 3: searching
+    all the starts a target may use made the search cost more than the solve over wide
+    ranges)."""
 
     def __init__(self, stored: StoredPoses, targets: Tensor, root_p: Tensor, most: int) -> None:
         self._stored = stored
@@ -94,8 +95,19 @@ class StartSearch:
             index = self._stored.pairs
             if want == 1:
                 ia, ib, d2 = index.search(scaled[lacking], 1)
-            else:  # further starts: spread over distinct stored poses of each side
-                ia, ib, d2 = diverse(index.search(scaled[lacking], SPREAD * want), want)
+            else:  # further starts: spread over distinct stored poses of each side, after the
+                # starts already handed out (a multistart round takes the ones after those)
+                kept = found[lacking]
+                width = int(kept.max())
+                stale = torch.arange(width, device=kept.device) >= kept[:, None]
+                handed = (
+                    pairs_a[lacking, :width].masked_fill(stale, -1),
+                    pairs_b[lacking, :width].masked_fill(stale, -1),
+                    distance[lacking, :width].to(index.a.dtype).masked_fill(stale, math.inf),
+                )
+                more = index.search(scaled[lacking], SPREAD * want)
+                both = tuple(torch.cat(p, 1) for p in zip(handed, more, strict=True))
+                ia, ib, d2 = diverse((both[0], both[1], both[2]), want, kept)
             pairs_a[lacking, : ia.shape[1]], pairs_b[lacking, : ia.shape[1]] = ia, ib
             distance[lacking, : ia.shape[1]] = d2.to(distance.dtype)
             found[lacking] = want  # all the pairs there are, if fewer
@@ -115,18 +127,32 @@ class StartSearch:
         return self._search(rows, 1)[2][:, 0].sqrt()
 
 
-def diverse(pairs: tuple[Tensor, Tensor, Tensor], k: int) -> tuple[Tensor, Tensor, Tensor]:
+def diverse(
+    pairs: tuple[Tensor, Tensor, Tensor], k: int, kept: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
     """Of each target's closest pairs ``(index_a, index_b, d2)``, ``(n, K)`` each, best first,
     the ``k`` best that repeat no stored pose of a better one on either side (then the others,
     in order): the next best pairs are mostly neighbours of the best and lead to the same
-    minimum."""
+    minimum.
+
+    ``kept (n,)``: each target's first ``kept`` columns are starts already handed out; they
+    stay first, in their order, a later pair equal to one of them comes last, and columns
+    marked ``-1`` (a target's that kept fewer) are no pairs."""
     ia, ib, d2 = pairs
     K = ia.shape[1]
     earlier = torch.ones(K, K, dtype=torch.bool, device=ia.device).tril(-1)
+    column = torch.arange(K, device=ia.device)
     rows = max(1, DIVERSE_ELEMENTS // (K * K))
     orders = []
-    for a, b in zip(ia.split(rows), ib.split(rows), strict=True):  # (r, K, K) each
-        repeats = ((a[:, :, None] == a[:, None, :]) | (b[:, :, None] == b[:, None, :])) & earlier
-        orders.append(repeats.any(-1).to(torch.int8).argsort(dim=1, stable=True)[:, :k])
+    chunks = kept.split(rows) if kept is not None else [None] * len(ia.split(rows))
+    for a, b, c in zip(ia.split(rows), ib.split(rows), chunks, strict=True):  # (r, K, K) each
+        same_a, same_b = a[:, :, None] == a[:, None, :], b[:, :, None] == b[:, None, :]
+        pair = (a >= 0)[:, None, :]  # an earlier column that is a pair
+        key = ((same_a | same_b) & earlier & pair).any(-1).to(torch.int8)
+        if c is not None:
+            handed = column < c[:, None]
+            again = (same_a & same_b & earlier & handed[:, None, :]).any(-1)
+            key = torch.where(again, 2, key).masked_fill(a < 0, 3).masked_fill(handed, -1)
+        orders.append(key.argsort(dim=1, stable=True)[:, :k])
     order = torch.cat(orders)
     return ia.gather(1, order), ib.gather(1, order), d2.gather(1, order)
