@@ -154,8 +154,9 @@ def test_a_seven_joint_arm_compiles_its_cold_and_warm_solves(graphs) -> None:
     assert len(graphs) == 2 and model._compiled is not None
     joints, targets = draw_targets(arm, 4, seed=28)
     for target, start in zip(targets, near(joints, seed=31), strict=True):
-        assert_same(model.solve(target), eager(model, target), iterations=False)
-        # Along the self-motion rounding moves the answer more: 4e-12 rad seen.
+        # Along the self-motion rounding moves the answer more: 1.6e-12 rad seen cold, 4e-12
+        # warm (the end pose agrees to 1e-10 mm, assert_same's position check).
+        assert_same(model.solve(target), eager(model, target), iterations=False, atol=1e-10)
         warm = model.solve(target, initial=start)
         assert_same(warm, eager(model, target, initial=start), atol=1e-10)
     assert len(graphs) == 2 and model._compiled is not None
