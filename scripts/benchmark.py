@@ -217,6 +217,17 @@ def _agreement(found: list[IKResult], batch: IKResult) -> tuple[float, bool]:
     return difference, flags
 
 
+def _near(joints: torch.Tensor, seed: int) -> torch.Tensor:
+    """``joints (N, n)`` moved by 0.01 rad per joint, up or down at random: warm starts."""
+    step = 2 * torch.randint(0, 2, joints.shape, generator=generator(seed)) - 1
+    return joints + 0.01 * step
+
+
+def _warm(model: ClassicIK | CompositeIK, target: torch.Tensor, start: torch.Tensor) -> IKResult:
+    """``model``'s solve of ``target`` from ``start``."""
+    return model.solve(target, initial=start)
+
+
 def _warm_pk(
     robot: Robot, options: dict[str, object], target: torch.Tensor, start: torch.Tensor
 ) -> torch.Tensor:
@@ -236,16 +247,9 @@ def speed_table(repeats: int) -> None:
     robot = load("puma560")
     model = learn("composite", robot, 8)
     joints, targets = draw_targets(robot, 10_000, seed=1)
-    g = torch.Generator().manual_seed(2)
-    few, near = (
-        targets[:40],
-        joints[:40] + 0.01 * (2 * torch.randint(0, 2, (40, 6), generator=g) - 1),
-    )
+    few, near = targets[:40], _near(joints[:40], seed=2)
     model.solve(targets[:10])  # one-time costs of a process's first solve
-
-    def warm(t: torch.Tensor, j: torch.Tensor) -> object:
-        return model.solve(t, initial=j)
-
+    warm = partial(_warm, model)
     ours = {
         "throughput": 10_000 / median_seconds(partial(model.solve, targets), cpu, repeats),
         "cold": _one_by_one(model.solve, few),
@@ -328,12 +332,8 @@ def redundant_arm_latency() -> None:
     end, mid = VirtualSplit(arm, cuts=(2, 4)).measure(joints)
     model = CompositeIK.fit(joints, end, mid, cuts=(2, 4))
     truth, targets = draw_targets(arm, 40, seed=4)
-    g = torch.Generator().manual_seed(5)
-    near = truth + 0.01 * (2 * torch.randint(0, 2, truth.shape, generator=g) - 1)
-
-    def warm(t: torch.Tensor, j: torch.Tensor) -> object:
-        return model.solve(t, initial=j)
-
+    near = _near(truth, seed=5)
+    warm = partial(_warm, model)
     eager_ms = 1e3 * _one_by_one(warm, targets, near)
     eager = model.solve(targets, initial=near)
     start = time.perf_counter()
@@ -644,11 +644,7 @@ def wide_table(repeats: int) -> None:
     print(f"\nbatch 1 (ms): {'arm':36s} {'cold':>7s} {'compiled':>8s} {'pk':>7s} {'ratios':>11s}"
           f"  {'warm':>7s} {'compiled':>8s} {'pk':>7s} {'ratios':>11s}  compile (s)")  # fmt: skip
     for label, arm, model, truth, few in models:
-        near = truth + 0.01 * (2 * torch.randint(0, 2, truth.shape, generator=generator(2)) - 1)
-
-        def warm(t: torch.Tensor, j: torch.Tensor, model: CompositeIK = model) -> object:
-            return model.solve(t, initial=j)
-
+        near, warm = _near(truth, seed=2), partial(_warm, model)
         cold_pk = _one_by_one(lambda t, a=arm: pseudo_inverse_ik(a, t[None], **PK_WIDE), few)
         warm_pk = _one_by_one(partial(_warm_pk, arm, PK_WIDE), few, near)
         eager = (_one_by_one(model.solve, few), _one_by_one(warm, few, near))

@@ -132,6 +132,12 @@ def lagrange(s: Tensor, nodes: Tensor, derivative: bool = False) -> tuple[Tensor
 _ANCHOR_BUDGET = 4096
 
 
+def _anchors_per_axis(dim: int, most: int) -> int:
+    """Anchors per axis of a ``dim``-axis grid: ``most``, fewer where the grid would pass
+    ``_ANCHOR_BUDGET`` points, at least 3."""
+    return max(3, min(most, round(_ANCHOR_BUDGET ** (1 / dim))))
+
+
 class Basis(nn.Module):
     """One axis of a PSOM: :attr:`size` functions of a coordinate on ``[low, high]``.
 
@@ -174,7 +180,7 @@ class Basis(nn.Module):
     def anchor_count(self, dim: int) -> int:
         """How many anchors this axis takes in a grid of ``dim`` axes: 8 up to 4 axes, then
         so that the grid stays near 4096 points."""
-        return max(3, min(8, round(_ANCHOR_BUDGET ** (1 / dim))))
+        return _anchors_per_axis(dim, 8)
 
     def anchors(self, count: int) -> Tensor:
         """``(a,)`` points along the axis where a search may start: ``count`` Chebyshev–Lobatto
@@ -371,7 +377,7 @@ class FourierBasis(_DomainBasis):
         solve (1000 targets over the arms' limits, 6 against 8 evenly spaced, two runs on a
         noisy machine: the iiwa 14 2.9-3.2x the solves per second, the Panda 2.5-3.4x, the UR5
         0.8-1.9x; mean iterations 8.7 -> 9.2, 16.9 -> 20.2 and 10.5 -> 11.7)."""
-        return 8 if dim <= 2 else max(3, min(6, round(_ANCHOR_BUDGET ** (1 / dim))))
+        return 8 if dim <= 2 else _anchors_per_axis(dim, 6)
 
     def anchors(self, count: int) -> Tensor:
         """``count`` evenly spaced angles inside the domain, ``(count,)``: its ends and the

@@ -106,8 +106,8 @@ class StartSearch:
                     distance[lacking, :width].to(index.a.dtype).masked_fill(stale, math.inf),
                 )
                 more = index.search(scaled[lacking], SPREAD * want)
-                both = tuple(torch.cat(p, 1) for p in zip(handed, more, strict=True))
-                ia, ib, d2 = diverse((both[0], both[1], both[2]), want, kept)
+                ia, ib, d2 = (torch.cat(p, 1) for p in zip(handed, more, strict=True))
+                ia, ib, d2 = diverse((ia, ib, d2), want, kept)
             pairs_a[lacking, : ia.shape[1]], pairs_b[lacking, : ia.shape[1]] = ia, ib
             distance[lacking, : ia.shape[1]] = d2.to(distance.dtype)
             found[lacking] = want  # all the pairs there are, if fewer
