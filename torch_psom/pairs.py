@@ -144,10 +144,20 @@ class PairIndex:
         a = self.a[chosen].unflatten(-1, (3, 3))  # (n, C, 3, 3): position, y and z rows
         a[..., 0, :] -= t[:, None]
         moved = (a @ R[:, None]).flatten(-2)  # rows times R: T^-1 acting on the pose vectors
-        d2 = squared_distances(moved, self.b_augmented).flatten(1)  # (n, C Q)
-        Q = self.b.shape[0]
+        d2 = squared_distances(moved, self.b_augmented)  # (n, C, Q)
         if k == 1:
-            best, flat = d2.min(-1, keepdim=True)
-        else:
-            best, flat = torch.topk(d2, min(k, d2.shape[1]), dim=-1, largest=False)
+            return _closest(chosen, d2)
+        Q = self.b.shape[0]
+        best, flat = torch.topk(d2.flatten(1), min(k, d2[0].numel()), dim=-1, largest=False)
         return chosen.gather(-1, flat // Q), flat % Q, best.clamp_min(0)
+
+
+def _closest(chosen: Tensor, d2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The closest pair of each target, ``(index_a, index_b, d2)`` ``(n, 1)`` each, of the
+    scores ``d2 (n, C, Q)`` of the A nodes ``chosen (n, C)`` against all of B. A reduction
+    with indices is 10x slower than one without on the CPU (it was 37 % of a 7-joint arm's
+    solve): the values first, then the index in the one row that holds the least."""
+    row_best = d2.amin(-1)  # (n, C)
+    best, row = row_best.min(-1, keepdim=True)  # (n, 1)
+    index_b = d2[torch.arange(d2.shape[0], device=d2.device), row[:, 0]].argmin(-1, True)
+    return chosen.gather(-1, row), index_b, best.clamp_min(0)
