@@ -3,9 +3,9 @@
 Every problem ``b`` of the batch minimises ``cost_b(x) = 0.5 * ||r_b(x)||^2`` over ``x_b`` in a box.
 Damping, acceptance and termination are ``(B,)`` tensors updated with ``torch.where``: there is
 no Python loop over the batch and no ``.item()`` per iteration. The problems still running form
-a working set that holds its own state; problems that stop are frozen by a mask, and every
-``compact_every`` iterations the working set drops them (one host sync), so stragglers do not
-make the whole batch pay.
+a working set that holds its own state; problems that stop are frozen by a mask, and the
+working set drops them (one host sync) at every iteration on the CPU, every ``compact_every``
+on an accelerator, so stragglers do not make the whole batch pay.
 
 Every problem ends with a :class:`Status` saying why it stopped, as theseus' optimizer info
 does: an exact fit (``COST``), a stationary point (``GRADIENT``), a step too small to matter
@@ -30,6 +30,10 @@ from torch_psom._checks import check_tensor
 
 # A working set this small is compacted at every iteration.
 _SMALL = 64
+# Iterations between compactions on an accelerator, where the sync waits for the queued
+# kernels; on the CPU it costs nothing beside a step of problems that have stopped (1000 PUMA
+# targets: 10,000 against 7,700 solves per second compacted every 4th iteration).
+_ACCELERATOR_COMPACT = 4
 
 # (x: (b, m), index: (b,) long into the batch) -> (residuals (b, d), Jacobian dr/dx (b, d, m))
 ResidualFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
@@ -368,7 +372,7 @@ def levenberg_marquardt(
     reduction_floor: float | Tensor = 0.0,
     initial_damping: float = 1e-3,
     damping_range: tuple[float, float] = (1e-15, 1e15),
-    compact_every: int = 4,
+    compact_every: int | None = None,
     callback: Callback | None = None,
 ) -> LMResult:
     """Minimise ``0.5 * ||r_b(x_b)||^2`` for every problem ``b`` of a batch, inside a box.
@@ -410,6 +414,7 @@ def levenberg_marquardt(
             ``STALLED``: no step lowers the cost.
         compact_every: shrink the working set to the running problems every this many
             iterations (a host sync each time); every iteration while at most 64 remain.
+            None: every iteration on the CPU, every 4 on an accelerator.
         callback: ``callback(state, iteration)`` after every iteration (copies the working set
             into full-batch tensors each time).
 
@@ -430,6 +435,8 @@ def levenberg_marquardt(
 
     # The working set: rows `index` of the batch, with their own copies of the state.
     index = torch.arange(B, device=x0.device)
+    if compact_every is None:
+        compact_every = 1 if x0.device.type == "cpu" else _ACCELERATOR_COMPACT
     for iteration in range(max_iterations):
         # A small working set is checked every iteration: there a sync costs less than an
         # iteration of problems that have stopped.
