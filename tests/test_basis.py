@@ -153,22 +153,20 @@ def test_fourier_basis_spans_trigonometric_polynomials(generator) -> None:
 def test_fourier_anchors_leave_no_angle_of_the_axis_far_from_one(
     low: float, high: float, count: int, dtype: torch.dtype
 ) -> None:
-    """Evenly spaced angles inside the domain: its ends and between where it is narrow, a
-    1/count turn apart about its centre where it spans (count - 1)/count of a turn or more (ends
-    a turn apart are one pose), distinct around the circle, so no angle the axis takes is
-    farther than half their spacing from one."""
+    """Evenly spaced angles about the domain's centre: the middles of count equal parts where
+    it is narrower than a turn, a 1/count turn apart where it spans a turn or more, distinct
+    around the circle and none on a limit, so no angle the axis takes is farther than half
+    their spacing from one."""
     from torch_psom.basis import FourierBasis
 
     anchors = FourierBasis(low, high, 1, dtype=dtype).anchors(count).double()
     slack = 1e-5 if dtype == torch.float32 else 1e-12
     assert anchors.shape == (count,)
-    assert bool((anchors >= low - slack).all() and (anchors <= high + slack).all())
+    expected = min(high - low, 2 * math.pi) / count
+    assert bool((anchors > low + expected / 4).all() and (anchors < high - expected / 4).all())
     spacing = anchors.diff()
-    around = high - low >= 2 * math.pi * (count - 1) / count
-    expected = 2 * math.pi / count if around else (high - low) / (count - 1)
     torch.testing.assert_close(spacing, torch.full_like(spacing, expected), atol=slack, rtol=0)
-    if around:
-        torch.testing.assert_close(anchors.mean(), torch.tensor((low + high) / 2).double())
+    torch.testing.assert_close(anchors.mean(), torch.tensor((low + high) / 2).double())
 
     def apart(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:  # on the circle
         return (torch.remainder(x[:, None] - y + math.pi, 2 * math.pi) - math.pi).abs()

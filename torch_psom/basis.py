@@ -380,21 +380,19 @@ class FourierBasis(_DomainBasis):
         return 8 if dim <= 2 else _anchors_per_axis(dim, 6)
 
     def anchors(self, count: int) -> Tensor:
-        """``count`` evenly spaced angles inside the domain, ``(count,)``: its ends and the
-        points between, or, where the domain spans ``(count - 1) / count`` of a turn or more,
-        angles a ``1 / count`` turn apart about its centre (the functions repeat every turn:
-        ends a turn apart are one pose, and angles evenly spaced around the circle leave no
-        pose of the axis farther than half their spacing from one). A search from
-        Chebyshev–Lobatto points, dense at the ends, left 40 % of a UR5's targets over +-360
-        deg to further starts; from these, 6-9 %."""
+        """``count`` evenly spaced angles about the domain's centre, ``(count,)``: the middles
+        of ``count`` equal parts of the domain, or angles a ``1 / count`` turn apart where it
+        spans a turn or more (the functions repeat every turn). No angle the axis takes is then
+        farther than half their spacing from one, and none is a joint limit: a start on a
+        limit is held there by the box from its first step (a search from the domain's ends
+        and the points between sent 16 % of a Panda's targets and 5 % of an iiwa 14's over
+        their limits to further starts, 10 and 1 % from these; from Chebyshev–Lobatto points,
+        dense at the ends, 40 % of a UR5's over +-360 deg)."""
         count = check_positive_int("count", count)
         low, high = float(self.low), float(self.high)
-        dtype, device = self.low.dtype, self.low.device
-        step = 2 * math.pi / count
-        if high - low < step * (count - 1):
-            return torch.linspace(low, high, count, dtype=dtype, device=device)
-        turn = (torch.arange(count, dtype=dtype, device=device) - (count - 1) / 2) * step
-        return 0.5 * (low + high) + turn
+        spacing = min(high - low, 2 * math.pi) / count
+        k = torch.arange(count, dtype=self.low.dtype, device=self.low.device) - (count - 1) / 2
+        return 0.5 * (low + high) + k * spacing
 
 
 class PolynomialBasis(_DomainBasis):

@@ -199,15 +199,18 @@ def reach_defect(psoms: Sequence[PSOM], reports: Sequence[FitReport]) -> float:
 
 
 def cell_centres(psom: PSOM) -> Tensor:
-    """The centres of the anchor grid's cells (at most 16 per axis): ``(S, m)``. On an axis
-    that turns a full period, also the cell from its last anchor round to its first."""
+    """The points of the domain farthest from the anchors along each axis, combined (at most
+    16 per axis): ``(S, m)``. Along an axis, the middles between anchors and, where a limit is
+    no anchor, the limit (the farthest point of the stretch from it to the nearest anchor); on
+    an axis that turns a full period, the middle from its last anchor round to its first."""
     centres = []
     for basis, a in zip(psom.axes, psom.anchor_axes(), strict=True):
         mid = (a[1:] + a[:-1]) / 2
-        if basis.period is not None and a.numel() > 1:
-            wrap = a[-1:] + (basis.period - (a[-1] - a[0])) / 2
-            if bool(wrap <= basis.high):
-                mid = torch.cat([mid, wrap])
+        low, high = basis.low.reshape(1), basis.high.reshape(1)
+        if basis.period is not None and bool(high - low >= basis.period):
+            mid = torch.cat([mid, a[-1:] + (basis.period - (a[-1] - a[0])) / 2])
+        else:
+            mid = torch.cat([low[a[:1] > low], mid, high[a[-1:] < high]])
         pick = torch.linspace(0, mid.shape[0] - 1, min(mid.shape[0], _CENTRES)).long()
         centres.append(mid[pick])
     return grid_points(centres).reshape(-1, psom.dim)
