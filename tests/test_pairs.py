@@ -83,10 +83,14 @@ def random_frames(n: int, generator: torch.Generator, translation: float) -> tor
     return T
 
 
-def test_lower_bound_never_exceeds_the_distance(puma, generator) -> None:
-    a, b = virtual_grids(puma, q=5)
+@pytest.mark.parametrize(("name", "ranges"), [("puma560", "paper"), ("iiwa14", "limits")])
+def test_lower_bound_never_exceeds_the_distance(name: str, ranges: str, generator) -> None:
+    from torch_psom import robots
+
+    robot = robots.load(name, joint_ranges=ranges)
+    a, b = virtual_grids(robot, q=5)
     index = PairIndex.of_grids(a, b)
-    T = puma.fk(puma.random_joints(50, generator))
+    T = robot.fk(robot.random_joints(50, generator))
     # The invariant u(F) = R^T p of T^-1 A and of B, for every pair.
     ta = invert_frames(T)[:, None] @ _frames(a)  # (N, P, 4, 4)
     u_a = (ta[..., :3, :3].mT @ ta[..., :3, 3:])[..., 0]
@@ -97,9 +101,16 @@ def test_lower_bound_never_exceeds_the_distance(puma, generator) -> None:
     moved = transform_vectors(T[:, None], b.reshape(-1, 9))
     D = torch.cdist(a.reshape(1, -1, 9).expand(50, -1, -1), moved).square()
     assert bool((lhs <= scale * D + 1e-12).all())
-    # The search's bound per A node: below the best distance of every pair of that node.
+    # The search's bound per A node: below the best distance of every pair of that node, and
+    # no lower than the bounding sphere's alone; the cell table's well above it over wide ranges.
+    bound = index.bounds(T)  # (N, P)
+    assert bool((bound <= D.amin(-1) + 1e-12).all())
+    assert bool((bound <= (lhs / scale).amin(-1) + 1e-12).all())  # what it bounds, sharply
     gap = ((u_a - index.centre).norm(dim=-1) - index.radius).clamp_min(0)
-    assert bool((gap.square() / index.scale <= D.amin(-1) + 1e-12).all())
+    sphere = gap.square() / index.scale
+    assert bool((bound >= sphere * (1 - 1e-5) - 1e-12).all())
+    if ranges == "limits":
+        assert float(bound.mean()) >= 2 * float(sphere.mean())
 
 
 def _frames(vectors: torch.Tensor) -> torch.Tensor:

@@ -2,8 +2,8 @@
 
 Algorithm 2 starts at the pair of nodes ``(a, b)`` of robot A's and robot B's grids whose pose
 vectors are closest once B's are moved by the target ``T``: ``D = ||A_a - T B_b||^2``. Brute
-force scores ``|A| |B|`` pairs per target (262,144 at q = 8). This search is exact and scores far
-fewer pairs, from one bound.
+force scores ``|A| |B|`` pairs per target (262,144 at q = 8). This search is exact and scores
+fewer pairs, from a lower bound on the distance of every pair of an A node.
 
 ``T`` acts on pose vectors as an isometry, so ``D = ||T^-1 A_a - B_b||^2``. The position of
 each frame in its own axes, ``u(F) = R^T p``, does not change when ``F`` is rotated, and
@@ -11,13 +11,16 @@ each frame in its own axes, ``u(F) = R^T p``, does not change when ``F`` is rota
 
     ||u(T^-1 A_a) - u(B_b)||^2 <= (1 + 3 |p_b|^2) D(a, b),
 
-so 3-D points give a lower bound on ``D``. B's points ``u(B_b)`` are fixed; one bounding sphere
-around them bounds every A node against all of B at the cost of one 3-D distance. A nodes are
-then scored exactly against all of B (one batched matrix product) 8, then 16 at a time, in
-order of their bounds, until the ``k``-th best pair found is below the bound of every A node not
-yet scored: the answer is always the exact ``k`` best. On the PUMA at q = 8 a target needs 23 A
-nodes scored in the median and 101 at most (of 512): 10-20 times fewer scores than brute force,
-in chunks of targets.
+so 3-D points give a lower bound on ``D``. B's points ``u(B_b)`` are fixed: a table over a cube
+of cells about them holds, per cell, a bound for any point of the cell on the nearest of them
+(each with its own ``1 + 3 |p_b|^2``); a point outside the cube adds its squared distance to
+it, and one bounding sphere around B's points bounds all (the larger of the two is taken). A
+nodes are then scored exactly against all of B (one batched matrix product) 8, then 16 at a
+time, in order of their bounds, until the ``k``-th best pair found is below the bound of every
+A node not yet scored: the answer is always the exact ``k`` best. Of an iiwa 14's and a Panda's
+216 A nodes over their limits (against 1296 of B), the sphere alone left 155 and 172 to score
+(mean, 1000 targets), with the table 85 and 76; on the PUMA over the paper's ranges 12 either
+way.
 """
 
 from __future__ import annotations
@@ -41,6 +44,8 @@ _ROUND = 16
 _CHUNK_ELEMENTS = 2**21
 # The bound holds for orthonormal frames; measured frames are, up to rounding and averaging.
 _BOUND_SAFETY = 1 - 1e-6
+# Cells per side of the table of bounds around B's points (32^3 floats, 128 kB in float32).
+_CELLS = 32
 
 
 @dataclass
@@ -55,6 +60,10 @@ class PairIndex:
         centre: ``(3,)`` centre of the points ``u(B_b) = R_b^T p_b``.
         radius: ``()`` the radius of their bounding sphere.
         scale: ``()`` the largest ``1 + 3 |p_b|^2``.
+        corner: ``(3,)`` the lowest corner of the table's box.
+        side: ``()`` the side of its cubic cells.
+        cells: ``(C^3,)`` per cell, row-major, a lower bound on ``||u - u(B_b)||^2 /
+            (1 + 3 |p_b|^2)`` over its points ``u`` and all ``b`` (:func:`_cell_bounds`).
     """
 
     a: Tensor
@@ -64,6 +73,9 @@ class PairIndex:
     centre: Tensor
     radius: Tensor
     scale: Tensor
+    corner: Tensor
+    side: Tensor
+    cells: Tensor
 
     @classmethod
     def of_grids(cls, a: Tensor, b: Tensor) -> PairIndex:
@@ -73,6 +85,7 @@ class PairIndex:
         u = (frames_b[:, :3, :3].mT @ frames_b[:, :3, 3:])[..., 0]  # (Q, 3)
         centre = (u.amax(0) + u.amin(0)) / 2
         b_flat = b[..., :9].reshape(-1, 9)
+        scales = 1 + 3 * b_flat[:, :3].square().sum(-1)  # (Q,)
         return cls(
             a=a[..., :9].reshape(-1, 9),
             rotation_a=vector_to_frame(a[..., :9].reshape(-1, 9))[:, :3, :3],
@@ -80,8 +93,28 @@ class PairIndex:
             b_augmented=augmented(b_flat),
             centre=centre,
             radius=(u - centre).norm(dim=-1).amax(),
-            scale=(1 + 3 * b_flat[:, :3].square().sum(-1)).amax(),
+            scale=scales.amax(),
+            **_cell_bounds(u, scales),
         )
+
+    def bounds(self, transforms: Tensor) -> Tensor:
+        """``(N, P)``: for each target ``T`` of ``transforms (N, 4, 4)`` and each A node, a
+        lower bound on ``||A_a - T B_b||^2`` over all of B: the larger of the cell table's
+        (with the squared distance to its cube, outside it) and the bounding sphere's."""
+        t = transforms[:, :3, 3]
+        # u(T^-1 A_a) = R_a^T (p_a - t) for every target and A node: (N, P, 3).
+        u_a = (self.rotation_a.mT @ (self.a[:, :3] - t[:, None])[..., None])[..., 0]
+        gap = ((u_a - self.centre).norm(dim=-1) - self.radius).clamp_min_(0)
+        sphere = gap.square_().div_(self.scale)
+        # The point's nearest in the box, u_c: for any u_b inside, |u - u_b|^2 >= |u - u_c|^2
+        # + |u_c - u_b|^2 (the box is convex), and the table bounds the second for u_c's cell.
+        cell = ((u_a - self.corner) / self.side).floor_().clamp_(0, _CELLS - 1)
+        cell = cell.nan_to_num_(0.0).long()  # a target that is no frame is refused after
+        flat = (cell * cell.new_tensor([_CELLS * _CELLS, _CELLS, 1])).sum(-1)  # (N, P)
+        offset = u_a - self.corner
+        box = offset - offset.clamp_min(0).minimum(_CELLS * self.side)  # u - u_c
+        table = box.square_().sum(-1).div_(self.scale).add_(self.cells[flat])
+        return torch.maximum(sphere, table).mul_(_BOUND_SAFETY)
 
     def search(self, transforms: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
         """The ``k`` pairs of nodes minimising ``||A_a - T B_b||^2`` for each target ``T``.
@@ -110,10 +143,7 @@ class PairIndex:
     def _search_chunk(self, transforms: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
         n, P = transforms.shape[0], self.a.shape[0]
         R, t = transforms[:, :3, :3], transforms[:, :3, 3]
-        # u(T^-1 A_a) = R_a^T (p_a - t) for every target and A node: (n, P, 3).
-        u_a = (self.rotation_a.mT @ (self.a[:, :3] - t[:, None])[..., None])[..., 0]
-        gap = ((u_a - self.centre).norm(dim=-1) - self.radius).clamp_min_(0)
-        bound = gap.square_().mul_(_BOUND_SAFETY / self.scale)  # (n, P): no pair is closer
+        bound = self.bounds(transforms)  # (n, P): no pair is closer
         # One stable order per chunk: each round scores the next A nodes of it, so every node is
         # scored once, ties included (re-ranking per round can drop or repeat tied nodes).
         bound, order = bound.sort(dim=-1, stable=True)
@@ -161,3 +191,29 @@ def _closest(chosen: Tensor, d2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     best, row = row_best.min(-1, keepdim=True)  # (n, 1)
     index_b = d2[torch.arange(d2.shape[0], device=d2.device), row[:, 0]].argmin(-1, True)
     return chosen.gather(-1, row), index_b, best.clamp_min(0)
+
+
+def _cell_bounds(u: Tensor, scales: Tensor) -> dict[str, Tensor]:
+    """The table of :class:`PairIndex`: a cube of ``_CELLS^3`` cells twice as wide as the
+    points ``u (Q, 3)`` spread (targets move A's points about: most fall inside) and, per cell
+    of centre ``c`` and half diagonal ``h``, ``min_b ((|c - u_b| - h)^+)^2 / scales_b``, which
+    no point of the cell undercuts (``|u - u_b| >= |c - u_b| - h`` there). As
+    :class:`PairIndex`'s fields ``corner, side, cells``."""
+    low, high = u.amin(0), u.amax(0)
+    span = 2 * (high - low).amax().clamp_min(1e-3)  # one point (a classic model's B): any cube
+    side = span / _CELLS
+    corner = (low + high) / 2 - span / 2
+    steps = torch.arange(_CELLS, dtype=u.dtype, device=u.device) + 0.5
+    centres = corner + side * torch.cartesian_prod(steps, steps, steps)  # (C^3, 3), row-major
+    half = side * (3**0.5 / 2) * (1 + 1e-3)  # a little more: rounding of a point's cell
+    inverse = 1 / scales
+    u_norm = u.square().sum(-1)
+    # Squared distances by the matrix product, less what its rounding can add.
+    rounding = 16 * torch.finfo(u.dtype).eps * (centres.square().sum(-1).amax() + u_norm.amax())
+    chunk = max(1, _CHUNK_ELEMENTS // u.shape[0])
+    cells = []
+    for part in centres.split(chunk):  # (c, 3) against all of u: (c, Q)
+        d2 = torch.addmm(u_norm, part, u.mT, alpha=-2).add_(part.square().sum(-1, True) - rounding)
+        gap = d2.clamp_min_(0).sqrt_().sub_(half).clamp_min_(0)
+        cells.append(gap.square_().mul_(inverse).amin(-1))
+    return {"corner": corner, "side": side, "cells": torch.cat(cells)}
