@@ -53,14 +53,15 @@ def multistart(
         cost_tolerance: ``(B,)`` per-problem cost floor.
         callback: called on the first round's iterations.
         explore: keyword arguments of :func:`levenberg_marquardt` for the further starts only
-            (e.g. a ``reduction_tolerance`` that gives up a start making slow progress); a
-            ``(B,)`` tensor among them is per problem, as ``cost_tolerance`` is.
+            (e.g. their own ``initial_damping``), over ``options``.
         first: the result of the first start, if it was solved already (its start is then
             the first of ``starts_fn``'s, which is not asked for).
         choose: ``(problems (r,), x (r, c, m), cost (r, c)) -> (r,)`` which of the result so
             far (column 0) and a round's ``c - 1`` new results each problem keeps; the lowest
             cost if None.
-        options: further keyword arguments of :func:`levenberg_marquardt`.
+        options: further keyword arguments of :func:`levenberg_marquardt` (e.g. a
+            ``reduction_tolerance`` that gives up a start making slow progress); a ``(B,)``
+            tensor among them or ``explore`` is per problem, as ``cost_tolerance`` is.
 
     Returns:
         ``(result, restarted)``: the best result per problem, with ``iterations`` summed over the
@@ -107,7 +108,7 @@ def multistart(
             _rows(lower, problem),
             _rows(upper, problem),
             cost_tolerance=cost_tolerance[problem],
-            **{**options, **{k: _per_problem(v, B, problem) for k, v in (explore or {}).items()}},
+            **{k: _per_problem(v, B, problem) for k, v in {**options, **(explore or {})}.items()},
         )
         # Back to (r, c): skipped starts cost infinity and stay where they are.
         new_x = extra.reshape(r * c, m).clone()

@@ -479,6 +479,8 @@ def fixed_iterations(
     rounding_cost: float | Tensor | None = None,
     gradient_tolerance: float = 1e-12,
     step_tolerance: float = 1e-12,
+    reduction_tolerance: float = 0.0,
+    reduction_floor: float | Tensor = 0.0,
     initial_damping: float | Tensor = 1e-3,
 ) -> LMResult:
     """:func:`levenberg_marquardt` run for a fixed count of ``min(iterations, max_iterations)``
@@ -493,16 +495,17 @@ def fixed_iterations(
         lower, upper: ``(B, m)`` bounds.
         iterations: how many iterations to run.
         max_iterations, cost_tolerance, rounding_cost, gradient_tolerance, step_tolerance,
-            initial_damping: as for :func:`levenberg_marquardt` (``initial_damping`` may be a
-            ``()`` tensor).
+            reduction_tolerance, reduction_floor, initial_damping: as for
+            :func:`levenberg_marquardt` (``initial_damping`` may be a ``()`` tensor).
 
     Returns:
         :class:`LMResult`, ``status`` possibly ``RUNNING``.
     """
-    rules = _Rules(gradient_tolerance, step_tolerance)
+    rules = _Rules(gradient_tolerance, step_tolerance, reduction_tolerance)
     state, limits = _start(
-        residual_fn, x0, lower, upper, cost_tolerance, 0.0, initial_damping, rules, rounding_cost
-    )
+        residual_fn, x0, lower, upper, cost_tolerance, reduction_floor, initial_damping, rules,
+        rounding_cost,
+    )  # fmt: skip
     index = torch.arange(x0.shape[0], device=x0.device)
     count = min(iterations, max_iterations)
     for _ in range(count):

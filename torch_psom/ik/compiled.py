@@ -23,7 +23,14 @@ import torch
 from torch import Tensor
 
 from torch_psom._checks import check_frames, check_positive_int, frame_faults, warn
-from torch_psom.ik.criteria import COVER_SAFETY, Criteria, explained_cost, floors, verdict
+from torch_psom.ik.criteria import (
+    COVER_SAFETY,
+    Criteria,
+    explained_cost,
+    floors,
+    slow_progress,
+    verdict,
+)
 from torch_psom.ik.driver import COLD_DAMPING, WARM_DAMPING, Posture, Setup, solve_chunk, toward
 from torch_psom.ik.relation import Relation
 from torch_psom.ik.results import IKResult
@@ -70,11 +77,16 @@ def block(iterations: int, max_iterations: int, given: float | None) -> Graph:
             return relation.residual(x, targets)
 
         def run(
-            fn: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]], start: Tensor, stop: Tensor
+            fn: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]],
+            start: Tensor,
+            stop: Tensor,
+            reduction_tolerance: float = 0.0,
+            reduction_floor: float | Tensor = 0.0,
         ) -> LMResult:
             return fixed_iterations(
                 fn, start, lower, upper, iterations=iterations, max_iterations=max_iterations,
                 cost_tolerance=stop, rounding_cost=floor, initial_damping=damping,
+                reduction_tolerance=reduction_tolerance, reduction_floor=reduction_floor,
                 **default_tolerances(x0.dtype),
             )  # fmt: skip
 
@@ -88,7 +100,11 @@ def block(iterations: int, max_iterations: int, given: float | None) -> Graph:
             x0, spent = leaning.x, leaning.iterations
             ready = leaning.status != int(Status.RUNNING)
             stop = explained_cost(relation, criteria, x0, targets, floor, rounding)
-        state = run(residual, x0, stop)
+        # The eager multistart's first start gives up slow progress; the posture's do not.
+        if preferred is None:
+            state = run(residual, x0, stop, **slow_progress(defect, rounding))
+        else:
+            state = run(residual, x0, stop)
         # Still running (in either solve): the eager solve starts again; where the leaning
         # solve runs, the solve after it is one the eager solve never does.
         status = torch.where(ready, state.status, int(Status.RUNNING))

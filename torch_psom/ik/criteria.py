@@ -11,7 +11,7 @@ far apart the stored poses may be at a reachable target is the model's *cover*
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import NamedTuple, TypedDict
 
 import torch
 from torch import Tensor
@@ -28,9 +28,10 @@ from torch_psom.solve import Status, rounding_floor
 # farther apart than this many times the distance within which the stored poses were seen to
 # cover the model's reach: a safety on a sampled measure, not a bound.
 COVER_SAFETY = 1.25
-# A further start stops once a step lowers its cost by less than this fraction: converging to
-# a solution gains far more per step, while near a minimum of nonzero cost (a false minimum, a
-# target out of reach) the progress is that slow; the verdict then judges where it stopped.
+# A start stops once a step lowers its cost by less than this fraction: converging to a
+# solution gains far more per step, while near a minimum of nonzero cost (a false minimum, a
+# target out of reach, a joint held at its limit) the progress is that slow; the verdict then
+# judges where it stopped, and further starts follow where it is not reached.
 SLOW = 1e-2
 # ... when its residual is this many times above what the model's non-rigidity explains.
 FAR = 100.0
@@ -128,6 +129,23 @@ def explained_cost(
     left, right, _, _ = relation.poses(x, targets, False)
     explained = criteria.tolerance(left, right, rounding, slack=1.0, close_enough=0.0)
     return torch.maximum(floor, 0.5 * explained.square())
+
+
+class Patience(TypedDict):
+    """Keyword arguments of :func:`~torch_psom.solve.levenberg_marquardt` set by
+    :func:`slow_progress`."""
+
+    reduction_tolerance: float
+    reduction_floor: Tensor
+
+
+def slow_progress(defect: float | Tensor, rounding: Tensor) -> Patience:
+    """The solver's options that give up a start making slow progress (``SLOW``) far above
+    what interpolation explains for each target: ``FAR`` times the model's ``defect`` and
+    its own ``rounding (b,)`` (:func:`floors`; so its flags cannot depend on its batch-mates),
+    as keyword arguments of :func:`~torch_psom.solve.levenberg_marquardt`."""
+    floor = 0.5 * (FAR * (defect + ROUNDING * rounding)).square()
+    return Patience(reduction_tolerance=SLOW, reduction_floor=floor)
 
 
 def floors(targets: Tensor, root_p: Tensor) -> tuple[Tensor, Tensor]:

@@ -3,9 +3,10 @@ target (multistart Levenberg-Marquardt), the posture phases, and the short solve
 beyond the stored poses' cover.
 
 A chunk's first start is the closest pair of stored poses (or the caller's ``initial``); a
-target it leaves unreached gets further starts spread over distinct stored poses, each given
-up once its progress is slow (:data:`~torch_psom.ik.criteria.SLOW`). With a posture the first
-start is two solves: toward the posture with a regulariser, then without it from there.
+target it leaves unreached gets further starts spread over distinct stored poses. Every start
+is given up once its progress is slow (:data:`~torch_psom.ik.criteria.SLOW`). With a posture
+the first start is two solves: toward the posture with a regulariser, then without it from
+there (both run to their end).
 """
 
 from __future__ import annotations
@@ -23,15 +24,13 @@ from torch_psom._checks import check_inside, check_like, check_tensor
 from torch_psom.fit import FitReport
 from torch_psom.ik.criteria import (
     COVER_SAFETY,
-    FAR,
     RESTART_SLACK,
-    ROUNDING,
-    SLOW,
     Criteria,
     cover,
     explained_cost,
     floors,
     reach_defect,
+    slow_progress,
     verdict,
 )
 from torch_psom.ik.relation import Relation
@@ -191,13 +190,10 @@ def solve_chunk(
         beyond = search.closest(everyone) > reach
     hopeless = torch.nonzero(beyond).squeeze(1)
     hopeful = torch.nonzero(~beyond).squeeze(1)
-    # Slow progress gives up a further start, far above what interpolation explains for each
-    # target (its own rounding: its flags cannot depend on its batch-mates).
-    explore = {
-        "reduction_tolerance": SLOW,
-        "reduction_floor": 0.5 * (FAR * (defect + ROUNDING * rounding[hopeful])).square(),
-        "initial_damping": COLD_DAMPING,
-    }
+    # Every start gives up on slow progress (a first start held at a joint limit ran to the
+    # iteration limit: over a Panda's limits, 37 of 1000 did); the further ones start cold.
+    patience = slow_progress(defect, rounding[hopeful])
+    explore = {"initial_damping": COLD_DAMPING}
 
     def on(rows: Tensor) -> ResidualFn:
         """The pose residual of the targets ``rows`` of the chunk, batch-indexed."""
@@ -275,7 +271,7 @@ def solve_chunk(
         result, again = multistart(
             on(hopeful), starts, setup.starts, solved, lower, upper,
             cost_tolerance=floor[hopeful], callback=callback, explore=explore, first=first,
-            choose=choose, **options,
+            choose=choose, **options, **patience,
         )  # fmt: skip
         x[hopeful], status[hopeful] = result.x, result.status
         iterations[hopeful], restarted[hopeful] = result.iterations, again
