@@ -80,6 +80,45 @@ def test_wrists_beyond_a_turn_are_mostly_solved_from_the_first_start() -> None:
     assert float(off.max()) < 1e-3
 
 
+def test_a_7_joint_arm_over_its_limits_starts_off_them_and_gives_up_slow_starts(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A Panda over its URDF limits, learned from 200 random end frames: no stored pose sits on
+    a joint limit (a start there is held by the box), and no first start runs to the iteration
+    limit: held at a limit or drawn to a singular false minimum, it gives up on slow progress
+    and the target gets further starts (before both, 16 % of the targets needed further starts
+    and 37 of 1000 first starts ran all 100 iterations); every converged solve is the arm's
+    pose to 1 mm by the arm's own FK."""
+    import torch_psom.multistart
+
+    panda = robots.load("panda", "limits")
+    joints = panda.random_joints(200, torch.Generator().manual_seed(0))
+    model = CompositeIK.fit(joints, panda.fk(joints), ranges=panda.joint_ranges)
+    lower, upper = panda.joint_ranges.unbind(-1)
+    for part in model.relation.parts:
+        anchors = part.psom.anchor_points()
+        ends = lower[part.columns], upper[part.columns]
+        assert bool(((anchors - ends[0]).abs().amin(0) > 0.05).all())
+        assert bool(((anchors - ends[1]).abs().amin(0) > 0.05).all())
+    first: list[torch.Tensor] = []
+    solver = torch_psom.multistart.levenberg_marquardt
+
+    def recording(*args, **kwargs):  # type: ignore[no-untyped-def]
+        result = solver(*args, **kwargs)
+        if not first:
+            first.append(result.iterations.clone())
+        return result
+
+    monkeypatch.setattr(torch_psom.multistart, "levenberg_marquardt", recording)
+    _, targets = draw_targets(panda, 300, seed=1)
+    result = model.solve(targets)
+    assert int(first[0].max()) < model.max_iterations
+    assert float(result.converged.double().mean()) >= 0.995
+    assert float(result.restarted.double().mean()) < 0.14
+    off = (panda.fk(result.joints)[:, :3, 3] - targets[:, :3, 3]).norm(dim=-1)[result.converged]
+    assert float(off.max()) < 1e-3
+
+
 def test_ranges_given_in_degrees_are_refused_naming_them() -> None:
     """Joints in radians but the datasheet's limits passed in degrees: no arm turns 115 times,
     so the fit is refused (a fit over them would answer joints dozens of turns out)."""
