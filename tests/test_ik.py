@@ -123,6 +123,18 @@ def test_27_movements_learn_the_puma_exactly_with_the_default_fit(puma, puma_27)
     assert evaluation.converged == 1.0
 
 
+def test_an_exact_model_solves_every_target_to_rounding(puma) -> None:
+    """Every start gives up on slow progress, but not within what counts as reached: there a
+    target near a singularity is approached slowly, and one stopped there is reached but
+    micrometres off (5e-4 mm, 1 of 10^4 here, when the patience ran down to the rounding)."""
+    model = learn("composite", puma, 8)  # the default fit, exact
+    _, targets = draw_targets(puma, 10_000, seed=1)
+    result = model.solve(targets)
+    assert bool(result.converged.all())
+    reached = puma.fk(result.joints)
+    assert float((reached[:, :3, 3] - targets[:, :3, 3]).norm(dim=-1).max()) <= 1e-11
+
+
 def test_unreachable_targets_are_flagged_cheaply_with_their_closest_solution(puma, puma_27) -> None:
     _, frames = draw_targets(puma, 3, seed=5)
     far = frames.clone()

@@ -141,11 +141,14 @@ class Patience(TypedDict):
 
 def slow_progress(defect: float | Tensor, rounding: Tensor) -> Patience:
     """The solver's options that give up a start making slow progress (``SLOW``) far above
-    what interpolation explains for each target: ``FAR`` times the model's ``defect`` and
-    its own ``rounding (b,)`` (:func:`floors`; so its flags cannot depend on its batch-mates),
-    as keyword arguments of :func:`~torch_psom.solve.levenberg_marquardt`."""
-    floor = 0.5 * (FAR * (defect + ROUNDING * rounding)).square()
-    return Patience(reduction_tolerance=SLOW, reduction_floor=floor)
+    what interpolation explains for each target and what counts as reached at the least:
+    ``FAR`` times the model's ``defect`` and its own ``rounding (b,)`` (:func:`floors`; so its
+    flags cannot depend on its batch-mates), at least ``FAR`` times ``CLOSE_ENOUGH`` (below
+    it a start goes on to its rounding floor however slowly: one stopped there, near a
+    singularity, is reached but 5e-4 mm off), as keyword arguments of
+    :func:`~torch_psom.solve.levenberg_marquardt`."""
+    explained = (defect + ROUNDING * rounding).clamp_min(CLOSE_ENOUGH)
+    return Patience(reduction_tolerance=SLOW, reduction_floor=0.5 * (FAR * explained).square())
 
 
 def floors(targets: Tensor, root_p: Tensor) -> tuple[Tensor, Tensor]:
