@@ -22,7 +22,7 @@ class IKStatus(IntEnum):
     STALLED = 1  # a stationary point above the tolerance that no further start escaped
     ITERATION_LIMIT = 2  # the best start ran out of iterations above the tolerance
     # Farther from every pair of stored poses than 1.25 times the distance within which they
-    # come to the model's poses (measured at the centres of the anchor cells, not bounded):
+    # come to the model's poses (measured at the anchor cells' centres and the joint limits):
     # judged out of reach without further starts, not proven (see criteria.cover).
     BEYOND_COVER = 3
     UNREACHABLE = 3  # the name of BEYOND_COVER before it said what it is; kept for old code
