@@ -482,3 +482,26 @@ def test_a_coarse_continuous_path_is_not_flagged_as_jumped(
     torch.testing.assert_close(solved.steps, torch.tensor([0.0, step, step]).double())
     assert float((solved.result.joints - path).abs().max()) < 1e-9
     assert len(solves) <= 1 + 2 * most_solves  # the first target is where the path starts
+
+
+@pytest.mark.parametrize("starts", [1, 32])
+def test_starts_give_up_slow_progress_only_where_further_starts_may_follow(
+    puma, starts: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With one start (the paper's Algorithm 2) the first start runs to its end; with more,
+    every start gives up on slow progress (criteria.SLOW)."""
+    from torch_psom.ik.criteria import SLOW
+
+    model = learn("composite", puma, 3, starts=starts)
+    seen: list[dict[str, object]] = []
+    multistart = torch_psom.ik.driver.multistart
+
+    def recording(*args, **kwargs):  # type: ignore[no-untyped-def]
+        seen.append(kwargs)
+        return multistart(*args, **kwargs)
+
+    monkeypatch.setattr(torch_psom.ik.driver, "multistart", recording)
+    model.solve(draw_targets(puma, 20, seed=3)[1])
+    assert seen and all(
+        kwargs.get("reduction_tolerance") == (SLOW if starts > 1 else None) for kwargs in seen
+    )

@@ -52,13 +52,15 @@ TIMED = 8
 TIMED_ROUNDS = 3
 
 
-def block(iterations: int, max_iterations: int, given: float | None) -> Graph:
+def block(iterations: int, max_iterations: int, given: float | None, patient: bool) -> Graph:
     """The compiled solve's graph: ``(x0 (b, n), targets (b, 4, 4), initial damping (),
     relation, reach defect () [, preferred joints (b, n), root of the posture weight ()]) ->
     (x, the verdict's IKResult fields, iterations, settled, valid, cost, grad_norm, solver
     status)``, each ``(b, ...)``; ``valid``: the target is a frame
     :func:`~torch_psom._checks.check_frames` accepts. With a posture the first start is the
-    eager solve's two (toward it, then without it): a graph of its own."""
+    eager solve's two (toward it, then without it): a graph of its own. ``patient``: the
+    first start gives up on slow progress, as the eager one does where further starts may
+    follow."""
 
     def graph(
         x0: Tensor,
@@ -100,8 +102,9 @@ def block(iterations: int, max_iterations: int, given: float | None) -> Graph:
             x0, spent = leaning.x, leaning.iterations
             ready = leaning.status != int(Status.RUNNING)
             stop = explained_cost(relation, criteria, x0, targets, floor, rounding)
-        # The eager multistart's first start gives up slow progress; the posture's do not.
-        if preferred is None:
+        # As the eager first start: given up on slow progress where further starts may follow
+        # (``patient``), never toward a posture.
+        if preferred is None and patient:
             state = run(residual, x0, stop, **slow_progress(defect, rounding))
         else:
             state = run(residual, x0, stop)
@@ -136,7 +139,7 @@ def compile_graph(
         options["options"] = {"cpp_wrapper": device.type == "cpu"}
     if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
         options.update(isolate_recompiles=True, recompile_limit=4 * sizes)
-    graph = block(iterations, setup.max_iterations, setup.criteria.given)
+    graph = block(iterations, setup.max_iterations, setup.criteria.given, setup.starts > 1)
     return torch.compile(graph, fullgraph=True, dynamic=False, backend=backend, **options)
 
 
@@ -267,7 +270,10 @@ class CompiledSolve:
             # aliasing another compiles a graph of its own; the weight's root rounded as the
             # eager solve's
             leaning = (padded(posture[0]).clone(), targets.new_tensor(math.sqrt(posture[1])))
-        key = (targets.device, posture is not None, setup.max_iterations, setup.criteria.given)
+        key = (
+            targets.device, posture is not None, setup.max_iterations, setup.criteria.given,
+            setup.starts > 1,
+        )  # fmt: skip
         inputs = (
             padded(x0), padded(targets), targets.new_tensor(damping), setup.relation,
             targets.new_tensor(setup.criteria.defect), *leaning,
@@ -281,7 +287,9 @@ class CompiledSolve:
         except Exception as error:
             # The compiler's failure (no toolchain, a backend without support, ...) only if the
             # same block runs uncompiled: anything else is raised as it is, never hidden.
-            block(self.iterations, setup.max_iterations, setup.criteria.given)(*inputs)
+            block(self.iterations, setup.max_iterations, setup.criteria.given, setup.starts > 1)(
+                *inputs
+            )
             text = str(error).strip()
             self.failed = True
             warn(

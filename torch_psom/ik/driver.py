@@ -3,8 +3,9 @@ target (multistart Levenberg-Marquardt), the posture phases, and the short solve
 beyond the stored poses' cover.
 
 A chunk's first start is the closest pair of stored poses (or the caller's ``initial``); a
-target it leaves unreached gets further starts spread over distinct stored poses. Every start
-is given up once its progress is slow (:data:`~torch_psom.ik.criteria.SLOW`). With a posture
+target it leaves unreached gets further starts spread over distinct stored poses. Where such
+may follow, every start is given up once its progress is slow
+(:data:`~torch_psom.ik.criteria.SLOW`). With a posture
 the first start is two solves: toward the posture with a regulariser, then without it from
 there (both run to their end).
 """
@@ -190,9 +191,12 @@ def solve_chunk(
         beyond = search.closest(everyone) > reach
     hopeless = torch.nonzero(beyond).squeeze(1)
     hopeful = torch.nonzero(~beyond).squeeze(1)
-    # Every start gives up on slow progress (a first start held at a joint limit ran to the
-    # iteration limit: over a Panda's limits, 37 of 1000 did); the further ones start cold.
-    patience = slow_progress(defect, rounding[hopeful])
+    # Every start gives up on slow progress where further starts may follow (a first start
+    # held at a joint limit ran to the iteration limit: over a Panda's limits, 37 of 1000 did;
+    # with one start, as the paper's, it runs to its end); the further ones start cold.
+    patience: dict[str, Any] = {}
+    if setup.starts > 1:
+        patience.update(slow_progress(defect, rounding[hopeful]))
     explore = {"initial_damping": COLD_DAMPING}
 
     def on(rows: Tensor) -> ResidualFn:
