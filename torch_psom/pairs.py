@@ -108,10 +108,10 @@ class PairIndex:
         sphere = gap.square_().div_(self.scale)
         # The point's nearest in the box, u_c: for any u_b inside, |u - u_b|^2 >= |u - u_c|^2
         # + |u_c - u_b|^2 (the box is convex), and the table bounds the second for u_c's cell.
-        cell = ((u_a - self.corner) / self.side).floor_().clamp_(0, _CELLS - 1)
+        offset = u_a - self.corner
+        cell = (offset / self.side).floor_().clamp_(0, _CELLS - 1)
         cell = cell.nan_to_num_(0.0).long()  # a target that is no frame is refused after
         flat = (cell * cell.new_tensor([_CELLS * _CELLS, _CELLS, 1])).sum(-1)  # (N, P)
-        offset = u_a - self.corner
         box = offset - offset.clamp_min(0).minimum(_CELLS * self.side)  # u - u_c
         table = box.square_().sum(-1).div_(self.scale).add_(self.cells[flat])
         return torch.maximum(sphere, table).mul_(_BOUND_SAFETY)

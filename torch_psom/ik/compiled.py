@@ -59,8 +59,8 @@ def block(iterations: int, max_iterations: int, given: float | None, patient: bo
     status)``, each ``(b, ...)``; ``valid``: the target is a frame
     :func:`~torch_psom._checks.check_frames` accepts. With a posture the first start is the
     eager solve's two (toward it, then without it): a graph of its own. ``patient``: the
-    first start gives up on slow progress, as the eager one does where further starts may
-    follow."""
+    first start gives up on slow progress, as the eager one does
+    (:attr:`~torch_psom.ik.driver.Setup.patient`)."""
 
     def graph(
         x0: Tensor,
@@ -139,7 +139,7 @@ def compile_graph(
         options["options"] = {"cpp_wrapper": device.type == "cpu"}
     if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
         options.update(isolate_recompiles=True, recompile_limit=4 * sizes)
-    graph = block(iterations, setup.max_iterations, setup.criteria.given, setup.starts > 1)
+    graph = block(iterations, setup.max_iterations, setup.criteria.given, setup.patient)
     return torch.compile(graph, fullgraph=True, dynamic=False, backend=backend, **options)
 
 
@@ -272,7 +272,7 @@ class CompiledSolve:
             leaning = (padded(posture[0]).clone(), targets.new_tensor(math.sqrt(posture[1])))
         key = (
             targets.device, posture is not None, setup.max_iterations, setup.criteria.given,
-            setup.starts > 1,
+            setup.patient,
         )  # fmt: skip
         inputs = (
             padded(x0), padded(targets), targets.new_tensor(damping), setup.relation,
@@ -287,7 +287,7 @@ class CompiledSolve:
         except Exception as error:
             # The compiler's failure (no toolchain, a backend without support, ...) only if the
             # same block runs uncompiled: anything else is raised as it is, never hidden.
-            block(self.iterations, setup.max_iterations, setup.criteria.given, setup.starts > 1)(
+            block(self.iterations, setup.max_iterations, setup.criteria.given, setup.patient)(
                 *inputs
             )
             text = str(error).strip()

@@ -249,10 +249,9 @@ def cover(relation: Relation) -> float:
     """How close the stored poses (anchors) come to the poses of the model's reach, on each
     side of the relation, summed: the largest distance from the model's pose at a point of
     :func:`cell_centres` (an anchor cell's centre or a joint limit, at most 16 per axis) to the
-    nearest anchor's, in the solve's metric. A
-    measure at sample points, not a bound: between them a pose can lie farther (the status it
-    supports, ``BEYOND_COVER``, takes 1.25 times it, and is tested never to flag a reachable
-    target on coarse, noisy and wide models)."""
+    nearest anchor's, in the solve's metric. A measure at sample points, not a bound: between
+    them a pose can lie farther (the status it supports, ``BEYOND_COVER``, takes 1.25 times it,
+    and is tested never to flag a reachable target on coarse, noisy and wide models)."""
     psoms = [part.psom for part in relation.parts]
     sides = [psoms[: relation.left_parts], psoms[relation.left_parts :]]
     total = 0.0

@@ -97,6 +97,12 @@ class Setup:
         """:func:`~torch_psom.ik.criteria.cover` of the relation."""
         return cover(self.relation)
 
+    @property
+    def patient(self) -> bool:
+        """Whether starts give up on slow progress: where further starts may follow (with one
+        start, as the paper's, it runs to its end)."""
+        return self.starts > 1
+
 
 def solve_batch(
     groups: Sequence[tuple[Setup, Tensor]],
@@ -192,10 +198,10 @@ def solve_chunk(
     hopeless = torch.nonzero(beyond).squeeze(1)
     hopeful = torch.nonzero(~beyond).squeeze(1)
     # Every start gives up on slow progress where further starts may follow (a first start
-    # held at a joint limit ran to the iteration limit: over a Panda's limits, 37 of 1000 did;
-    # with one start, as the paper's, it runs to its end); the further ones start cold.
+    # held at a joint limit ran to the iteration limit: over a Panda's limits, 37 of 1000
+    # did); the further ones start cold.
     patience: dict[str, Any] = {}
-    if setup.starts > 1:
+    if setup.patient:
         patience.update(slow_progress(defect, rounding[hopeful]))
     explore = {"initial_damping": COLD_DAMPING}
 
