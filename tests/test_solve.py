@@ -7,6 +7,7 @@ from torch_psom.multistart import multistart
 from torch_psom.solve import (
     LMState,
     Status,
+    Together,
     _unrolled_cholesky_solve,
     levenberg_marquardt,
 )
@@ -132,7 +133,7 @@ def test_multistart_with_bounds_per_problem(generator) -> None:
         offsets = torch.tensor([0.0, 1.5, 2.2, -0.3], dtype=torch.float64)[:count]
         return centre[rows, None, None] + offsets[None, :, None], None
 
-    solved = lambda result: result.cost <= 1e-20  # noqa: E731
+    solved = lambda result, rows: result.cost <= 1e-20  # noqa: E731
     floor = torch.full((B,), 1e-24, dtype=torch.float64)
     result, restarted = multistart(residual, starts, 4, solved, lower, upper, cost_tolerance=floor)
     assert bool(restarted.all())  # every first start stopped on the top of cos
@@ -186,7 +187,7 @@ def test_multistart_skips_the_starts_not_worth_a_solve() -> None:
         worth[:, 0] = True
         return points, worth
 
-    never = lambda result: torch.zeros_like(result.cost, dtype=torch.bool)  # noqa: E731
+    never = lambda result, rows: torch.zeros_like(result.cost, dtype=torch.bool)  # noqa: E731
     result, restarted = multistart(residual, starts, 8, never,
                                    cost_tolerance=torch.zeros(3, dtype=torch.float64))  # fmt: skip
     assert max(calls) == 3 and not bool(restarted.any())  # only the first round ran
@@ -203,3 +204,55 @@ def test_the_unrolled_cholesky_of_compiled_solves_is_lapacks(m: int, generator) 
     assert torch.equal(info, torch.linalg.cholesky_ex(A).info.clamp(max=1))
     ok = info == 0
     torch.testing.assert_close(x[ok], torch.linalg.solve(A[ok], b[ok]), rtol=1e-10, atol=1e-12)
+
+
+def test_starts_solved_together_stop_at_their_problems_first_solution() -> None:
+    # Rows 0 and 1 are starts of problem 0, row 2 the only start of problem 1: row 0 starts at
+    # the minimum's doorstep, rows 1 and 2 far down Rosenbrock's valley.
+    a = torch.ones(3, dtype=torch.float64)
+    b = torch.full((3,), 100.0, dtype=torch.float64)
+    x0 = torch.tensor([[1.001, 1.0], [-1.2, 1.0], [-1.2, 1.0]], dtype=torch.float64)
+    solves = lambda result, rows: result.cost <= 1e-20  # noqa: E731
+    alone = levenberg_marquardt(rosenbrock(a, b), x0, max_iterations=500)
+    together = Together(torch.tensor([0, 0, 1]), solves)
+    out = levenberg_marquardt(rosenbrock(a, b), x0, max_iterations=500, together=together)
+    assert bool(alone.converged.all()) and int(alone.iterations[1]) > int(alone.iterations[0]) + 5
+    assert out.status.tolist() == [alone.status[0], Status.SUPERSEDED, alone.status[2]]
+    assert not bool(out.converged[1])  # cut short, not a solution
+    # Stopped at the compaction after its sibling's solution (every iteration on the CPU).
+    assert int(out.iterations[1]) == int(out.iterations[0])
+    torch.testing.assert_close(out.x[[0, 2]], alone.x[[0, 2]], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("choose", [False, True])
+def test_multistart_stops_a_problems_starts_at_its_first_solution(choose: bool) -> None:
+    # r = ((x - 2)(x + 1), 0.1 (x + 1)): a root at -1 and a false minimum near 2. From x = 1e3
+    # the first start ends at the false minimum; the further starts are 1e4 (as far, slower)
+    # and -1.01 (the root at once). The second stops when the third solves the problem, unless
+    # `choose` picks among all of a round's ends (here: the largest x).
+    B = 4
+
+    def residual(x: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r = torch.cat([(x - 2) * (x + 1), 0.1 * (x + 1)], -1)
+        return r, torch.stack([2 * x - 1, torch.full_like(x, 0.1)], -2)
+
+    def starts(rows: torch.Tensor, count: int) -> tuple[torch.Tensor, None]:
+        points = torch.tensor([1e3, 1e4, -1.01, 0.0], dtype=torch.float64)[:count]
+        return points[None, :, None].expand(rows.shape[0], count, 1), None
+
+    first = levenberg_marquardt(residual, torch.full((B, 1), 1e3, dtype=torch.float64))
+    alone = levenberg_marquardt(residual, torch.tensor([[1e4], [-1.01]], dtype=torch.float64))
+    assert int(alone.iterations[0]) > int(alone.iterations[1]) + 5
+    assert float(first.x[0, 0]) > 1.9  # the false minimum
+    expected_x = first.x.clone() if choose else torch.full((B, 1), -1.0, dtype=torch.float64)
+    later = alone.iterations.sum() if choose else 2 * alone.iterations[1]
+    expected_iterations = (first.iterations + later).tolist()
+    solves = lambda result, rows: result.cost <= 1e-20  # noqa: E731
+    largest = lambda rows, x, cost: x[..., 0].argmax(1)  # noqa: E731
+    result, restarted = multistart(
+        residual, starts, 3, solves, cost_tolerance=torch.zeros(B, dtype=torch.float64),
+        first=first, choose=largest if choose else None,
+    )  # fmt: skip
+    assert bool(restarted.all())
+    torch.testing.assert_close(result.x, expected_x, rtol=0, atol=1e-6)
+    assert result.iterations.tolist() == expected_iterations

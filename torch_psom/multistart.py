@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torch_psom.solve import Callback, LMResult, ResidualFn, levenberg_marquardt
+from torch_psom.solve import Callback, LMResult, ResidualFn, Status, Together, levenberg_marquardt
 
 # (problems (r,) long, count) -> (starting points (r, count', m), best first, count' <= count;
 # which of them are worth a solve (r, count') bool, or None for all)
@@ -23,7 +23,7 @@ def multistart(
     residual_fn: ResidualFn,
     starts_fn: StartsFn,
     starts: int,
-    solved: Callable[[LMResult], Tensor],
+    solved: Callable[[LMResult, Tensor], Tensor],
     lower: Tensor | None = None,
     upper: Tensor | None = None,
     *,
@@ -39,7 +39,11 @@ def multistart(
 
     The further starts come in rounds that grow fourfold (starts 2-4, then 5-16, then 17-64,
     ...), each round only for the problems still unsolved: most false minima are left after
-    the second or third start, and a round costs one batched solve.
+    the second or third start, and a round costs one batched solve. Within a round a problem's
+    starts stop once one of them stops at a solution (:class:`~torch_psom.solve.Together`),
+    unless ``choose`` picks among all of their ends: a round lasts as long as its slowest start,
+    and over a Panda's limits the starts left running after their problem was solved doubled
+    the second and third rounds' iterations.
 
     Args:
         residual_fn: as for :func:`levenberg_marquardt`, over the ``B`` problems.
@@ -47,8 +51,9 @@ def multistart(
             None)``: starting points, best first (``count' <= count`` where fewer exist), and
             which of them are worth a solve (the others are skipped; None: all).
         starts: how many starts a problem may use in all.
-        solved: ``LMResult -> (B,)`` bool, the problems that need no further start (called on
-            the full-batch result so far).
+        solved: ``(result, problems (r,)) -> (r,)`` bool, whether the results ``result`` (an
+            :class:`LMResult` of ``r`` rows) solve the problems ``problems`` (so need no further
+            start): called on the full-batch result so far, and on a round's starts as they stop.
         lower, upper: ``(m,)`` or ``(B, m)`` bounds, as for :func:`levenberg_marquardt`.
         cost_tolerance: ``(B,)`` per-problem cost floor.
         callback: called on the first round's iterations.
@@ -57,8 +62,9 @@ def multistart(
         first: the result of the first start, if it was solved already (its start is then
             the first of ``starts_fn``'s, which is not asked for).
         choose: ``(problems (r,), x (r, c, m), cost (r, c)) -> (r,)`` which of the result so
-            far (column 0) and a round's ``c - 1`` new results each problem keeps; the lowest
-            cost if None.
+            far (column 0) and a round's ``c - 1`` new results each problem keeps, every start
+            run to its end; None: the lowest cost, the starts of a problem stopping at its first
+            solution.
         options: further keyword arguments of :func:`levenberg_marquardt` (e.g. a
             ``reduction_tolerance`` that gives up a start making slow progress); a ``(B,)``
             tensor among them or ``explore`` is per problem, as ``cost_tolerance`` is.
@@ -81,7 +87,7 @@ def multistart(
     restarted = torch.zeros(B, dtype=torch.bool, device=cost_tolerance.device)
     used = 1
     while used < starts:
-        retry = torch.nonzero(~solved(result)).squeeze(1)
+        retry = torch.nonzero(~solved(result, everyone)).squeeze(1)
         if retry.numel() == 0:
             break
         upto = min(4 * used, starts)
@@ -95,12 +101,20 @@ def multistart(
         if c == 0 or flat.numel() == 0:
             break
         restarted[retry[tried.any(1)]] = True
-        problem = retry.repeat_interleave(c)[flat]
+        owner = flat // c  # (s,): the start's problem, into retry (ascending)
+        problem = retry[owner]
 
         def restart_residual(
             x: Tensor, rows: Tensor, problem: Tensor = problem
         ) -> tuple[Tensor, Tensor]:
             return residual_fn(x, problem[rows])
+
+        def solves(ended: LMResult, rows: Tensor, problem: Tensor = problem) -> Tensor:
+            return solved(ended, problem[rows])
+
+        together = None
+        if choose is None:  # the starts of a problem numbered 0, 1, ... in the round's batch
+            together = Together(torch.unique_consecutive(owner, return_inverse=True)[1], solves)
 
         more = levenberg_marquardt(
             restart_residual,
@@ -108,13 +122,15 @@ def multistart(
             _rows(lower, problem),
             _rows(upper, problem),
             cost_tolerance=cost_tolerance[problem],
+            together=together,
             **{k: _per_problem(v, B, problem) for k, v in {**options, **(explore or {})}.items()},
         )
-        # Back to (r, c): skipped starts cost infinity and stay where they are.
+        # Back to (r, c): skipped and superseded starts cost infinity (skipped ones stay where
+        # they are).
         new_x = extra.reshape(r * c, m).clone()
         new_x[flat] = more.x
         new_cost = result.cost.new_full((r * c,), float("inf"))
-        new_cost[flat] = more.cost
+        new_cost[flat] = more.cost.masked_fill(more.status == Status.SUPERSEDED, float("inf"))
         costs = torch.cat([result.cost[retry, None], new_cost.reshape(r, c)], 1)
         if choose is None:
             best = costs.argmin(1)

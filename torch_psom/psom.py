@@ -415,7 +415,7 @@ class PSOM(nn.Module):
             residual,
             start_points,
             starts,
-            lambda r: r.converged & (r.cost <= floor),
+            lambda r, rows: r.converged & (r.cost <= floor[rows]),
             lower,
             upper,
             cost_tolerance=floor,

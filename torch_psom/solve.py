@@ -9,8 +9,9 @@ on an accelerator, so stragglers do not make the whole batch pay.
 
 Every problem ends with a :class:`Status` saying why it stopped, as theseus' optimizer info
 does: an exact fit (``COST``), a stationary point (``GRADIENT``), a step too small to matter
-(``STEP``), no step that gains (``STALLED``) or the iteration limit. Only the first three are
-convergence: a run of rejected steps never is.
+(``STEP``), no step that gains (``STALLED``), the iteration limit, or, for starts of one problem
+solved together (:class:`Together`), another start's solution (``SUPERSEDED``). Only the first
+three are convergence: a run of rejected steps never is.
 
 Logging is not done here: an optional ``callback(state, iteration)`` sees the state after each
 iteration (TensorBoard writers in :mod:`torch_psom.ik` are such callbacks).
@@ -48,6 +49,7 @@ class Status(IntEnum):
     STEP = 3  # an accepted step moved x by less than the step tolerance
     STALLED = 4  # the damping reached its ceiling and the step still does not lower the cost
     MAX_ITERATIONS = 5
+    SUPERSEDED = 6  # another start of the same problem stopped at a solution first (Together)
 
 
 CONVERGED = (Status.COST, Status.GRADIENT, Status.STEP)
@@ -96,7 +98,7 @@ class LMResult:
     def converged(self) -> Tensor:
         """``(B,)`` bool: stopped on a tolerance (cost, gradient or step). A converged problem
         is at a stationary point of its cost, not necessarily at cost zero."""
-        return (self.status >= Status.COST) & (self.status <= Status.STEP)
+        return _converged(self.status)
 
     def rows(self, index: Tensor) -> LMResult:
         """The results of the problems ``index (r,)`` (copies)."""
@@ -107,6 +109,23 @@ class LMResult:
 
 
 Callback = Callable[[LMState, int], None]
+
+
+class Together(NamedTuple):
+    """Rows of a batch that are starts of the same problems, for :func:`levenberg_marquardt`:
+    once a row stops converged at a solution of its problem, the problem's rows still running
+    stop too, as ``SUPERSEDED`` (a round of further starts lasts as long as its slowest row,
+    and a problem needs one solution).
+
+    Attributes:
+        problem: ``(B,)`` long in ``[0, B)``, the problem of each row.
+        solves: ``(result, rows) -> (s,)`` bool: whether the rows ``rows (s,)`` of the batch,
+            stopped converged with ``result`` (an :class:`LMResult` of those ``s`` rows), are
+            solutions of their problems.
+    """
+
+    problem: Tensor
+    solves: Callable[[LMResult, Tensor], Tensor]
 
 
 class Tolerances(TypedDict):
@@ -374,6 +393,7 @@ def levenberg_marquardt(
     damping_range: tuple[float, float] = (1e-15, 1e15),
     compact_every: int | None = None,
     callback: Callback | None = None,
+    together: Together | None = None,
 ) -> LMResult:
     """Minimise ``0.5 * ||r_b(x_b)||^2`` for every problem ``b`` of a batch, inside a box.
 
@@ -417,6 +437,8 @@ def levenberg_marquardt(
             None: every iteration on the CPU, every 4 on an accelerator.
         callback: ``callback(state, iteration)`` after every iteration (copies the working set
             into full-batch tensors each time).
+        together: rows that are starts of the same problems (:class:`Together`): judged as
+            they stop, at each compaction of the working set; None: every row on its own.
 
     Returns:
         :class:`LMResult` with per-problem values.
@@ -437,10 +459,13 @@ def levenberg_marquardt(
     index = torch.arange(B, device=x0.device)
     if compact_every is None:
         compact_every = 1 if x0.device.type == "cpu" else _ACCELERATOR_COMPACT
+    solved = torch.zeros(B, dtype=torch.bool, device=x0.device)  # problems of `together`
     for iteration in range(max_iterations):
         # A small working set is checked every iteration: there a sync costs less than an
         # iteration of problems that have stopped.
         if iteration % compact_every == 0 or index.numel() <= _SMALL:
+            if together is not None:
+                state = _stop_together(state, index, together, solved)
             keep = torch.nonzero(state.status == Status.RUNNING).squeeze(1)  # the only host sync
             if keep.numel() == 0:
                 break
@@ -460,6 +485,27 @@ def levenberg_marquardt(
             )  # fmt: skip
     _write(out, index, state._replace(status=_finished(state.status)))
     return out
+
+
+def _stop_together(state: _Iterate, index: Tensor, together: Together, solved: Tensor) -> _Iterate:
+    """The working set (rows ``index (b,)`` of the batch) with the rows still running whose
+    problem is solved marked ``SUPERSEDED``. The rows that stopped converged since the last
+    compaction (those the working set still holds) are judged by ``together.solves``, and their
+    problems that are solved marked in ``solved (B,)`` (in place)."""
+    status = state.status
+    ended = torch.nonzero(_converged(status)).squeeze(1)
+    if ended.numel() > 0:
+        rows = index[ended]
+        result = LMResult(state.x[ended], state.cost[ended], state.grad_norm[ended],
+                          state.iterations[ended], status[ended])  # fmt: skip
+        solved[together.problem[rows[together.solves(result, rows)]]] = True
+    cut = (status == int(Status.RUNNING)) & solved[together.problem[index]]
+    return state._replace(status=status.masked_fill(cut, int(Status.SUPERSEDED)))
+
+
+def _converged(status: Tensor) -> Tensor:
+    """``status (b,)`` is a convergence (cost, gradient or step): ``(b,)`` bool."""
+    return (status >= Status.COST) & (status <= Status.STEP)
 
 
 def _finished(status: Tensor) -> Tensor:

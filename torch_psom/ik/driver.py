@@ -227,13 +227,15 @@ def solve_chunk(
                            distance <= reach], 1)  # fmt: skip
         return torch.cat([warm, points], 1), worth
 
-    def solved(result: LMResult) -> Tensor:
-        done = reached(result.x, hopeful, RESTART_SLACK)
-        if initial is not None:  # no search was needed so far: judge the hopeless now
+    def solved(result: LMResult, rows: Tensor) -> Tensor:
+        """Whether ``result`` solves the targets ``hopeful[rows]``: it reaches them, or they
+        lie beyond the cover (judged here where warm starts made no search so far)."""
+        done = reached(result.x, hopeful[rows], RESTART_SLACK)
+        if initial is not None:
             lost = torch.nonzero(~done).squeeze(1)
             if lost.numel() > 0:
-                far = search.closest(hopeful[lost]) > reach
-                beyond[hopeful[lost[far]]] = True
+                far = search.closest(hopeful[rows[lost]]) > reach
+                beyond[hopeful[rows[lost[far]]]] = True
                 done[lost[far]] = True
         return done
 
