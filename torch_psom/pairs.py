@@ -38,10 +38,10 @@ from torch_psom.pose import vector_to_frame
 # (fewer rounds for the targets that need many, and for the k best of a search for starts).
 _FIRST_ROUND = 8
 _ROUND = 16
-# Elements of the largest intermediate per chunk of targets (16 MB in float64): large enough
-# that a round's few dozen operations cost little beside its work (a 10^4-target search took
-# 0.63 s with chunks of 512 targets against 0.95 s with chunks of 64, rounds of 16, one run).
-_CHUNK_ELEMENTS = 2**21
+# Bytes of the largest intermediate per chunk of targets: large enough that a round's few
+# dozen operations cost little beside its work (1000 targets of an iiwa 14 over its limits,
+# float32: 0.126 s with 8 MB chunks, 0.101 s with 16 MB, 0.101 s with 32 MB).
+_CHUNK_BYTES = 2**24
 # The bound holds for orthonormal frames; measured frames are, up to rounding and averaging.
 _BOUND_SAFETY = 1 - 1e-6
 # Cells per side of the table of bounds around B's points (32^3 floats, 128 kB in float32).
@@ -134,7 +134,7 @@ class PairIndex:
         cost = transforms.new_empty(n, k)
         # The larger intermediate bounds the chunk: the bounds (n, P, 3) or a round's scores.
         per_target = max(_ROUND * self.b.shape[0], 3 * self.a.shape[0])
-        chunk = max(1, _CHUNK_ELEMENTS // per_target)
+        chunk = max(1, _CHUNK_BYTES // (per_target * self.a.element_size()))
         for start in range(0, n, chunk):
             part = slice(start, start + chunk)
             index_a[part], index_b[part], cost[part] = self._search_chunk(transforms[part], k)
@@ -166,31 +166,31 @@ class PairIndex:
             # Done where the k-th best is below the bound of every A node not yet scored.
             pending = pending[best[:, -1] > bound[pending, upto]]
             scored = upto
+        if k == 1:  # the B node of each target's closest pair: once, in its A node's row
+            index_b = self._distances(R, t, index_a)[:, 0].argmin(-1, keepdim=True)
         return index_a, index_b, cost
 
-    def _score(self, R: Tensor, t: Tensor, chosen: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
-        """Exact ``||T^-1 A_a - B_b||^2`` for the A nodes ``chosen: (n, C)`` against all of B;
-        the ``k`` best per target as ``(index_a, index_b, d2)``."""
+    def _distances(self, R: Tensor, t: Tensor, chosen: Tensor) -> Tensor:
+        """``||T^-1 A_a - B_b||^2`` for the A nodes ``chosen: (n, C)`` against all of B, for
+        targets of rotations ``R (n, 3, 3)`` and positions ``t (n, 3)``: ``(n, C, Q)``."""
         a = self.a[chosen].unflatten(-1, (3, 3))  # (n, C, 3, 3): position, y and z rows
         a[..., 0, :] -= t[:, None]
         moved = (a @ R[:, None]).flatten(-2)  # rows times R: T^-1 acting on the pose vectors
-        d2 = squared_distances(moved, self.b_augmented)  # (n, C, Q)
+        return squared_distances(moved, self.b_augmented)
+
+    def _score(self, R: Tensor, t: Tensor, chosen: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
+        """The ``k`` best pairs per target of the A nodes ``chosen: (n, C)`` against all of B,
+        as ``(index_a, index_b, d2)``. For ``k = 1`` the B node is left for the end
+        (:meth:`_search_chunk`, zeros here): a reduction with indices is 10x slower than one
+        without on the CPU (it was 37 % of a 7-joint arm's solve), and a target's best pair
+        changes rounds."""
+        d2 = self._distances(R, t, chosen)  # (n, C, Q)
         if k == 1:
-            return _closest(chosen, d2)
+            best, row = d2.amin(-1).min(-1, keepdim=True)  # (n, 1)
+            return chosen.gather(-1, row), torch.zeros_like(row), best.clamp_min(0)
         Q = self.b.shape[0]
         best, flat = torch.topk(d2.flatten(1), min(k, d2[0].numel()), dim=-1, largest=False)
         return chosen.gather(-1, flat // Q), flat % Q, best.clamp_min(0)
-
-
-def _closest(chosen: Tensor, d2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """The closest pair of each target, ``(index_a, index_b, d2)`` ``(n, 1)`` each, of the
-    scores ``d2 (n, C, Q)`` of the A nodes ``chosen (n, C)`` against all of B. A reduction
-    with indices is 10x slower than one without on the CPU (it was 37 % of a 7-joint arm's
-    solve): the values first, then the index in the one row that holds the least."""
-    row_best = d2.amin(-1)  # (n, C)
-    best, row = row_best.min(-1, keepdim=True)  # (n, 1)
-    index_b = d2[torch.arange(d2.shape[0], device=d2.device), row[:, 0]].argmin(-1, True)
-    return chosen.gather(-1, row), index_b, best.clamp_min(0)
 
 
 def _cell_bounds(u: Tensor, scales: Tensor) -> dict[str, Tensor]:
@@ -210,7 +210,7 @@ def _cell_bounds(u: Tensor, scales: Tensor) -> dict[str, Tensor]:
     u_norm = u.square().sum(-1)
     # Squared distances by the matrix product, less what its rounding can add.
     rounding = 16 * torch.finfo(u.dtype).eps * (centres.square().sum(-1).amax() + u_norm.amax())
-    chunk = max(1, _CHUNK_ELEMENTS // u.shape[0])
+    chunk = max(1, _CHUNK_BYTES // (u.shape[0] * u.element_size()))
     cells = []
     for part in centres.split(chunk):  # (c, 3) against all of u: (c, Q)
         d2 = torch.addmm(u_norm, part, u.mT, alpha=-2).add_(part.square().sum(-1, True) - rounding)
