@@ -86,9 +86,10 @@ def test_a_7_joint_arm_over_its_limits_starts_off_them_and_gives_up_slow_starts(
     """A Panda over its URDF limits, learned from 200 random end frames: no stored pose sits on
     a joint limit (a start there is held by the box), and no first start runs to the iteration
     limit: held at a limit or drawn to a singular false minimum, it gives up on slow progress
-    and the target gets further starts (before both, 16 % of the targets needed further starts
-    and 37 of 1000 first starts ran all 100 iterations); every converged solve is the arm's
-    pose to 1 mm by the arm's own FK."""
+    and the target gets further starts (before both, 37 of 1000 first starts ran all 100
+    iterations and a target took 20 iterations on average, over all its starts; now about 10,
+    though more targets get further starts: 15 % of these 300); every converged solve is the
+    arm's pose to 1 mm by the arm's own FK."""
     import torch_psom.multistart
 
     panda = robots.load("panda", "limits")
@@ -114,7 +115,8 @@ def test_a_7_joint_arm_over_its_limits_starts_off_them_and_gives_up_slow_starts(
     result = model.solve(targets)
     assert int(first[0].max()) < model.max_iterations
     assert float(result.converged.double().mean()) >= 0.995
-    assert float(result.restarted.double().mean()) < 0.14
+    assert float(result.iterations.double().mean()) < 12  # all starts' iterations per target
+    assert float(result.restarted.double().mean()) < 0.2
     off = (panda.fk(result.joints)[:, :3, 3] - targets[:, :3, 3]).norm(dim=-1)[result.converged]
     assert float(off.max()) < 1e-3
 

@@ -31,8 +31,11 @@ COVER_SAFETY = 1.25
 # A start stops once a step lowers its cost by less than this fraction: converging to a
 # solution gains far more per step, while near a minimum of nonzero cost (a false minimum, a
 # target out of reach, a joint held at its limit) the progress is that slow; the verdict then
-# judges where it stopped, and further starts follow where it is not reached.
-SLOW = 1e-2
+# judges where it stopped, and further starts follow where it is not reached. At 1e-2, starts
+# drawn to a Panda's singular false minima crept on for dozens of iterations each, in chains of
+# rounds that set its batch's time (1000 targets over its limits, one process: 1,777 against
+# 2,988 solves/s at 0.1, 13.3 % of targets given further starts against 11.4 %).
+SLOW = 0.1
 # ... when its residual is this many times above what the model's non-rigidity explains.
 FAR = 100.0
 # The solver stops within a few times the residual of its rounding floor: so many of those
