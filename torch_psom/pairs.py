@@ -54,7 +54,9 @@ class PairIndex:
 
     Build with :meth:`of_grids`. Attributes (``P`` nodes of A, ``Q`` nodes of B):
         a: ``(P, 9)`` A's pose vectors.
-        rotation_a: ``(P, 3, 3)`` A's orthonormalised rotations.
+        u_a: ``(P, 3)`` A's points ``u(A_a) = R_a^T p_a`` (rotations orthonormalised).
+        axes_a: ``(3, 3 P)`` A's rotations side by side, ``[R_1 ... R_P]``: ``t @ axes_a`` is
+            every ``R_a^T t`` at once.
         b: ``(Q, 9)`` B's pose vectors.
         b_augmented: ``(Q, 11)`` ``[b, 1, |b|^2]`` (:func:`~torch_psom.distance.augmented`).
         centre: ``(3,)`` centre of the points ``u(B_b) = R_b^T p_b``.
@@ -67,7 +69,8 @@ class PairIndex:
     """
 
     a: Tensor
-    rotation_a: Tensor
+    u_a: Tensor
+    axes_a: Tensor
     b: Tensor
     b_augmented: Tensor
     centre: Tensor
@@ -86,9 +89,12 @@ class PairIndex:
         centre = (u.amax(0) + u.amin(0)) / 2
         b_flat = b[..., :9].reshape(-1, 9)
         scales = 1 + 3 * b_flat[:, :3].square().sum(-1)  # (Q,)
+        frames_a = vector_to_frame(a[..., :9].reshape(-1, 9))  # (P, 4, 4)
+        rotations_a = frames_a[:, :3, :3]
         return cls(
             a=a[..., :9].reshape(-1, 9),
-            rotation_a=vector_to_frame(a[..., :9].reshape(-1, 9))[:, :3, :3],
+            u_a=(rotations_a.mT @ frames_a[:, :3, 3:])[..., 0],
+            axes_a=rotations_a.permute(1, 0, 2).reshape(3, -1),
             b=b_flat,
             b_augmented=augmented(b_flat),
             centre=centre,
@@ -102,8 +108,9 @@ class PairIndex:
         lower bound on ``||A_a - T B_b||^2`` over all of B: the larger of the cell table's
         (with the squared distance to its cube, outside it) and the bounding sphere's."""
         t = transforms[:, :3, 3]
-        # u(T^-1 A_a) = R_a^T (p_a - t) for every target and A node: (N, P, 3).
-        u_a = (self.rotation_a.mT @ (self.a[:, :3] - t[:, None])[..., None])[..., 0]
+        # u(T^-1 A_a) = R_a^T (p_a - t) for every target and A node, (N, P, 3), in one product
+        # (as P N products of 3 x 3 matrices and vectors it was 15x slower).
+        u_a = self.u_a - (t @ self.axes_a).view(-1, self.a.shape[0], 3)
         gap = ((u_a - self.centre).norm(dim=-1) - self.radius).clamp_min_(0)
         sphere = gap.square_().div_(self.scale)
         # The point's nearest in the box, u_c: for any u_b inside, |u - u_b|^2 >= |u - u_c|^2
@@ -175,7 +182,8 @@ class PairIndex:
         targets of rotations ``R (n, 3, 3)`` and positions ``t (n, 3)``: ``(n, C, Q)``."""
         a = self.a[chosen].unflatten(-1, (3, 3))  # (n, C, 3, 3): position, y and z rows
         a[..., 0, :] -= t[:, None]
-        moved = (a @ R[:, None]).flatten(-2)  # rows times R: T^-1 acting on the pose vectors
+        n, C = chosen.shape
+        moved = (a.view(n, 3 * C, 3) @ R).view(n, C, 9)  # rows times R: T^-1 on pose vectors
         return squared_distances(moved, self.b_augmented)
 
     def _score(self, R: Tensor, t: Tensor, chosen: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
