@@ -73,6 +73,17 @@ def test_search_is_exact_when_many_bounds_tie(k: int, generator) -> None:
     assert_exact(a, b, random_frames(200, generator, translation=0.2), k)
 
 
+@pytest.mark.parametrize(("P", "Q", "k"), [(12, 1, 10), (12, 1, 11), (5, 9, 30), (20, 40, 100)])
+def test_search_is_exact_for_more_pairs_than_a_round_holds(
+    P: int, Q: int, k: int, generator
+) -> None:
+    # B of one node (a classic model's: later rounds hold fewer than k pairs), fewer A nodes
+    # than k (the first round is all of A), and k beyond a round of 16 nodes.
+    a = frame_to_vector(random_frames(P, generator, translation=0.3))
+    b = frame_to_vector(random_frames(Q, generator, translation=0.3))
+    assert_exact(a, b, random_frames(100, generator, translation=0.3), k)
+
+
 def random_frames(n: int, generator: torch.Generator, translation: float) -> torch.Tensor:
     """``(n, 4, 4)`` frames with random rotations and translations of ``translation`` scale."""
     from torch_psom.robot import rotation_matrix

@@ -15,12 +15,12 @@ so 3-D points give a lower bound on ``D``. B's points ``u(B_b)`` are fixed: a ta
 of cells about them holds, per cell, a bound for any point of the cell on the nearest of them
 (each with its own ``1 + 3 |p_b|^2``); a point outside the cube adds its squared distance to
 it, and one bounding sphere around B's points bounds all (the larger of the two is taken). A
-nodes are then scored exactly against all of B (one batched matrix product) 8, then 16 at a
-time, in order of their bounds, until the ``k``-th best pair found is below the bound of every
-A node not yet scored: the answer is always the exact ``k`` best. Of an iiwa 14's and a Panda's
-216 A nodes over their limits (against 1296 of B), the sphere alone left 155 and 172 to score
-(mean, 1000 targets), with the table 85 and 76; on the PUMA over the paper's ranges 12 either
-way.
+nodes are then scored exactly against all of B (one batched matrix product) 8 (or ``k``), then
+16 at a time, in order of their bounds, until the ``k``-th best pair found is below the bound of
+every A node not yet scored: the answer is always the exact ``k`` best. Of an iiwa 14's and a
+Panda's 216 A nodes over their limits (against 1296 of B), the sphere alone left 155 and 172 to
+score (mean, 1000 targets), with the table 85 and 76; on the PUMA over the paper's ranges 12
+either way.
 """
 
 from __future__ import annotations
@@ -140,7 +140,8 @@ class PairIndex:
         index_b = torch.empty_like(index_a)
         cost = transforms.new_empty(n, k)
         # The larger intermediate bounds the chunk: the bounds (n, P, 3) or a round's scores.
-        per_target = max(_ROUND * self.b.shape[0], 3 * self.a.shape[0])
+        P, Q = self.a.shape[0], self.b.shape[0]
+        per_target = max(max(_ROUND, min(k, P)) * Q, 3 * P)
         chunk = max(1, _CHUNK_BYTES // (per_target * self.a.element_size()))
         for start in range(0, n, chunk):
             part = slice(start, start + chunk)
@@ -162,20 +163,23 @@ class PairIndex:
         pending = torch.arange(n, device=transforms.device)
         scored = 0
         while pending.numel() > 0 and scored < P:
-            upto = min(scored + (_ROUND if scored else _FIRST_ROUND), P)
-            ia, ib, d2 = self._score(R[pending], t[pending], order[pending, scored:upto], k)
-            # Merge with the best so far (node pairs are scored once, so no duplicates).
-            merged = torch.cat([cost[pending], d2], 1)
-            best, which = torch.topk(merged, k, dim=-1, largest=False)
-            index_a[pending] = torch.cat([index_a[pending], ia], 1).gather(1, which)
-            index_b[pending] = torch.cat([index_b[pending], ib], 1).gather(1, which)
-            cost[pending] = best
+            # The first round at least k nodes, whose least distances bound the k-th best.
+            upto = min(scored + (_ROUND if scored else max(_FIRST_ROUND, k)), P)
+            chosen = order[pending, scored:upto]
+            d2 = self._distances(R[pending], t[pending], chosen)  # (m, C, Q)
+            if k == 1:  # the B node is found at the end, once
+                best, row = d2.amin(-1).min(-1, keepdim=True)  # (m, 1)
+                better = best < cost[pending]
+                index_a[pending] = torch.where(better, chosen.gather(-1, row), index_a[pending])
+                cost[pending] = torch.minimum(best, cost[pending])
+            else:
+                _merge(pending, chosen, d2, (index_a, index_b, cost), scored == 0)
             # Done where the k-th best is below the bound of every A node not yet scored.
-            pending = pending[best[:, -1] > bound[pending, upto]]
+            pending = pending[cost[pending, -1] > bound[pending, upto]]
             scored = upto
         if k == 1:  # the B node of each target's closest pair: once, in its A node's row
             index_b = self._distances(R, t, index_a)[:, 0].argmin(-1, keepdim=True)
-        return index_a, index_b, cost
+        return index_a, index_b, cost.clamp_min_(0)
 
     def _distances(self, R: Tensor, t: Tensor, chosen: Tensor) -> Tensor:
         """``||T^-1 A_a - B_b||^2`` for the A nodes ``chosen: (n, C)`` against all of B, for
@@ -186,19 +190,47 @@ class PairIndex:
         moved = (a.view(n, 3 * C, 3) @ R).view(n, C, 9)  # rows times R: T^-1 on pose vectors
         return squared_distances(moved, self.b_augmented)
 
-    def _score(self, R: Tensor, t: Tensor, chosen: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
-        """The ``k`` best pairs per target of the A nodes ``chosen: (n, C)`` against all of B,
-        as ``(index_a, index_b, d2)``. For ``k = 1`` the B node is left for the end
-        (:meth:`_search_chunk`, zeros here): a reduction with indices is 10x slower than one
-        without on the CPU (it was 37 % of a 7-joint arm's solve), and a target's best pair
-        changes rounds."""
-        d2 = self._distances(R, t, chosen)  # (n, C, Q)
-        if k == 1:
-            best, row = d2.amin(-1).min(-1, keepdim=True)  # (n, 1)
-            return chosen.gather(-1, row), torch.zeros_like(row), best.clamp_min(0)
-        Q = self.b.shape[0]
-        best, flat = torch.topk(d2.flatten(1), min(k, d2[0].numel()), dim=-1, largest=False)
-        return chosen.gather(-1, flat // Q), flat % Q, best.clamp_min(0)
+
+def _merge(
+    rows: Tensor, chosen: Tensor, d2: Tensor, best: tuple[Tensor, Tensor, Tensor], first: bool
+) -> None:
+    """Merge the distances ``d2 (m, C, Q)`` of the A nodes ``chosen (m, C)`` of the targets
+    ``rows (m,)`` into their ``k`` best pairs so far, ``best = (index_a, index_b, cost)``,
+    ``(n, k)`` each, best first (in place); ``first``: the first round (none so far).
+
+    Only a pair no farther than a target's k-th best so far, and than the k-th best of these
+    (at most the k-th least of the nodes' own least distances), can enter: the nodes holding
+    such pairs are few after the first round, and their pairs are listed with the ones so far
+    and sorted by target, then distance (the pairs so far first among equals). A top-k over all
+    ``C Q`` distances cost 20x their least per node, 62 % of a Panda's further starts' search."""
+    index_a, index_b, cost = best
+    m, C, Q = d2.shape
+    k = cost.shape[1]
+    least = d2.amin(-1)  # (m, C)
+    limit = cost[rows, -1]  # (m,)
+    if C >= k:
+        limit = limit.minimum(least.kthvalue(k, dim=-1).values)
+    elif first and C * Q >= k:  # all of A and fewer nodes than k: its k-th best pair
+        limit = limit.minimum(d2.flatten(1).topk(k, dim=-1, largest=False).values[:, -1])
+    live = torch.nonzero(least <= limit[:, None])  # (L, 2): target, node
+    near = d2[live[:, 0], live[:, 1]]  # (L, Q)
+    hits = torch.nonzero(near <= limit[live[:, 0], None])  # (M, 2): live node, B node
+    owner = live[hits[:, 0]]  # (M, 2)
+    target = torch.cat([torch.arange(m, device=d2.device).repeat_interleave(k), owner[:, 0]])
+    value = torch.cat([cost[rows].flatten(), near[hits[:, 0], hits[:, 1]]])
+    node_a = torch.cat([index_a[rows].flatten(), chosen[owner[:, 0], owner[:, 1]]])
+    node_b = torch.cat([index_b[rows].flatten(), hits[:, 1]])
+    order = value.argsort(stable=True)
+    order = order[target[order].argsort(stable=True)]  # by target, then distance
+    counts = torch.bincount(target, minlength=m)
+    start = counts.cumsum(0) - counts
+    rank = torch.arange(order.numel(), device=d2.device) - start[target[order]]
+    kept = rank < k
+    order, slot = order[kept], rank[kept]
+    where = rows[target[order]]
+    cost[where, slot] = value[order]
+    index_a[where, slot] = node_a[order]
+    index_b[where, slot] = node_b[order]
 
 
 def _cell_bounds(u: Tensor, scales: Tensor) -> dict[str, Tensor]:
