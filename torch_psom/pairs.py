@@ -15,7 +15,7 @@ so 3-D points give a lower bound on ``D``. B's points ``u(B_b)`` are fixed: a ta
 of cells about them holds, per cell, a bound for any point of the cell on the nearest of them
 (each with its own ``1 + 3 |p_b|^2``); a point outside the cube adds its squared distance to
 it, and one bounding sphere around B's points bounds all (the larger of the two is taken). A
-nodes are then scored exactly against all of B (one batched matrix product) 8 (or ``k``), then
+nodes are then scored exactly against all of B (one batched matrix product) 8, then
 16 at a time, in order of their bounds, until the ``k``-th best pair found is below the bound of
 every A node not yet scored: the answer is always the exact ``k`` best. Of an iiwa 14's and a
 Panda's 216 A nodes over their limits (against 1296 of B), the sphere alone left 155 and 172 to
@@ -140,8 +140,7 @@ class PairIndex:
         index_b = torch.empty_like(index_a)
         cost = transforms.new_empty(n, k)
         # The larger intermediate bounds the chunk: the bounds (n, P, 3) or a round's scores.
-        P, Q = self.a.shape[0], self.b.shape[0]
-        per_target = max(max(_ROUND, min(k, P)) * Q, 3 * P)
+        per_target = max(_ROUND * self.b.shape[0], 3 * self.a.shape[0])
         chunk = max(1, _CHUNK_BYTES // (per_target * self.a.element_size()))
         for start in range(0, n, chunk):
             part = slice(start, start + chunk)
@@ -163,8 +162,7 @@ class PairIndex:
         pending = torch.arange(n, device=transforms.device)
         scored = 0
         while pending.numel() > 0 and scored < P:
-            # The first round at least k nodes, whose least distances bound the k-th best.
-            upto = min(scored + (_ROUND if scored else max(_FIRST_ROUND, k)), P)
+            upto = min(scored + (_ROUND if scored else _FIRST_ROUND), P)
             chosen = order[pending, scored:upto]
             d2 = self._distances(R[pending], t[pending], chosen)  # (m, C, Q)
             if k == 1:  # the B node is found at the end, once
@@ -198,20 +196,18 @@ def _merge(
     ``rows (m,)`` into their ``k`` best pairs so far, ``best = (index_a, index_b, cost)``,
     ``(n, k)`` each, best first (in place); ``first``: the first round (none so far).
 
-    Only a pair no farther than a target's k-th best so far, and than the k-th best of these
-    (at most the k-th least of the nodes' own least distances), can enter: the nodes holding
-    such pairs are few after the first round, and their pairs are listed with the ones so far
-    and sorted by target, then distance (the pairs so far first among equals). A top-k over all
-    ``C Q`` distances cost 20x their least per node, 62 % of a Panda's further starts' search."""
+    Only a pair no farther than a target's k-th best so far (in the first round, the round's
+    own k-th best) can enter: the nodes holding such pairs are few after the first round, and
+    their pairs are listed with the ones so far and sorted by target, then distance (the pairs
+    so far first among equals). A top-k over every round's ``C Q`` distances cost 20x their
+    least per node, 62 % of a Panda's further starts' search."""
     index_a, index_b, cost = best
     m, C, Q = d2.shape
     k = cost.shape[1]
     least = d2.amin(-1)  # (m, C)
     limit = cost[rows, -1]  # (m,)
-    if C >= k:
-        limit = limit.minimum(least.kthvalue(k, dim=-1).values)
-    elif first and C * Q >= k:  # all of A and fewer nodes than k: its k-th best pair
-        limit = limit.minimum(d2.flatten(1).topk(k, dim=-1, largest=False).values[:, -1])
+    if first and C * Q >= k:
+        limit = d2.flatten(1).topk(k, dim=-1, largest=False).values[:, -1]
     live = torch.nonzero(least <= limit[:, None])  # (L, 2): target, node
     near = d2[live[:, 0], live[:, 1]]  # (L, Q)
     hits = torch.nonzero(near <= limit[live[:, 0], None])  # (M, 2): live node, B node
