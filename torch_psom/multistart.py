@@ -41,9 +41,9 @@ def multistart(
     ...), each round only for the problems still unsolved: most false minima are left after
     the second or third start, and a round costs one batched solve. Within a round a problem's
     starts stop once one of them stops at a solution (:class:`~torch_psom.solve.Together`),
-    unless ``choose`` picks among all of their ends: a round lasts as long as its slowest start,
-    and over a Panda's limits the starts left running after their problem was solved doubled
-    the second and third rounds' iterations.
+    unless ``choose`` picks among all of their ends: a round lasts as long as its slowest start
+    (over a Panda's limits the third and fourth rounds' longest chains of iterations were 100
+    and 34 with every start run to its end, 46 and 12 stopped at the first solution).
 
     Args:
         residual_fn: as for :func:`levenberg_marquardt`, over the ``B`` problems.

@@ -15,12 +15,12 @@ so 3-D points give a lower bound on ``D``. B's points ``u(B_b)`` are fixed: a ta
 of cells about them holds, per cell, a bound for any point of the cell on the nearest of them
 (each with its own ``1 + 3 |p_b|^2``); a point outside the cube adds its squared distance to
 it, and one bounding sphere around B's points bounds all (the larger of the two is taken). A
-nodes are then scored exactly against all of B (one batched matrix product) 8, then
-16 at a time, in order of their bounds, until the ``k``-th best pair found is below the bound of
-every A node not yet scored: the answer is always the exact ``k`` best. Of an iiwa 14's and a
-Panda's 216 A nodes over their limits (against 1296 of B), the sphere alone left 155 and 172 to
-score (mean, 1000 targets), with the table 85 and 76; on the PUMA over the paper's ranges 12
-either way.
+nodes are then scored exactly against all of B (one batched matrix product) 8, then 16 at a
+time, in order of their bounds, until the ``k``-th best pair found is below the bound of every
+A node not yet scored: the answer is always the exact ``k`` best. Of an iiwa 14's and a Panda's
+216 A nodes over their limits (against 1296 of B), the sphere alone left 155 and 172 to score
+(mean, 1000 targets), with the table 85 and 76; on the PUMA over the paper's ranges 12 either
+way.
 """
 
 from __future__ import annotations
