@@ -227,7 +227,7 @@ def test_starts_solved_together_stop_at_their_problems_first_solution() -> None:
 @pytest.mark.parametrize("choose", [False, True])
 def test_multistart_stops_a_problems_starts_at_its_first_solution(choose: bool) -> None:
     # r = ((x - 2)(x + 1), 0.1 (x + 1)): a root at -1 and a false minimum near 2. From x = 1e3
-    # the first start ends at the false minimum; the further starts are 1e4 (as far, slower)
+    # the first start ends at the false minimum; the further starts are 1e4 (farther, slower)
     # and -1.01 (the root at once). The second stops when the third solves the problem, unless
     # `choose` picks among all of a round's ends (here: the largest x).
     B = 4
