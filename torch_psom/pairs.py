@@ -84,16 +84,14 @@ class PairIndex:
     def of_grids(cls, a: Tensor, b: Tensor) -> PairIndex:
         """From the pose vectors of two grids, ``a: (q_1, ..., q_k, 9)`` and
         ``b: (r_1, ..., r_l, 9)`` (their first 9 components, at least)."""
-        frames_b = vector_to_frame(b[..., :9].reshape(-1, 9))  # (Q, 4, 4)
-        u = (frames_b[:, :3, :3].mT @ frames_b[:, :3, 3:])[..., 0]  # (Q, 3)
+        a_flat, b_flat = a[..., :9].reshape(-1, 9), b[..., :9].reshape(-1, 9)
+        rotations_a, u_a = _own_positions(a_flat)
+        u = _own_positions(b_flat)[1]  # (Q, 3)
         centre = (u.amax(0) + u.amin(0)) / 2
-        b_flat = b[..., :9].reshape(-1, 9)
         scales = 1 + 3 * b_flat[:, :3].square().sum(-1)  # (Q,)
-        frames_a = vector_to_frame(a[..., :9].reshape(-1, 9))  # (P, 4, 4)
-        rotations_a = frames_a[:, :3, :3]
         return cls(
-            a=a[..., :9].reshape(-1, 9),
-            u_a=(rotations_a.mT @ frames_a[:, :3, 3:])[..., 0],
+            a=a_flat,
+            u_a=u_a,
             axes_a=rotations_a.permute(1, 0, 2).reshape(3, -1),
             b=b_flat,
             b_augmented=augmented(b_flat),
@@ -187,6 +185,14 @@ class PairIndex:
         n, C = chosen.shape
         moved = (a.view(n, 3 * C, 3) @ R).view(n, C, 9)  # rows times R: T^-1 on pose vectors
         return squared_distances(moved, self.b_augmented)
+
+
+def _own_positions(vectors: Tensor) -> tuple[Tensor, Tensor]:
+    """The orthonormalised rotations ``R (M, 3, 3)`` of pose vectors ``(M, 9)`` and each frame's
+    position in its own axes, ``u = R^T p (M, 3)``."""
+    frames = vector_to_frame(vectors)
+    rotations = frames[:, :3, :3]
+    return rotations, (rotations.mT @ frames[:, :3, 3:])[..., 0]
 
 
 def _merge(
