@@ -108,7 +108,7 @@ def test_lower_bound_never_exceeds_the_distance(name: str, ranges: str, generato
     fb = _frames(b)
     u_b = (fb[:, :3, :3].mT @ fb[:, :3, 3:])[:, :, 0]
     lhs = (u_a[:, :, None] - u_b[None, None]).square().sum(-1)  # (N, P, Q)
-    scale = 1 + 3 * b.reshape(-1, 9)[:, :3].square().sum(-1)
+    scale = 1 + b.reshape(-1, 9)[:, :3].square().sum(-1)
     moved = transform_vectors(T[:, None], b.reshape(-1, 9))
     D = torch.cdist(a.reshape(1, -1, 9).expand(50, -1, -1), moved).square()
     assert bool((lhs <= scale * D + 1e-12).all())
@@ -122,6 +122,29 @@ def test_lower_bound_never_exceeds_the_distance(name: str, ranges: str, generato
     assert bool((bound >= sphere * (1 - 1e-5) - 1e-12).all())
     if ranges == "limits":
         assert float(bound.mean()) >= 2 * float(sphere.mean())
+
+
+def test_rotations_differ_no_more_than_their_y_and_z_columns(generator) -> None:
+    """The bound's lemma: ``||R_X - R_Y||_2^2 <= |dy|^2 + |dz|^2``, with equality for turns
+    about an axis across x, and twice over for turns about x (the whole rotation's difference
+    would give 3 |p_b|^2 in the bound, not |p_b|^2)."""
+
+    def turn(w: torch.Tensor) -> torch.Tensor:  # (N, 3) axis times angle -> (N, 3, 3)
+        skew = torch.zeros(w.shape[0], 3, 3, dtype=w.dtype)
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+        return torch.linalg.matrix_exp(skew - skew.mT)
+
+    axes = torch.nn.functional.normalize(
+        torch.randn(2000, 3, generator=generator, dtype=torch.float64), dim=-1
+    )
+    angles = torch.rand(2000, 1, generator=generator, dtype=torch.float64) * torch.pi
+    y = turn(torch.randn(2000, 3, generator=generator, dtype=torch.float64))
+    x = y @ turn(axes * angles)
+    difference = x - y
+    spectral = torch.linalg.matrix_norm(difference, ord=2).square()
+    columns = difference[..., 1:].square().sum((-1, -2))
+    assert bool((spectral <= columns * (1 + 1e-9) + 1e-12).all())
+    torch.testing.assert_close(columns, spectral * (1 + axes[:, 0:1].square()[:, 0]))
 
 
 def _frames(vectors: torch.Tensor) -> torch.Tensor:

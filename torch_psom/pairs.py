@@ -7,20 +7,27 @@ fewer pairs, from a lower bound on the distance of every pair of an A node.
 
 ``T`` acts on pose vectors as an isometry, so ``D = ||T^-1 A_a - B_b||^2``. The position of
 each frame in its own axes, ``u(F) = R^T p``, does not change when ``F`` is rotated, and
-``u(T^-1 A_a) = R_a^T (p_a - t)`` depends only on the target's position. For orthonormal frames
+``u(T^-1 A_a) = R_a^T (p_a - t)`` depends only on the target's position. For frames ``X = T^-1
+A_a`` and ``Y = B_b`` with orthonormal rotations, ``u_X - u_Y = R_X^T (p_X - p_Y) + (R_X -
+R_Y)^T p_Y``, and the rotations' difference is no larger (spectral norm) than its y and z
+columns, the pose vector's: with ``R_Y^T R_X`` a turn by ``theta`` about ``n``, ``||R_X -
+R_Y||^2 = 4 sin^2(theta / 2)`` and ``|dy|^2 + |dz|^2 = 4 sin^2(theta / 2) (1 + n_x^2)``. By
+Cauchy-Schwarz then
 
-    ||u(T^-1 A_a) - u(B_b)||^2 <= (1 + 3 |p_b|^2) D(a, b),
+    ||u(T^-1 A_a) - u(B_b)||^2 <= (1 + |p_b|^2) D(a, b),
 
-so 3-D points give a lower bound on ``D``. B's points ``u(B_b)`` are fixed: a table over a cube
-of cells about them holds, per cell, a bound for any point of the cell on the nearest of them
-(each with its own ``1 + 3 |p_b|^2``); a point outside the cube adds its squared distance to
-it, and one bounding sphere around B's points bounds all (the larger of the two is taken). A
-nodes are then scored exactly against all of B (one batched matrix product) 8, then 16 at a
-time, in order of their bounds, until the ``k``-th best pair found is below the bound of every
-A node not yet scored: the answer is always the exact ``k`` best. Of an iiwa 14's and a Panda's
-216 A nodes over their limits (against 1296 of B), the sphere alone left 155 and 172 to score
-(mean, 1000 targets), with the table 85 and 76; on the PUMA over the paper's ranges 12 either
-way.
+so 3-D points give a lower bound on ``D`` (positions scaled as in the cost, rotations not). B's
+points ``u(B_b)`` are fixed: a table over a cube of cells about them holds, per cell, a bound
+for any point of the cell on the nearest of them (each with its own ``1 + |p_b|^2``); a point
+outside the cube adds its squared distance to it, and one bounding sphere around B's points
+bounds all (the larger of the two is taken). A nodes are then scored exactly against all of B
+(one batched matrix product) 8, then 16 at a time, in order of their bounds, until the
+``k``-th best pair found is below the bound of every A node not yet scored: the answer is
+always the exact ``k`` best. Models learned from 200 random end frames over the arms' limits
+(216 A nodes against 1296 of B), 1000 targets: A nodes whose bound is below the best pair's
+distance (so scored, at least), 131 of an iiwa 14's, 92 of a Panda's, 56 of a UR5's (165, 112
+and 83 with the ``1 + 3 |p_b|^2`` of the whole rotation's difference); a PUMA's over the
+paper's ranges 26 (54).
 """
 
 from __future__ import annotations
@@ -61,11 +68,11 @@ class PairIndex:
         b_augmented: ``(Q, 11)`` ``[b, 1, |b|^2]`` (:func:`~torch_psom.distance.augmented`).
         centre: ``(3,)`` centre of the points ``u(B_b) = R_b^T p_b``.
         radius: ``()`` the radius of their bounding sphere.
-        scale: ``()`` the largest ``1 + 3 |p_b|^2``.
+        scale: ``()`` the largest ``1 + |p_b|^2``.
         corner: ``(3,)`` the lowest corner of the table's box.
         side: ``()`` the side of its cubic cells.
         cells: ``(C^3,)`` per cell, row-major, a lower bound on ``||u - u(B_b)||^2 /
-            (1 + 3 |p_b|^2)`` over its points ``u`` and all ``b`` (:func:`_cell_bounds`).
+            (1 + |p_b|^2)`` over its points ``u`` and all ``b`` (:func:`_cell_bounds`).
     """
 
     a: Tensor
@@ -88,7 +95,7 @@ class PairIndex:
         rotations_a, u_a = _own_positions(a_flat)
         u = _own_positions(b_flat)[1]  # (Q, 3)
         centre = (u.amax(0) + u.amin(0)) / 2
-        scales = 1 + 3 * b_flat[:, :3].square().sum(-1)  # (Q,)
+        scales = 1 + b_flat[:, :3].square().sum(-1)  # (Q,)
         return cls(
             a=a_flat,
             u_a=u_a,
