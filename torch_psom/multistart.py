@@ -10,7 +10,15 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torch_psom.solve import Callback, LMResult, ResidualFn, Status, Together, levenberg_marquardt
+from torch_psom.solve import (
+    Callback,
+    LMResult,
+    ResidualFn,
+    Status,
+    StepFn,
+    Together,
+    levenberg_marquardt,
+)
 
 # (problems (r,) long, count) -> (starting points (r, count', m), best first, count' <= count;
 # which of them are worth a solve (r, count') bool, or None for all)
@@ -32,6 +40,7 @@ def multistart(
     explore: dict[str, Any] | None = None,
     first: LMResult | None = None,
     choose: Chooser | None = None,
+    steps: Callable[[Tensor], StepFn | None] | None = None,
     **options: Any,
 ) -> tuple[LMResult, Tensor]:
     """:func:`levenberg_marquardt` from the best start of every problem, then from its next
@@ -65,6 +74,10 @@ def multistart(
             far (column 0) and a round's ``c - 1`` new results each problem keeps, every start
             run to its end; None: the lowest cost, the starts of a problem stopping at its first
             solution.
+        steps: ``problems (s,) -> step``: the solver's iteration of those problems as a batch
+            of their own (row ``i`` is problem ``problems[i]``), as
+            :func:`~torch_psom.solve.levenberg_marquardt` takes it (a compiled one), or None
+            for its eager iteration on ``residual_fn``; None: eager throughout.
         options: further keyword arguments of :func:`levenberg_marquardt` (e.g. a
             ``reduction_tolerance`` that gives up a start making slow progress); a ``(B,)``
             tensor among them or ``explore`` is per problem, as ``cost_tolerance`` is.
@@ -82,6 +95,7 @@ def multistart(
         upper,
         cost_tolerance=cost_tolerance,
         callback=callback,
+        step=None if steps is None else steps(everyone),
         **options,
     )
     restarted = torch.zeros(B, dtype=torch.bool, device=cost_tolerance.device)
@@ -123,6 +137,7 @@ def multistart(
             _rows(upper, problem),
             cost_tolerance=cost_tolerance[problem],
             together=together,
+            step=None if steps is None else steps(problem),
             **{k: _per_problem(v, B, problem) for k, v in {**options, **(explore or {})}.items()},
         )
         # Back to (r, c): skipped and superseded starts cost infinity (skipped ones stay where

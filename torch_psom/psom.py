@@ -285,12 +285,17 @@ class PSOM(nn.Module):
         ``weights: (P_1, ..., P_m, d')`` replaces the stored ones (e.g. a contiguous copy of
         some of their components)."""
         W = (self.weights if weights is None else weights).reshape(self.size, -1)  # (P, d')
-        per_query = (1 + self.dim if jacobian else 1) * (self.size + W.shape[1])
-        chunk = max(1, _CHUNK_ELEMENTS // per_query)
+        chunk = self.rows_at_once(jacobian, W.shape[1])
         if s.shape[0] <= chunk:  # one product per query (not a folded matrix product), so
             channels = self._channels(s, jacobian)  # a query's result does not depend on
             return torch.bmm(channels, W.expand(s.shape[0], -1, -1))  # the batch's others
         return torch.cat([self.evaluate(part, jacobian, weights) for part in s.split(chunk)])
+
+    def rows_at_once(self, jacobian: bool, width: int) -> int:
+        """The most queries :meth:`evaluate` takes in one product (more are chunked), with
+        ``jacobian`` or not, for weights of ``width`` components."""
+        per_query = (1 + self.dim if jacobian else 1) * (self.size + width)
+        return max(1, _CHUNK_ELEMENTS // per_query)
 
     # ------------------------------------------------------------------ anchors and search
     def anchor_axes(self) -> list[Tensor]:

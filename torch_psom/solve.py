@@ -19,6 +19,7 @@ iteration (TensorBoard writers in :mod:`torch_psom.ik` are such callbacks).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
@@ -263,6 +264,11 @@ class _Iterate(NamedTuple):
     status: Tensor
 
 
+# (state, limits, index (b,), rules) -> the state after one iteration of the working set (rows
+# ``index`` of the batch): :func:`iterate` on a residual, or code computing the same
+StepFn = Callable[[_Iterate, _Limits, Tensor, _Rules], _Iterate]
+
+
 def _start(
     residual_fn: ResidualFn,
     x0: Tensor,
@@ -302,12 +308,13 @@ def _start(
     return state, _Limits(lower, upper, tolerance, (2 * noise.expand(B)).sqrt(), slow)
 
 
-def _step(
+def iterate(
     residual_fn: ResidualFn, state: _Iterate, limits: _Limits, index: Tensor, rules: _Rules
 ) -> _Iterate:
-    """One iteration for the problems ``index (b,)`` of the batch; problems that have stopped
-    are left as they are, so any number of iterations past a problem's stop change nothing.
-    Pure tensor code, no host sync (it is part of compiled solves)."""
+    """One iteration of :func:`levenberg_marquardt` for the problems ``index (b,)`` of the
+    batch, whose state and constants are ``state`` and ``limits`` (``(b, ...)`` each);
+    problems that have stopped are left as they are, so any number of iterations past a
+    problem's stop change nothing. Pure tensor code, no host sync (compiled solves run it)."""
     x, r, J, cost, g, blocked, grad_norm, damping, nu, iterations, status = state
     lo, hi, tolerance, rounding, slow = limits
     floor, ceiling = rules.damping_range
@@ -394,6 +401,7 @@ def levenberg_marquardt(
     compact_every: int | None = None,
     callback: Callback | None = None,
     together: Together | None = None,
+    step: StepFn | None = None,
 ) -> LMResult:
     """Minimise ``0.5 * ||r_b(x_b)||^2`` for every problem ``b`` of a batch, inside a box.
 
@@ -439,6 +447,9 @@ def levenberg_marquardt(
             into full-batch tensors each time).
         together: rows that are starts of the same problems (:class:`Together`): judged as
             they stop, at each compaction of the working set; None: every row on its own.
+        step: the iteration of the working set, :func:`iterate` on ``residual_fn`` or code
+            that computes the same (a compiled one, :class:`~torch_psom.ik.compiled.Steps`);
+            None: :func:`iterate`.
 
     Returns:
         :class:`LMResult` with per-problem values.
@@ -457,6 +468,8 @@ def levenberg_marquardt(
 
     # The working set: rows `index` of the batch, with their own copies of the state.
     index = torch.arange(B, device=x0.device)
+    if step is None:
+        step = functools.partial(iterate, residual_fn)
     if compact_every is None:
         compact_every = 1 if x0.device.type == "cpu" else _ACCELERATOR_COMPACT
     solved = torch.zeros(B, dtype=torch.bool, device=x0.device)  # problems of `together`
@@ -474,7 +487,7 @@ def levenberg_marquardt(
                 index = index[keep]
                 state = _Iterate(*(t[keep] for t in state))
                 limits = _Limits(*(t[keep] for t in limits))
-        state = _step(residual_fn, state, limits, index, rules)
+        state = step(state, limits, index, rules)
         if callback is not None:
             _write(out, index, state)
             full_damping = torch.zeros_like(out.cost).index_put_((index,), state.damping)
@@ -555,7 +568,7 @@ def fixed_iterations(
     index = torch.arange(x0.shape[0], device=x0.device)
     count = min(iterations, max_iterations)
     for _ in range(count):
-        state = _step(residual_fn, state, limits, index, rules)
+        state = iterate(residual_fn, state, limits, index, rules)
     status = _finished(state.status) if count == max_iterations else state.status
     return LMResult(state.x, state.cost, state.grad_norm, state.iterations, status)
 
