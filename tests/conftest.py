@@ -1,6 +1,9 @@
-"""Shared fixtures: devices (CUDA skipped cleanly when absent), dtypes and their tolerances."""
+"""Shared fixtures: devices (CUDA skipped cleanly when absent), dtypes and their tolerances;
+compiled solves recorded instead of built."""
 
 from __future__ import annotations
+
+import functools
 
 import pytest
 import torch
@@ -46,3 +49,35 @@ def puma():  # -> Robot; the robot side is imported only by the tests that use i
     from torch_psom import robots
 
     return robots.load("puma560")
+
+
+def _record(name: str, monkeypatch: pytest.MonkeyPatch) -> list[torch.fx.GraphModule]:
+    """Compile through ``torch_psom.ik.compiled.<name>`` without inductor, recording each
+    graph: dynamo traces it whole (fullgraph) in a second, so the logic around it is tested
+    without a C++ build per case."""
+    import torch_psom.ik.compiled
+
+    compiled: list[torch.fx.GraphModule] = []
+
+    def record(gm: torch.fx.GraphModule, example_inputs: object) -> object:
+        compiled.append(gm)
+        return gm.forward
+
+    compile_with = functools.partial(getattr(torch_psom.ik.compiled, name), backend=record)
+    monkeypatch.setattr(torch_psom.ik.compiled, name, compile_with)
+    return compiled
+
+
+@pytest.fixture
+def step_graphs(monkeypatch: pytest.MonkeyPatch) -> list[torch.fx.GraphModule]:
+    """The compiled solver steps' graphs (``compile_step``), recorded."""
+    return _record("compile_step", monkeypatch)
+
+
+@pytest.fixture
+def graphs(
+    monkeypatch: pytest.MonkeyPatch, step_graphs: list[torch.fx.GraphModule]
+) -> list[torch.fx.GraphModule]:
+    """The compiled solves' graphs (``compile_graph``), recorded; their solver steps too
+    (``step_graphs``)."""
+    return _record("compile_graph", monkeypatch)

@@ -5,7 +5,6 @@ graph; a clean fallback when compiling fails."""
 from __future__ import annotations
 
 import copy
-import functools
 import warnings
 
 import pytest
@@ -15,6 +14,8 @@ import torch_psom.ik.compiled
 from torch_psom import CompositeIK, plan
 from torch_psom.experiments import draw_targets, learn
 from torch_psom.ik import IKResult, IKStatus
+from torch_psom.ik.compiled import Steps
+from torch_psom.solve import default_tolerances, levenberg_marquardt
 from torch_psom.virtual import VirtualSplit
 
 FLAGS = ("converged", "status", "restarted")
@@ -67,21 +68,6 @@ def eager(model: torch_psom.ik.LearnedIK, *args: object, **kwargs: object) -> IK
         return model.solve(*args, **kwargs)  # type: ignore[arg-type]
     finally:
         model._compiled = kept
-
-
-@pytest.fixture
-def graphs(monkeypatch: pytest.MonkeyPatch) -> list[torch.fx.GraphModule]:
-    """Compiles without inductor, recording each graph: dynamo traces the whole block
-    (fullgraph) in a second, so the logic around it is tested without a C++ build per case."""
-    compiled: list[torch.fx.GraphModule] = []
-
-    def record(gm: torch.fx.GraphModule, example_inputs: object) -> object:
-        compiled.append(gm)
-        return gm.forward
-
-    compile_block = functools.partial(torch_psom.ik.compiled.compile_graph, backend=record)
-    monkeypatch.setattr(torch_psom.ik.compiled, "compile_graph", compile_block)
-    return compiled
 
 
 @pytest.mark.slow
@@ -179,9 +165,10 @@ def test_the_graph_checks_the_targets_as_the_eager_solve_does(puma, puma_64, gra
     assert model._compiled is not None and len(graphs) == 1  # checked in the graph
 
 
+@pytest.mark.parametrize("max_batch", [4, 0], ids=["graphs and steps", "steps"])
 @pytest.mark.parametrize("when", ["at the first call", "at once"])
 def test_a_failing_compiler_warns_once_and_the_model_solves_eagerly(
-    puma, puma_64, monkeypatch: pytest.MonkeyPatch, when: str
+    puma, puma_64, monkeypatch: pytest.MonkeyPatch, when: str, max_batch: int
 ) -> None:
     def no_toolchain(*args: object, **kwargs: object) -> object:
         def fail(*args: object) -> None:
@@ -196,7 +183,7 @@ def test_a_failing_compiler_warns_once_and_the_model_solves_eagerly(
     _, targets = draw_targets(puma, 2, seed=26)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        model.compile_solver(max_batch=4, keep_slower=True)
+        model.compile_solver(max_batch=max_batch, keep_slower=True)
         results = [model.solve(targets), model.solve(targets[0])]
     assert [str(w.message) for w in caught] == [
         "compile_solver: the compiled solve failed (RuntimeError: Compiler: cc is not found); "
@@ -207,7 +194,7 @@ def test_a_failing_compiler_warns_once_and_the_model_solves_eagerly(
     assert_same(results[1], puma_64.solve(targets[0]))
 
 
-def test_a_changed_model_is_compiled_again(puma, graphs) -> None:
+def test_a_changed_model_is_compiled_again(puma, graphs, step_graphs) -> None:
     model = learn("composite", puma, 3).compile_solver(keep_slower=True)
     joints, targets = draw_targets(puma, 1, seed=27)
     deformed = puma.perturbed(seed=2)
@@ -215,14 +202,14 @@ def test_a_changed_model_is_compiled_again(puma, graphs) -> None:
     end, mid = VirtualSplit(deformed, 3).measure(moves)
     model.update(moves, end, mid, forget=0.0)
     compiled = model.solve(targets, initial=joints)
-    # The graph reads the model's tensors as inputs: the update needs no new one.
-    assert len(graphs) == 1 and model._compiled is not None
+    # The graphs read the model's tensors as inputs: the update needs no new one.
+    assert len(graphs) == 1 and len(step_graphs) == 2 and model._compiled is not None
     assert_same(compiled, eager(model, targets, initial=joints))
     assert float(compiled.position_mm.max()) < 1e-6  # the deformed arm's model, not the old one
     assert float(eager(model, targets).position_mm.max()) < 1e-6
 
 
-def test_compile_solver_checks_its_arguments(puma, puma_64) -> None:
+def test_compile_solver_checks_its_arguments(puma, puma_64, graphs) -> None:
     model = copy.deepcopy(puma_64)
     with pytest.raises(TypeError, match="max_batch: expected an int"):
         model.compile_solver(max_batch=1.5)  # type: ignore[arg-type]
@@ -230,15 +217,19 @@ def test_compile_solver_checks_its_arguments(puma, puma_64) -> None:
         model.compile_solver(iterations=0)
     with pytest.raises(TypeError, match="posture: expected a bool or None"):
         model.compile_solver(posture=1)  # type: ignore[arg-type]
-    assert model.compile_solver(max_batch=0)._compiled is None
+    with pytest.raises(TypeError, match="steps: expected a bool or None"):
+        model.compile_solver(steps=1)  # type: ignore[arg-type]
+    assert model.compile_solver(max_batch=0, steps=False)._compiled is None
     grid = plan.paired_grid(puma.joint_ranges, 3, 3)
     end, mid = VirtualSplit(puma, 3).measure(grid)
     payload = torch.cat([torch.zeros(27), torch.ones(27)]).double()  # the grid twice
     with_context = CompositeIK.fit(
         grid.repeat(2, 1), end.repeat(2, 1, 1), mid.repeat(2, 1, 1), k=3, context=payload
     )
-    with pytest.raises(ValueError, match="context inputs solves eagerly"):
-        with_context.compile_solver()
+    for options in ({}, {"max_batch": 0, "steps": True}):
+        with pytest.raises(ValueError, match="context inputs solves eagerly"):
+            with_context.compile_solver(**options)
+    assert with_context.compile_solver(max_batch=0)._compiled is None  # steps: not for it
 
 
 def test_the_compiled_solve_follows_the_models_device(puma, puma_64, graphs, device) -> None:
@@ -280,3 +271,39 @@ def test_first_starts_that_stop_unsettled_go_on_to_the_eager_further_starts(puma
         assert_same(compiled, eager(model, targets, **options))
         assert bool(compiled.restarted.any()) or not options
     assert model._compiled is not None and len(graphs) == 8  # sizes 1-8; with a posture
+
+
+def test_compiled_steps_solve_every_batch_as_the_eager_steps_do(puma, puma_64, step_graphs) -> None:
+    """``max_batch=0``: no small-batch graph, the solver's iteration compiled for every solve,
+    first starts and further ones alike: the eager answers, flags and iteration counts, from
+    two graphs (one row; two or more, of any count) whatever the batch."""
+    model = copy.deepcopy(puma_64).compile_solver(max_batch=0)
+    assert model._compiled is not None and model._compiled.steps is not None
+    assert len(step_graphs) == 2  # compiled by compile_solver
+    joints, targets = draw_targets(puma, 24, seed=34)
+    far = draw_targets(puma, 24, seed=35)[0]  # others' joints: false minima, further starts
+    for batch, options in (
+        (targets, {}), (targets, {"initial": far}), (targets[:3], {"initial": far[:3]}),
+        (targets[0], {}), (targets[:5], {"posture": joints[:5]}),
+    ):  # fmt: skip
+        compiled = model.solve(batch, **options)
+        assert_same(compiled, eager(model, batch, **options))
+        assert bool(compiled.restarted.any()) or "initial" not in options
+    assert len(step_graphs) == 2 and not model._compiled.failed
+
+
+def test_working_sets_larger_than_a_psom_product_step_eagerly(puma_64, step_graphs) -> None:
+    """A working set above the rows a PSOM evaluates in one product stays eager (a chunked
+    evaluation would compile per size); the same solve's smaller working sets are compiled."""
+    relation = puma_64._setup().relation
+    limit = min(p.psom.rows_at_once(True, p.weights.shape[-1]) for p in relation.parts)
+    steps = Steps()
+    mid = (relation.lower + relation.upper) / 2
+    for rows, compiled in ((limit + 1, 0), (limit, 1), (1, 2)):
+        targets = puma_64.forward_frames(mid.expand(rows, -1) + 0.1)
+        levenberg_marquardt(
+            lambda x, index, t=targets: relation.residual(x, t[index]), mid.expand(rows, -1),
+            relation.lower, relation.upper, max_iterations=2, step=steps.on(relation, targets),
+            **default_tolerances(targets.dtype),
+        )  # fmt: skip
+        assert len(step_graphs) == compiled, rows

@@ -6,7 +6,6 @@ validation and compiled solves of such models."""
 from __future__ import annotations
 
 import copy
-import functools
 import math
 import warnings
 from pathlib import Path
@@ -15,7 +14,6 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-import torch_psom.ik.compiled
 from torch_psom import ClassicIK, CompositeIK, robots
 from torch_psom.experiments import draw_targets, surface_task
 from torch_psom.ik.chain import FactorChain
@@ -244,7 +242,7 @@ def test_an_update_follows_an_arm_that_drifted_all_or_nothing(puma, puma_30) -> 
 
 
 def test_saved_validated_and_compiled_like_any_model(
-    puma, puma_30, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    puma, puma_30, tmp_path: Path, graphs: list, step_graphs: list
 ) -> None:
     _, targets = draw_targets(puma, 30)
     loaded = CompositeIK.load(puma_30.save(tmp_path / "arm.pt"))
@@ -260,17 +258,9 @@ def test_saved_validated_and_compiled_like_any_model(
     assert float(check.position_mm.max()) < 1e-9 and check.parts == []
     with pytest.raises(ValueError, match="mid_poses: this model learned its cut frames"):
         puma_30.validate(joints, F, F)
-    recorded: list[object] = []
-
-    def record(gm: torch.fx.GraphModule, example_inputs: object) -> object:
-        recorded.append(gm)
-        return gm.forward
-
-    compile_graph = functools.partial(torch_psom.ik.compiled.compile_graph, backend=record)
-    monkeypatch.setattr(torch_psom.ik.compiled, "compile_graph", compile_graph)
     compiled = copy.deepcopy(puma_30).compile_solver(keep_slower=True)
     warm = compiled.solve(targets[0], initial=draw_targets(puma, 30)[0][0])
-    assert len(recorded) == 1 and bool(warm.converged)
+    assert len(graphs) == 1 and len(step_graphs) == 2 and bool(warm.converged)
 
 
 @pytest.mark.parametrize(

@@ -375,7 +375,7 @@ def test_a_path_refuses_what_it_cannot_use(noisy_iiwa) -> None:
 
 
 def test_compiled_modes_that_do_not_pay_off_solve_eagerly_and_say_so() -> None:
-    compiled = CompiledSolve(max_batch=1, iterations=8)
+    compiled = CompiledSolve(max_batch=1, iterations=8, steps=None)
     cold, warm = (False, False), (True, False)
 
     def cold_run(i: int) -> None:  # compiled slower than eager

@@ -9,7 +9,6 @@ flagged as jumps."""
 from __future__ import annotations
 
 import copy
-import functools
 import math
 import warnings
 
@@ -223,7 +222,7 @@ def test_the_constructor_checks_reports_factors_and_joint_types(puma_27) -> None
 
 
 def test_a_bug_in_the_compiled_block_is_raised_not_hidden(
-    puma, puma_27, monkeypatch: pytest.MonkeyPatch
+    puma, puma_27, monkeypatch: pytest.MonkeyPatch, graphs: list
 ) -> None:
     def broken(*args: object) -> object:
         def graph(*inputs: object) -> object:
@@ -232,12 +231,6 @@ def test_a_bug_in_the_compiled_block_is_raised_not_hidden(
         return graph
 
     monkeypatch.setattr(torch_psom.ik.compiled, "block", broken)
-
-    def record(gm: torch.fx.GraphModule, example_inputs: object) -> object:
-        return gm.forward
-
-    compile_graph = functools.partial(torch_psom.ik.compiled.compile_graph, backend=record)
-    monkeypatch.setattr(torch_psom.ik.compiled, "compile_graph", compile_graph)
     with pytest.raises(IndexError, match="a bug in the block"):
         copy.deepcopy(puma_27).compile_solver(keep_slower=True)
 

@@ -8,6 +8,9 @@ unsettled go on to the eager multistart (:func:`~torch_psom.ik.driver.solve_chun
 model's tensors (:class:`~torch_psom.ik.relation.Relation`, the reach defect) are inputs of the
 graph, so an updated model runs in the same graph. Batches are padded to a power of two so that
 few graphs serve every size.
+
+Every solve, any batch, can also run the solver's iteration compiled (:class:`Steps`): the eager
+solve's code path, each Levenberg-Marquardt step one graph call.
 """
 
 from __future__ import annotations
@@ -34,7 +37,16 @@ from torch_psom.ik.criteria import (
 from torch_psom.ik.driver import COLD_DAMPING, WARM_DAMPING, Posture, Setup, solve_chunk, toward
 from torch_psom.ik.relation import Relation
 from torch_psom.ik.results import IKResult
-from torch_psom.solve import LMResult, Status, default_tolerances, fixed_iterations
+from torch_psom.solve import (
+    LMResult,
+    ResidualFn,
+    Status,
+    StepFn,
+    default_tolerances,
+    fixed_iterations,
+    iterate,
+    levenberg_marquardt,
+)
 
 # Iterations of the compiled solve's first start (a warm PUMA solve needs 4-5, a cold one 5-9).
 ITERATIONS = 8
@@ -143,60 +155,200 @@ def compile_graph(
     return torch.compile(graph, fullgraph=True, dynamic=False, backend=backend, **options)
 
 
+def compile_step(
+    device: torch.device, backend: str | Callable[..., Any] = "inductor"
+) -> Callable[..., Any]:
+    """``torch.compile`` of :func:`relation_step` on ``device``: one graph for every batch
+    size from 2 (dynamic), one for a single row, per dtype, with their own recompile budget
+    where torch has one (2.13). CPU kernels go through a C++ wrapper."""
+    options: dict[str, Any] = {}
+    if backend == "inductor":
+        options["options"] = {"cpp_wrapper": device.type == "cpu"}
+    if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
+        options.update(isolate_recompiles=True, recompile_limit=8)
+    return torch.compile(relation_step, fullgraph=True, dynamic=True, backend=backend, **options)
+
+
+def relation_step(
+    state: Any, limits: Any, index: Tensor, rules: Any, relation: Relation, targets: Tensor
+) -> Any:
+    """:func:`~torch_psom.solve.iterate` on the pose residual of ``relation`` for the targets
+    ``(b, 4, 4)`` of the working set (its rows ``index (b,)``): the graph :class:`Steps`
+    compiles."""
+
+    def residual(x: Tensor, rows: Tensor) -> tuple[Tensor, Tensor]:
+        return relation.residual(x, targets)
+
+    return iterate(residual, state, limits, index, rules)
+
+
+class Steps:
+    """The solver's iteration compiled for a model's solves (:meth:`on`), whatever their size:
+    a Levenberg-Marquardt step of a few targets costs ~1.2 ms eagerly on a 2-core CPU (some
+    540 operations), ~0.4 ms compiled, and a batch's solve lasts as long as its longest chains
+    of such steps. Working sets larger than a PSOM evaluates in one product stay eager (their
+    per-operation costs are shared by many rows, and the chunked evaluation would compile
+    per size). Compiled on first use, per device; if compiling fails, a ``RuntimeWarning``
+    says so and the iterations are eager from then on."""
+
+    def __init__(self) -> None:
+        self._graphs: dict[str, Callable[..., Any]] = {}
+        self.failed = False
+
+    def on(self, relation: Relation, targets: Tensor) -> StepFn:
+        """The iteration of a solve of ``targets (B, 4, 4)`` (its batch's rows), as
+        :func:`~torch_psom.solve.levenberg_marquardt` takes it."""
+        limit = min(p.psom.rows_at_once(True, p.weights.shape[-1]) for p in relation.parts)
+        rules_seen: list[Any] = [None, None]  # the rules and their tensors, converted once
+        eager = _pose_residual(relation, targets)
+
+        def step(state: Any, limits: Any, index: Tensor, rules: Any) -> Any:
+            if self.failed or index.numel() > limit:
+                return iterate(eager, state, limits, index, rules)
+            if rules_seen[0] is not rules:  # tensors, so that no setting compiles a graph
+                rules_seen[:] = [rules, _tensor_rules(rules, state.x)]
+            # Contiguous, so that the graph's guards on strides hold for every layout (the
+            # solver's constants are expanded, its working set compacted).
+            inputs = (
+                type(state)(*map(_dense, state)), type(limits)(*map(_dense, limits)), index,
+                rules_seen[1], relation, targets[index],
+            )  # fmt: skip
+            try:
+                device = targets.device.type
+                if device not in self._graphs:
+                    self._graphs[device] = compile_step(targets.device)
+                return self._graphs[device](*inputs)
+            except Exception as error:
+                # The compiler's failure only if the same step runs uncompiled: anything else
+                # is raised as it is, never hidden.
+                out = relation_step(*inputs)
+                self.failed = True
+                compiler_failed(error)
+                return out
+
+        return step
+
+    def warm_up(self, relation: Relation, target: Tensor) -> None:
+        """Compile both graphs now (two rows, then one) on a step toward ``target (4, 4)``
+        from a quarter of the way along the learned ranges."""
+        start = relation.lower + 0.25 * (relation.upper - relation.lower)
+        for rows in (2, 1):
+            targets = target.expand(rows, 4, 4).contiguous()
+            levenberg_marquardt(
+                _pose_residual(relation, targets), start.expand(rows, -1), relation.lower,
+                relation.upper, max_iterations=1, step=self.on(relation, targets),
+                **default_tolerances(target.dtype),
+            )  # fmt: skip
+
+
+def compiler_failed(error: Exception) -> None:
+    """Say (a ``RuntimeWarning``) that compiling failed with ``error``, and that the model
+    solves eagerly from now on (whichever graph failed, none is compiled again)."""
+    text = str(error).strip()
+    warn(
+        f"compile_solver: the compiled solve failed ({type(error).__name__}: "
+        f"{text.splitlines()[0] if text else ''}); this model solves eagerly from now on",
+        RuntimeWarning,
+    )
+
+
+def _pose_residual(relation: Relation, targets: Tensor) -> ResidualFn:
+    """The pose residual of ``targets (B, 4, 4)``, batch-indexed (as the eager solve's)."""
+    return lambda x, index: relation.residual(x, targets[index])
+
+
+def _dense(t: Tensor) -> Tensor:
+    """``t`` with contiguous strides, also along dimensions of size 1 (an expanded ``()`` or
+    ``(m,)`` tensor has stride 0 there, and a graph's guards compare strides)."""
+    if t.is_contiguous() and 0 not in t.stride():
+        return t
+    return t.clone(memory_format=torch.contiguous_format)
+
+
+def _tensor_rules(rules: Any, like: Tensor) -> Any:
+    """The solver's scalar settings (``solve._Rules``) as ``()`` tensors of ``like``'s dtype and
+    device (as eager code compares them with its tensors)."""
+
+    def scalar(value: float) -> Tensor:
+        return torch.tensor(value, dtype=like.dtype, device=like.device)
+
+    *tolerances, (floor, ceiling) = rules
+    return type(rules)(*(scalar(v) for v in tolerances), (scalar(floor), scalar(ceiling)))
+
+
 def compiled_solve(
-    max_batch: int, iterations: int, posture: bool | None, contexts: int
+    max_batch: int, iterations: int, posture: bool | None, steps: bool | None, contexts: int
 ) -> CompiledSolve | None:
     """The :class:`CompiledSolve` that :meth:`~torch_psom.ik.learned.LearnedIK.compile_solver`
-    asks for (None for ``max_batch=0``), of a model of ``contexts`` context inputs.
+    asks for (None for ``max_batch=0`` without ``steps``), of a model of ``contexts`` context
+    inputs; ``steps`` None: compiled steps where the model has no context inputs.
 
     Raises:
         ValueError: a negative ``max_batch``, ``iterations`` below 1, a model with context
-            inputs (each context value is a model of its own) and ``max_batch > 0``.
-        TypeError: ``posture`` neither a bool nor None."""
+            inputs (each context value is a model of its own) and ``max_batch > 0`` or
+            ``steps=True``.
+        TypeError: ``posture`` or ``steps`` neither a bool nor None."""
     check_positive_int("max_batch", max_batch, minimum=0)
     check_positive_int("iterations", iterations)
-    if posture is not None and not isinstance(posture, bool):
-        raise TypeError(f"posture: expected a bool or None, got {type(posture).__name__}")
-    if contexts and max_batch:
+    for name, value in (("posture", posture), ("steps", steps)):
+        if value is not None and not isinstance(value, bool):
+            raise TypeError(f"{name}: expected a bool or None, got {type(value).__name__}")
+    if contexts and (max_batch or steps):
         raise ValueError(
             "compile_solver: a model with context inputs solves eagerly (each context value is "
-            "a model of its own); max_batch must be 0"
+            "a model of its own); max_batch must be 0 and steps not True"
         )
-    return CompiledSolve(max_batch, iterations) if max_batch else None
+    stepped = not contexts if steps is None else steps
+    if not max_batch and not stepped:
+        return None
+    return CompiledSolve(max_batch, iterations, Steps() if stepped else None)
 
 
 class CompiledSolve:
     """Small batches through compiled graphs: one per device, with and without a posture, and
     per value of the settings a graph holds (each with its own recompile budget), compiled on
-    first use.
+    first use; and the solver's step of every solve (:class:`Steps`), if given.
 
     Args:
-        max_batch: the largest batch solved this way.
+        max_batch: the largest batch solved this way (0: none).
         iterations: the first start's solver iterations (of each of a posture's two solves).
+        steps: the compiled solver step, or None.
     """
 
-    def __init__(self, max_batch: int, iterations: int) -> None:
+    def __init__(self, max_batch: int, iterations: int, steps: Steps | None) -> None:
         self.max_batch = max_batch
         self.iterations = iterations
+        self.steps = steps
         self._graphs: dict[tuple[object, ...], Graph] = {}
         self.eager_modes: set[Mode] = set()
-        self.failed = False
+        self._failed = False
+
+    @property
+    def failed(self) -> bool:
+        """Whether compiling a graph or the solver step failed (warned): solve eagerly."""
+        return self._failed or (self.steps is not None and self.steps.failed)
 
     def warm_up(
         self,
         solve: Callable[..., IKResult],
         forward_frames: Callable[[Tensor], Tensor],
+        relation: Relation,
         ranges: Tensor,
         posture: bool,
         keep_slower: bool,
     ) -> None:
-        """Compile now, through the model's ``solve``: a batch of every size (1, 2, 4, ... up
-        to ``max_batch``) of the model's pose (``forward_frames``) at the middle of its
-        ``ranges (n, 2)``, cold (whose graph warm starts share: the damping is an input) and,
-        with ``posture``, toward a posture; then, unless ``keep_slower``, time the compiled
-        solves against eager ones (:meth:`keep_faster`). Stops where compiling failed."""
+        """Compile now: the solver step (:meth:`Steps.warm_up`) for the model's ``relation``,
+        and, through the model's ``solve``, a batch of every size (1, 2, 4, ... up to
+        ``max_batch``) of the model's pose (``forward_frames``) at the middle of its ``ranges
+        (n, 2)``, cold (whose graph warm starts share: the damping is an input) and, with
+        ``posture``, toward a posture; then, unless ``keep_slower``, time the compiled solves
+        against eager ones (:meth:`keep_faster`). Stops where compiling failed."""
         middle = ranges.mean(-1)
         target = forward_frames(middle)
+        if self.steps is not None:
+            self.steps.warm_up(relation, target)
+        if not self.max_batch or self.failed:
+            return
         postures = [None, middle] if posture else [None]
         for size in self.sizes:
             for preferred in postures:  # the largest size is reached by padding max_batch
@@ -290,13 +442,8 @@ class CompiledSolve:
             block(self.iterations, setup.max_iterations, setup.criteria.given, setup.patient)(
                 *inputs
             )
-            text = str(error).strip()
-            self.failed = True
-            warn(
-                f"compile_solver: the compiled solve failed ({type(error).__name__}: "
-                f"{text.splitlines()[0] if text else ''}); this model solves eagerly from now on",
-                RuntimeWarning,
-            )
+            self._failed = True
+            compiler_failed(error)
             return None
         out = tuple(t[:b] for t in out)  # the padding dropped
         x, converged, why, position_mm, orientation_deg, residual, tolerance = out[:7]
@@ -333,6 +480,7 @@ class CompiledSolve:
                 None if initial is None else initial[rest],
                 None if posture is None else (posture[0][rest], posture[1]),
                 None if first is None else first.rows(rest),
+                self.steps,
             )
             if first is None:
                 eager.iterations = eager.iterations + iterations[rest]

@@ -16,7 +16,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
@@ -43,9 +43,13 @@ from torch_psom.multistart import multistart
 from torch_psom.solve import (
     LMResult,
     ResidualFn,
+    StepFn,
     default_tolerances,
     levenberg_marquardt,
 )
+
+if TYPE_CHECKING:
+    from torch_psom.ik.compiled import Steps
 
 # Targets solved together. Memory grows with the chunk, not the batch (about 7 kB per target
 # for CompositeIK at 512 movements and 18 kB for ClassicIK at 4096), so at most ~300 MB.
@@ -110,10 +114,12 @@ def solve_batch(
     log: SolveLog | None,
     initial: Tensor | None,
     posture: Posture | None,
+    steps: Steps | None = None,
 ) -> IKResult:
     """Solve ``targets (N, 4, 4)``, the rows of each group with its setup (one per context
-    value), from ``initial (N, n)`` and toward ``posture`` (as :func:`solve_chunk` takes them),
-    in chunks of at most ``SOLVE_CHUNK`` targets: a flat :class:`IKResult`."""
+    value), from ``initial (N, n)`` and toward ``posture`` (as :func:`solve_chunk` takes them,
+    and its compiled ``steps``), in chunks of at most ``SOLVE_CHUNK`` targets: a flat
+    :class:`IKResult`."""
     solved, order = [], []
     for setup, rows in groups:
         for r in rows.split(SOLVE_CHUNK):
@@ -124,6 +130,7 @@ def solve_batch(
                     log,
                     None if initial is None else initial[r],
                     None if posture is None else (posture[0][r], posture[1]),
+                    steps=steps,
                 )
             )
             order.append(r)
@@ -170,11 +177,13 @@ def solve_chunk(
     initial: Tensor | None,
     posture: Posture | None,
     first: LMResult | None = None,
+    steps: Steps | None = None,
 ) -> IKResult:
     """Solve ``targets: (b, 4, 4)`` from ``initial (b, n)`` or the closest pairs, toward
     ``posture = (joints (b, n), weight)`` if given, by multistart Levenberg-Marquardt: a flat
     :class:`IKResult`. ``first``: the first start's result, already run (by the compiled solve;
-    with ``posture``, its two solves')."""
+    with ``posture``, its two solves'). ``steps``: the solver's iteration compiled (the
+    regularised solve toward a posture stays eager); None: eager."""
     relation, criteria = setup.relation, setup.criteria
     search = setup.stored.search(targets, relation.root_p, setup.starts)
     b, n = targets.shape[0], relation.lower.shape[0]
@@ -208,6 +217,10 @@ def solve_chunk(
     def on(rows: Tensor) -> ResidualFn:
         """The pose residual of the targets ``rows`` of the chunk, batch-indexed."""
         return lambda x, index: relation.residual(x, targets[rows[index]])
+
+    def stepped(rows: Tensor) -> StepFn | None:
+        """The solver's iteration of the targets ``rows`` of the chunk, compiled (or None)."""
+        return None if steps is None else steps.on(relation, targets[rows])
 
     def reached(x: Tensor, rows: Tensor, slack: float) -> Tensor:
         return criteria.reached(relation, x, targets[rows], rounding[rows], slack)
@@ -277,20 +290,21 @@ def solve_chunk(
             )
             first = levenberg_marquardt(
                 on(hopeful), leaning.x, lower, upper, cost_tolerance=settle,
-                rounding_cost=floor[hopeful], **options,
+                rounding_cost=floor[hopeful], step=stepped(hopeful), **options,
             )  # fmt: skip
             first.iterations += leaning.iterations
         result, again = multistart(
             on(hopeful), starts, setup.starts, solved, lower, upper,
             cost_tolerance=floor[hopeful], callback=callback, explore=explore, first=first,
-            choose=choose, **options, **patience,
+            choose=choose, steps=lambda rows: stepped(hopeful[rows]),
+            **options, **patience,
         )  # fmt: skip
         x[hopeful], status[hopeful] = result.x, result.status
         iterations[hopeful], restarted[hopeful] = result.iterations, again
     if hopeless.numel() > 0:
         short = levenberg_marquardt(
             on(hopeless), search.starts(hopeless, 1)[0][:, 0], lower, upper,
-            cost_tolerance=floor[hopeless],
+            cost_tolerance=floor[hopeless], step=stepped(hopeless),
             **{**options, "max_iterations": BEYOND_COVER_ITERATIONS},
         )  # fmt: skip
         x[hopeless], status[hopeless] = short.x, short.status

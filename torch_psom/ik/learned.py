@@ -353,17 +353,20 @@ class LearnedIK(nn.Module):
         """Solve the checked targets ``flat (N, 4, 4)`` (context ``values (N, p)``): compiled
         where a graph takes them, else eager, one setup per context value."""
         mode = (begin is not None, weighted is not None)
+        if self._compiled is not None and self._compiled.failed:
+            self._compiled = None  # compiling failed (warned): eager from now on
         if self._compiled is not None and self._compiled.takes(len(flat), mode) and log is None:
             out = self._compiled.solve(self._setup(), flat, begin, weighted)
             if out is not None:
                 return out
-            self._compiled = None  # compiling failed (warned): eager from now on
         check_frames("targets", flat)
         if values is None:
             groups = [(self._setup(), torch.arange(flat.shape[0], device=flat.device))]
         else:  # one setup per context value, the context fixed
             groups = self._contexts().groups(values)
-        return solve_batch(groups, flat, log, begin, weighted)
+        compiled = self._compiled
+        steps = None if compiled is None or compiled.failed else compiled.steps
+        return solve_batch(groups, flat, log, begin, weighted, steps)
 
     def compile_solver(
         self,
@@ -371,6 +374,7 @@ class LearnedIK(nn.Module):
         iterations: int = ITERATIONS,
         posture: bool | None = None,
         keep_slower: bool = False,
+        steps: bool | None = None,
     ) -> Self:
         """Solve batches of up to ``max_batch`` targets through one graph compiled by
         ``torch.compile`` (:mod:`torch_psom.ik.compiled`): a controller's latency path. The
@@ -384,8 +388,19 @@ class LearnedIK(nn.Module):
         stays eager. With a ``posture`` (and for the warm starts of an arm of more than 6
         joints, which seek the solution nearest ``initial``) the first start's two solves are a
         graph of their own, compiled by this call if ``posture`` (None: for arms of more than
-        6 joints), else at the first posture solve. Traced solves, larger batches and models
-        with context inputs are eager.
+        6 joints), else at the first posture solve. Traced solves and larger batches run the
+        eager solve; models with context inputs solve eagerly throughout.
+
+        ``steps`` (None: True where the model has no context inputs) also compiles the
+        solver's iteration for every solve, any batch, first starts and further ones alike
+        (:class:`~torch_psom.ik.compiled.Steps`): a Levenberg-Marquardt step of a few targets
+        costs ~1.2 ms eagerly on a 2-core CPU, ~0.4 ms compiled, and a batch's solve lasts as
+        long as its longest chains of such steps (1000 random targets over the datasheet
+        ranges: 1.3-1.4x the eager throughput measured on the repository's arms). Two graphs
+        (one row; two or more), compiled by this call (40-60 s the first time, ~14 s from
+        torch's compile cache); working sets larger than a PSOM evaluates in one product step
+        eagerly. The answers are the eager solve's to rounding, but a chaotic trajectory can
+        end on another solution (0-4 of 1000 targets of a 7-joint arm, all converged).
 
         Compiles now, for batch sizes 1, 2, 4, ... up to ``max_batch`` (others are padded to
         the next): 25-50 s per size on a 2-core CPU the first time (4-5 min for a 7-joint arm,
@@ -393,21 +408,24 @@ class LearnedIK(nn.Module):
         model's tensors are the graph's inputs: :meth:`update` and ``load_state_dict`` need no
         new graph; ``.to()`` another dtype or device, or a changed setting, compiles one at
         the next small solve. If compilation fails (no C++ compiler, a backend without
-        support), a ``RuntimeWarning`` says so and the model solves eagerly. ``max_batch=0``
-        turns it off. It is a property of this object, not saved with the model. Then it times
-        batch-1 solves of 8 targets compiled and eager, per mode: where the compiled ones are
-        not faster on this model and machine, a ``RuntimeWarning`` gives both times and those
-        solves stay eager (``keep_slower=True`` skips the timing and keeps the graphs).
+        support), a ``RuntimeWarning`` says so and the model solves eagerly. ``max_batch=0,
+        steps=False`` turns it off. It is a property of this object, not saved with the model.
+        Then it times batch-1 solves of 8 targets compiled and eager, per mode: where the
+        compiled ones are not faster on this model and machine, a ``RuntimeWarning`` gives both
+        times and those solves stay eager (``keep_slower=True`` skips the timing and keeps the
+        graphs).
 
         Returns:
             ``self``.
         """
-        self._compiled = compiled_solve(max_batch, iterations, posture, self.contexts)
+        self._compiled = compiled_solve(max_batch, iterations, posture, steps, self.contexts)
         if self._compiled is not None:
             self._compiled.warm_up(
-                self.solve, self.forward_frames, self.joint_ranges,
+                self.solve, self.forward_frames, self._setup().relation, self.joint_ranges,
                 self.dof > 6 if posture is None else posture, keep_slower,
             )  # fmt: skip
+            if self._compiled.failed:  # warned
+                self._compiled = None
         return self
 
     # ------------------------------------------------------------------ measuring
