@@ -445,7 +445,8 @@ class CompiledSolve:
             self._failed = True
             compiler_failed(error)
             return None
-        out = tuple(t[:b] for t in out)  # the padding dropped
+        if pad:
+            out = tuple(t[:b] for t in out)  # the padding dropped
         x, converged, why, position_mm, orientation_deg, residual, tolerance = out[:7]
         iterations, settled, valid, cost, grad_norm, status = out[7:]
         if reachable is not None:  # beyond the cover: the eager solve's short solve

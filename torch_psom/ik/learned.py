@@ -136,7 +136,11 @@ class LearnedIK(nn.Module):
     @property
     def context_ranges(self) -> Tensor:
         """``(p, 2)`` the learned range of each context input (``(0, 2)`` without context)."""
-        return torch.stack(self.psoms[0].bounds(), -1)[self.psoms[0].dim - self.contexts :]
+        first = self.psoms[0]
+        ranges = self._cached(
+            "context_ranges", lambda: torch.stack(first.bounds(), -1)[first.dim - self.contexts :]
+        )
+        return ranges.clone()  # kept for the solves' checks; the caller's copy is its own
 
     @property
     def joint_ranges(self) -> Tensor:

@@ -100,6 +100,8 @@ class IKResult:
 
     def reshaped(self, batch: tuple[int, ...]) -> IKResult:
         """A flat ``(B, ...)`` result with its leading dimension unflattened to ``batch``."""
+        if batch == (self.joints.shape[0],):  # already so (and a solve's latency counts)
+            return self
         return IKResult(*(unflatten_batch(getattr(self, f.name), batch) for f in fields(self)))
 
     @staticmethod
