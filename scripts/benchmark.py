@@ -34,6 +34,7 @@ compiled, against pytorch-kinematics in the same run.
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import os
 import statistics
@@ -87,17 +88,27 @@ IK_MODELS: list[tuple[str, Method, int]] = [
 
 def median_seconds(fn: Callable[[], object], device: torch.device, repeats: int) -> float:
     """Median wall time of ``fn`` over ``repeats`` runs after one warm-up."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        start = time.perf_counter()
+    return medians_alternating([fn], device, repeats)[0]
+
+
+def medians_alternating(
+    fns: list[Callable[[], object]], device: torch.device, repeats: int
+) -> list[float]:
+    """Median wall time of each of ``fns`` over ``repeats`` rounds that run each once, in turn,
+    after one warm-up each: the machine's slow spells fall on all of them alike."""
+    for fn in fns:
         fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    times: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for fn, spent in zip(fns, times, strict=True):
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            start = time.perf_counter()
+            fn()
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            spent.append(time.perf_counter() - start)
+    return [statistics.median(spent) for spent in times]
 
 
 def _rotation(axis: int, angle: torch.Tensor) -> torch.Tensor:
@@ -611,16 +622,19 @@ PK_WIDE = {**PK_CONFIGS["pk early stop"], "max_iterations": 50}
 def wide_table(repeats: int) -> None:
     """Solves over the arms' real ranges (issue 28): each arm learned from 200 random end frames
     with its ranges given, 1000 random targets of those ranges solved in one batch (the median
-    of ``repeats``) against pytorch-kinematics' ``PseudoInverseIK`` tuned (``PK_WIDE``, 10
-    retries; one timed run after a warm-up, as the other tables time it) on the exact arm, the
-    same targets, this run; the fraction converged, that needed further starts, the mean
+    of ``repeats``, the two taking turns), eager and with the solver's steps compiled
+    (``compile_solver(max_batch=0)`` on a copy, its time in the last column), against
+    pytorch-kinematics' ``PseudoInverseIK`` tuned (``PK_WIDE``, 10 retries; one timed run after
+    a warm-up, as the other tables time it) on the exact arm, the same targets, this run; of
+    the compiled-steps solve, the fraction converged, that needed further starts, the mean
     iterations, and how many converged targets the arm's own FK puts more than 1 mm off. Then
     batch 1 on the same arms: 20 targets one by one, cold (the start search included) and
     warm-started 0.01 rad from a solution (pk from the same start, that one only), eager and
     after ``compile_solver()``."""
     cpu = torch.device("cpu")
-    print(f"{'arm':50s} {'ours (/s)':>10s} {'pk (/s)':>8s} {'ratio':>6s} {'converged':>10s} "
-          f"{'further':>8s} {'iterations':>10s} {'>1 mm':>6s}")  # fmt: skip
+    print(f"{'arm':50s} {'eager (/s)':>10s} {'steps (/s)':>10s} {'pk (/s)':>8s} "
+          f"{'ratios':>11s} {'converged':>10s} {'further':>8s} {'iterations':>10s} "
+          f"{'>1 mm':>6s} {'compile (s)':>11s}")  # fmt: skip
     models = []
     for label, name, ranges in WIDE_ARMS:
         arm = load(name, ranges)
@@ -630,16 +644,25 @@ def wide_table(repeats: int) -> None:
             model = CompositeIK.fit(joints, arm.fk(joints), ranges=arm.joint_ranges)
         truth, targets = draw_targets(arm, 1000, seed=1)
         model.solve(targets[:50])  # one-time costs
-        rate = 1000 / median_seconds(partial(model.solve, targets), cpu, repeats)
-        result = model.solve(targets)
+        stepped = copy.deepcopy(model)
+        start = time.perf_counter()
+        stepped.compile_solver(max_batch=0)
+        compile_s = time.perf_counter() - start
+        eager_s, steps_s = medians_alternating(
+            [partial(model.solve, targets), partial(stepped.solve, targets)], cpu, repeats
+        )
+        eager_rate, steps_rate = 1000 / eager_s, 1000 / steps_s
+        result = stepped.solve(targets)
         off = position_error_mm(targets, arm.fk(result.joints))[result.converged] > 1.0
         pk = partial(pseudo_inverse_ik, arm, targets, **PK_WIDE)
         pk()  # its warm-up
         pk_rate = 1000 / median_seconds(pk, cpu, 1)
-        print(f"{label:50s} {rate:10.0f} {pk_rate:8.0f} {rate / pk_rate:5.2f}x "
+        print(f"{label:50s} {eager_rate:10.0f} {steps_rate:10.0f} {pk_rate:8.0f} "
+              f"{eager_rate / pk_rate:4.2f}/{steps_rate / pk_rate:4.2f}x "
               f"{100 * result.converged.double().mean():9.2f}% "
               f"{100 * result.restarted.double().mean():7.1f}% "
-              f"{result.iterations.double().mean():10.1f} {int(off.sum()):6d}")  # fmt: skip
+              f"{result.iterations.double().mean():10.1f} {int(off.sum()):6d} "
+              f"{compile_s:11.0f}")  # fmt: skip
         models.append((label, arm, model, truth[:20], targets[:20]))
     print(f"\nbatch 1 (ms): {'arm':36s} {'cold':>7s} {'compiled':>8s} {'pk':>7s} {'ratios':>11s}"
           f"  {'warm':>7s} {'compiled':>8s} {'pk':>7s} {'ratios':>11s}  compile (s)")  # fmt: skip
