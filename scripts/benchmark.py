@@ -613,6 +613,7 @@ WIDE_ARMS = (
     ("UR5, controller limits (+-360 deg every joint)", "ur5", "limits"),
     ("KUKA iiwa 14, URDF limits (7 joints)", "iiwa14", "limits"),
     ("Franka Panda, URDF limits (7 joints)", "panda", "limits"),
+    ("Stanford arm, limits (+-170 deg, slide 0.30-1.27 m)", "stanford", "limits"),
     ("PUMA 560, the paper's ranges (115 deg per joint)", "puma560", None),
 )
 # pytorch-kinematics as issue 28 tuned it: stopped at its first converged retry, 50 iterations.
@@ -641,7 +642,9 @@ def wide_table(repeats: int) -> None:
         joints = arm.random_joints(200, generator(0))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the fit's notes on the log, not measured here
-            model = CompositeIK.fit(joints, arm.fk(joints), ranges=arm.joint_ranges)
+            model = CompositeIK.fit(
+                joints, arm.fk(joints), ranges=arm.joint_ranges, joint_types=arm.joint_types
+            )
         truth, targets = draw_targets(arm, 1000, seed=1)
         model.solve(targets[:50])  # one-time costs
         stepped = copy.deepcopy(model)
