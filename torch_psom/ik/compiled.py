@@ -34,12 +34,19 @@ from torch_psom.ik.criteria import (
     slow_progress,
     verdict,
 )
-from torch_psom.ik.driver import COLD_DAMPING, WARM_DAMPING, Posture, Setup, solve_chunk, toward
+from torch_psom.ik.driver import (
+    COLD_DAMPING,
+    WARM_DAMPING,
+    Posture,
+    Setup,
+    pose_residual,
+    solve_chunk,
+    toward,
+)
 from torch_psom.ik.relation import Relation
 from torch_psom.ik.results import IKResult
 from torch_psom.solve import (
     LMResult,
-    ResidualFn,
     Status,
     StepFn,
     default_tolerances,
@@ -146,13 +153,8 @@ def compile_graph(
     """``torch.compile`` of :func:`block` for ``setup``'s settings on ``device``, with its own
     recompile budget where torch has one (2.13): a graph per batch size (``sizes`` of them)
     and dtype, whatever else this process compiles. CPU kernels go through a C++ wrapper."""
-    options: dict[str, Any] = {}
-    if backend == "inductor":
-        options["options"] = {"cpp_wrapper": device.type == "cpu"}
-    if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
-        options.update(isolate_recompiles=True, recompile_limit=4 * sizes)
     graph = block(iterations, setup.max_iterations, setup.criteria.given, setup.patient)
-    return torch.compile(graph, fullgraph=True, dynamic=False, backend=backend, **options)
+    return _compile(graph, device, backend, dynamic=False, recompile_limit=4 * sizes)
 
 
 def compile_step(
@@ -161,12 +163,25 @@ def compile_step(
     """``torch.compile`` of :func:`relation_step` on ``device``: one graph for every batch
     size from 2 (dynamic), one for a single row, per dtype, with their own recompile budget
     where torch has one (2.13). CPU kernels go through a C++ wrapper."""
+    return _compile(relation_step, device, backend, dynamic=True, recompile_limit=8)
+
+
+def _compile(
+    fn: Callable[..., Any],
+    device: torch.device,
+    backend: str | Callable[..., Any],
+    dynamic: bool,
+    recompile_limit: int,
+) -> Callable[..., Any]:
+    """``torch.compile`` of ``fn`` as one graph (``fullgraph``) for ``device``: through a C++
+    wrapper on the CPU (inductor), with its own budget of ``recompile_limit`` graphs where
+    torch has one (2.13), whatever else this process compiles."""
     options: dict[str, Any] = {}
     if backend == "inductor":
         options["options"] = {"cpp_wrapper": device.type == "cpu"}
     if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
-        options.update(isolate_recompiles=True, recompile_limit=8)
-    return torch.compile(relation_step, fullgraph=True, dynamic=True, backend=backend, **options)
+        options.update(isolate_recompiles=True, recompile_limit=recompile_limit)
+    return torch.compile(fn, fullgraph=True, dynamic=dynamic, backend=backend, **options)
 
 
 def relation_step(
@@ -200,7 +215,7 @@ class Steps:
         :func:`~torch_psom.solve.levenberg_marquardt` takes it."""
         limit = min(p.psom.rows_at_once(True, p.weights.shape[-1]) for p in relation.parts)
         rules_seen: list[Any] = [None, None]  # the rules and their tensors, converted once
-        eager = _pose_residual(relation, targets)
+        eager = pose_residual(relation, targets)
 
         def step(state: Any, limits: Any, index: Tensor, rules: Any) -> Any:
             if self.failed or index.numel() > limit:
@@ -235,7 +250,7 @@ class Steps:
         for rows in (2, 1):
             targets = target.expand(rows, 4, 4).contiguous()
             levenberg_marquardt(
-                _pose_residual(relation, targets), start.expand(rows, -1), relation.lower,
+                pose_residual(relation, targets), start.expand(rows, -1), relation.lower,
                 relation.upper, max_iterations=1, step=self.on(relation, targets),
                 **default_tolerances(target.dtype),
             )  # fmt: skip
@@ -250,11 +265,6 @@ def compiler_failed(error: Exception) -> None:
         f"{text.splitlines()[0] if text else ''}); this model solves eagerly from now on",
         RuntimeWarning,
     )
-
-
-def _pose_residual(relation: Relation, targets: Tensor) -> ResidualFn:
-    """The pose residual of ``targets (B, 4, 4)``, batch-indexed (as the eager solve's)."""
-    return lambda x, index: relation.residual(x, targets[index])
 
 
 def _dense(t: Tensor) -> Tensor:

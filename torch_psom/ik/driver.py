@@ -157,6 +157,12 @@ def target_joints(
     return joints
 
 
+def pose_residual(relation: Relation, targets: Tensor) -> ResidualFn:
+    """The pose residual of ``relation`` for ``targets (B, 4, 4)``, batch-indexed: rows
+    ``index`` of ``x (b, n)`` are targets ``index`` (the solver's working set)."""
+    return lambda x, index: relation.residual(x, targets[index])
+
+
 def toward(residual: ResidualFn, preferred: Tensor, root_w: float | Tensor) -> ResidualFn:
     """``residual`` with the regulariser ``root_w (x - preferred[index])`` appended
     (``root_w``: the root of the posture weight, ``preferred (B, n)``), and its Jacobian."""
@@ -216,7 +222,7 @@ def solve_chunk(
 
     def on(rows: Tensor) -> ResidualFn:
         """The pose residual of the targets ``rows`` of the chunk, batch-indexed."""
-        return lambda x, index: relation.residual(x, targets[rows[index]])
+        return pose_residual(relation, targets[rows])
 
     def stepped(rows: Tensor) -> StepFn | None:
         """The solver's iteration of the targets ``rows`` of the chunk, compiled (or None)."""
