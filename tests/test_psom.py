@@ -8,6 +8,7 @@ import torch
 import torch_psom.psom as psom_module
 from tests.conftest import TOLERANCE
 from torch_psom import PSOM, nodes
+from torch_psom.basis import FourierBasis, LagrangeBasis, PolynomialBasis
 
 RANGES = [(-0.5, 1.0), (0.3, 1.8), (-1.0, 1.0)]
 LINKS = (0.4, 0.3, 0.15)
@@ -379,3 +380,30 @@ def test_fixing_the_last_axes_is_the_psom_on_that_slice(local, fixed, generator)
     torch.testing.assert_close(sliced(free), full, atol=1e-13, rtol=0)
     with pytest.raises(ValueError, match="values: expected 1 to 2 values, got 3"):
         psom.at(random_joints(1, generator)[0])
+
+
+def test_mixed_bases_are_stacked_in_runs_and_evaluate_as_their_tensor_product(
+    generator: torch.Generator,
+) -> None:
+    """Consecutive axes of one family and size evaluate together (one group each run); the
+    design row is the Kronecker product of the axes' own values, whatever the grouping, and
+    its derivative channels each take one axis' slopes."""
+    bases = [
+        FourierBasis(-2.0, 2.0, 1), FourierBasis(-1.0, 3.0, 1), PolynomialBasis(0.1, 0.6, 2),
+        FourierBasis(-3.0, 3.0, 1), LagrangeBasis(nodes(0.0, 1.0, 5), local=3),
+        LagrangeBasis(nodes(-1.0, 1.0, 5), local=3),
+    ]  # fmt: skip
+    psom = PSOM(bases, torch.randn(3, 3, 3, 3, 5, 5, 2, generator=generator, dtype=torch.float64))
+    assert [(g.kind, g.axes) for g in psom.terms.groups] == [
+        ("fourier", 2), ("polynomial", 1), ("fourier", 1), ("lagrange", 2),
+    ]  # fmt: skip
+    lower, upper = psom.bounds()
+    s = lower + (upper - lower) * torch.rand(7, 6, generator=generator, dtype=torch.float64)
+    channels = psom.terms.channels(s, jacobian=True)  # (7, 7, P)
+    per_axis = [b.values_and_derivatives(s[:, i]) for i, b in enumerate(bases)]
+    for c in range(7):
+        factors = [d if c == 1 + i else v for i, (v, d) in enumerate(per_axis)]
+        expected = factors[0]
+        for f in factors[1:]:
+            expected = torch.einsum("np,nq->npq", expected, f).flatten(1)
+        torch.testing.assert_close(channels[:, c], expected, rtol=0, atol=1e-15)

@@ -20,8 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -141,8 +140,8 @@ def _anchors_per_axis(dim: int, most: int) -> int:
 class Basis(nn.Module):
     """One axis of a PSOM: :attr:`size` functions of a coordinate on ``[low, high]``.
 
-    Subclasses implement :meth:`values_and_derivatives`, :attr:`size`, the domain and
-    :meth:`config`.
+    Subclasses implement :meth:`terms` (their constants, evaluated by :class:`Stacked`),
+    :attr:`size`, the domain and :meth:`config`.
     """
 
     kind: str = ""
@@ -162,11 +161,16 @@ class Basis(nn.Module):
         """``()`` the domain's upper end."""
         raise NotImplementedError
 
+    def terms(self) -> Stacked:
+        """The basis as tensors: its constants, one axis (:class:`Stacked`)."""
+        raise NotImplementedError
+
     def values_and_derivatives(
         self, s: Tensor, derivative: bool = True
     ) -> tuple[Tensor, Tensor | None]:
         """``s: (N,)`` -> values ``(N, P)`` and, if asked, derivatives ``(N, P)``."""
-        raise NotImplementedError
+        values, slopes = self.terms().values(s[:, None], derivative)
+        return values[:, 0], None if slopes is None else slopes[:, 0]
 
     def forward(self, s: Tensor) -> Tensor:
         """The functions' values at ``s: (N,)``: ``(N, P)``."""
@@ -268,27 +272,10 @@ class LagrangeBasis(Basis):
         """The nodes (``count`` is ignored): the stored points of the paper's PSOM."""
         return self.nodes
 
-    def values_and_derivatives(
-        self, s: Tensor, derivative: bool = True
-    ) -> tuple[Tensor, Tensor | None]:
-        q, n = self.size, self.window
-        D = self.differentiation if derivative else None
-        if n == q:  # the whole grid: one window
-            whole = None if D is None else D[0]
-            return _lagrange_values(s, self.nodes, self.denominators[0], whole)
-        if n % 2 == 0:  # even: centre the cell that holds s
-            start = torch.searchsorted(self.nodes, s.contiguous(), right=True) - 1 - (n // 2 - 1)
-        else:  # odd: centre the nearest node
-            start = (s[:, None] - self.nodes).abs().argmin(-1) - n // 2
-        start = start.clamp(0, q - n)
-        index = start[:, None] + torch.arange(n, device=s.device)  # (N, n)
-        local, local_d = _lagrange_values(
-            s, self.nodes[index], self.denominators[start], None if D is None else D[start]
+    def terms(self) -> Stacked:
+        return Stacked(
+            "lagrange", (self.nodes[None], self.denominators[None], self.differentiation[None])
         )
-        values = s.new_zeros(s.shape[0], q).scatter_(1, index, local)
-        if local_d is None:
-            return values, None
-        return values, s.new_zeros(s.shape[0], q).scatter_(1, index, local_d)
 
     def config(self) -> dict[str, Any]:
         return {"kind": self.kind, "nodes": self.nodes.detach().cpu(), "local": self.local}
@@ -352,18 +339,9 @@ class FourierBasis(_DomainBasis):
     def size(self) -> int:
         return 2 * self.degree + 1
 
-    def values_and_derivatives(
-        self, s: Tensor, derivative: bool = True
-    ) -> tuple[Tensor, Tensor | None]:
-        k = torch.arange(1, self.degree + 1, dtype=s.dtype, device=s.device)
-        angle = (s - 0.5 * (self.low + self.high))[:, None] * k  # (N, d)
-        cos, sin = torch.cos(angle), torch.sin(angle)
-        one = torch.ones_like(s[:, None])
-        values = torch.cat([one, torch.stack([cos, sin], -1).flatten(1)], 1)  # (N, 2d + 1)
-        if not derivative:
-            return values, None
-        slopes = torch.stack([-k * sin, k * cos], -1).flatten(1)
-        return values, torch.cat([torch.zeros_like(one), slopes], 1)
+    def terms(self) -> Stacked:
+        k = torch.arange(1, self.degree + 1, dtype=self.low.dtype, device=self.low.device)
+        return Stacked("fourier", ((0.5 * (self.low + self.high)).reshape(1), k))
 
     @property
     def period(self) -> float:
@@ -405,32 +383,50 @@ class PolynomialBasis(_DomainBasis):
     def size(self) -> int:
         return self.degree + 1
 
-    def values_and_derivatives(
-        self, s: Tensor, derivative: bool = True
-    ) -> tuple[Tensor, Tensor | None]:
-        scale = 2 / (self.high - self.low)
-        x = (s - 0.5 * (self.low + self.high)) * scale
-        T = [torch.ones_like(x), x]
-        dT = [torch.zeros_like(x), torch.ones_like(x)]
-        for _ in range(2, self.degree + 1):  # T_(j+1) = 2 x T_j - T_(j-1), and its derivative
-            T.append(2 * x * T[-1] - T[-2])
-            dT.append(2 * T[-2] + 2 * x * dT[-1] - dT[-2])
-        values = torch.stack(T[: self.size], 1)
-        if not derivative:
-            return values, None
-        return values, torch.stack(dT[: self.size], 1) * scale
+    def terms(self) -> Stacked:
+        centre, scale = 0.5 * (self.low + self.high), 2 / (self.high - self.low)
+        orders = torch.arange(self.size, dtype=self.low.dtype, device=self.low.device)
+        return Stacked("polynomial", (centre.reshape(1), scale.reshape(1), orders))
 
 
-@dataclass
-class Stacked:
-    """The constants of ``m`` bases of one family and size, stacked to evaluate a PSOM's axes
-    at once (:func:`stack` builds it, :meth:`values` evaluates it)."""
+class Stacked(NamedTuple):
+    """The constants of ``m`` bases of one family, size (and window), stacked along a first
+    axis: tensors only, so that compiled graphs take them as inputs and guard no module
+    (:meth:`Basis.terms` gives one axis, :func:`stack` joins them, :meth:`values` evaluates).
+
+    Attributes:
+        kind: the family: ``"lagrange"``, ``"fourier"`` or ``"polynomial"``.
+        constants: per axis first, then any shared by the axes: Lagrange ``nodes (m, q)``,
+            the denominators ``(m, W, n)`` and differentiation matrices ``(m, W, n, n)`` of its
+            ``W`` windows of ``n`` consecutive nodes (``W = 1, n = q``: the whole grid);
+            Fourier the domains' centres ``(m,)`` and the frequencies ``1..d`` ``(d,)``;
+            polynomial the domains' centres and ``2 / (high - low)`` ``(m,)`` each and the
+            orders ``0..d`` ``(d + 1,)``.
+    """
 
     kind: str
     constants: tuple[Tensor, ...]
 
+    @property
+    def axes(self) -> int:
+        """``m``, the axes stacked."""
+        return int(self.constants[0].shape[0])
+
+    @property
+    def size(self) -> int:
+        """``P``, the functions per axis."""
+        if self.kind == "fourier":
+            return 2 * int(self.constants[1].shape[0]) + 1
+        return int(self.constants[0 if self.kind == "lagrange" else 2].shape[-1])
+
+    @property
+    def shared(self) -> int:
+        """How many of the last constants the axes share."""
+        return 0 if self.kind == "lagrange" else 1
+
     def values(self, s: Tensor, derivative: bool) -> tuple[Tensor, Tensor | None]:
-        """Values ``(N, m, P)`` (and derivatives) at ``s: (N, m)``, axis ``i`` by basis ``i``."""
+        """Values ``(N, m, P)`` (and derivatives) at ``s: (N, m)``, axis ``i`` by basis ``i``.
+        Pure tensor code (compiled solves run it)."""
         if self.kind == "fourier":
             centre, k = self.constants  # (m,), (d,)
             angle = (s - centre)[..., None] * k  # (N, m, d)
@@ -441,31 +437,66 @@ class Stacked:
                 return values, None
             slopes = torch.stack([-k * sin, k * cos], -1).flatten(-2)
             return values, torch.cat([torch.zeros_like(one), slopes], -1)
-        nodes, denominators, D = self.constants  # (m, q), (m, q), (m, q, q)
-        return _lagrange_values(s, nodes, denominators, D if derivative else None)
+        if self.kind == "polynomial":
+            centre, scale, orders = self.constants  # (m,), (m,), (d + 1,)
+            x = (s - centre) * scale
+            T = [torch.ones_like(x), x]
+            dT = [torch.zeros_like(x), torch.ones_like(x)]
+            for _ in range(2, orders.shape[0]):  # T_(j+1) = 2 x T_j - T_(j-1), and its slope
+                T.append(2 * x * T[-1] - T[-2])
+                dT.append(2 * T[-2] + 2 * x * dT[-1] - dT[-2])
+            values = torch.stack(T[: orders.shape[0]], -1)
+            if not derivative:
+                return values, None
+            return values, torch.stack(dT[: orders.shape[0]], -1) * scale[:, None]
+        nodes, denominators, D = self.constants
+        return _windowed_lagrange(s, nodes, denominators, D, derivative)
+
+    def joined(self, other: Stacked) -> Stacked:
+        """These axes, then ``other``'s (of the same family, size and window)."""
+        k = len(self.constants) - self.shared
+        own = [torch.cat([a, b]) for a, b in zip(self.constants[:k], other.constants, strict=False)]
+        return Stacked(self.kind, (*own, *self.constants[k:]))
 
 
-def stack(bases: Sequence[Basis]) -> Stacked | None:
-    """The stacked constants of ``bases`` if they are all trigonometric of one degree or all
-    whole-grid Lagrange bases of one size; ``None`` otherwise (each is evaluated on its own)."""
-    first = bases[0]
-    if any(type(b) is not type(first) or b.size != first.size for b in bases):
-        return None
-    if isinstance(first, FourierBasis):
-        centre = torch.stack([0.5 * (b.low + b.high) for b in bases])
-        k = torch.arange(1, first.degree + 1, dtype=centre.dtype, device=centre.device)
-        return Stacked("fourier", (centre, k))
-    if isinstance(first, LagrangeBasis) and all(b.window == b.size for b in bases):
-        lagrange_bases = [b for b in bases if isinstance(b, LagrangeBasis)]
-        return Stacked(
-            "lagrange",
-            (
-                torch.stack([b.nodes for b in lagrange_bases]),
-                torch.stack([b.denominators[0] for b in lagrange_bases]),
-                torch.stack([b.differentiation[0] for b in lagrange_bases]),
-            ),
-        )
-    return None
+def _windowed_lagrange(
+    s: Tensor, nodes: Tensor, denominators: Tensor, D: Tensor, derivative: bool
+) -> tuple[Tensor, Tensor | None]:
+    """The Lagrange bases of ``nodes (m, q)`` at ``s (N, m)`` through their windows of ``n``
+    nodes (:class:`Stacked`'s constants): ``(N, m, q)`` values (and derivatives), 0 outside
+    the window that holds each point (an LPSOM's), the whole grid where ``n = q``."""
+    q, n = nodes.shape[-1], denominators.shape[-1]
+    if n == q:  # the whole grid: one window
+        return _lagrange_values(s, nodes, denominators[:, 0], D[:, 0] if derivative else None)
+    if n % 2 == 0:  # even: centre the cell that holds s
+        start = torch.searchsorted(nodes, s.mT.contiguous(), right=True).mT - 1 - (n // 2 - 1)
+    else:  # odd: centre the nearest node
+        start = (s[..., None] - nodes).abs().argmin(-1) - n // 2
+    start = start.clamp(0, q - n)  # (N, m)
+    axis = torch.arange(nodes.shape[0], device=s.device)
+    index = start[..., None] + torch.arange(n, device=s.device)  # (N, m, n)
+    local, local_d = _lagrange_values(
+        s, nodes[axis[:, None], index], denominators[axis, start],
+        D[axis, start] if derivative else None,
+    )  # fmt: skip
+    values = s.new_zeros(*s.shape, q).scatter_(-1, index, local)
+    if local_d is None:
+        return values, None
+    return values, s.new_zeros(*s.shape, q).scatter_(-1, index, local_d)
+
+
+def stack(bases: Sequence[Basis]) -> tuple[Stacked, ...]:
+    """The bases as tensors: each run of consecutive axes of one family, size and window
+    stacked (:class:`Stacked`), in axis order."""
+    groups: list[tuple[tuple[object, ...], Stacked]] = []
+    for b in bases:
+        terms = b.terms()
+        key = (type(b), b.size, getattr(b, "window", None))
+        if groups and groups[-1][0] == key:
+            groups[-1] = (key, groups[-1][1].joined(terms))
+        else:
+            groups.append((key, terms))
+    return tuple(terms for _, terms in groups)
 
 
 BASES: dict[str, type[Basis]] = {

@@ -20,7 +20,7 @@ import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any, NamedTuple, cast
 
 import torch
 from torch import Tensor, nn
@@ -36,6 +36,64 @@ from torch_psom.solve import default_tolerances, rounding_floor
 # Elements of the largest intermediate one evaluation chunk may hold: small enough to stay in
 # cache.
 _CHUNK_ELEMENTS = 2**20
+
+
+class Terms(NamedTuple):
+    """What evaluates a PSOM's design matrix, as tensors only (:attr:`PSOM.terms`): compiled
+    solves take it as an input, so that ``torch.compile`` guards tensors, not modules.
+
+    Attributes:
+        groups: the bases, runs of consecutive axes stacked (:func:`~torch_psom.basis.stack`).
+        opens: ``(1 + m, m, 1)`` bool: channel ``c`` takes axis ``i``'s derivative where
+            ``c = 1 + i``, its values elsewhere.
+    """
+
+    groups: tuple[Stacked, ...]
+    opens: Tensor
+
+    @property
+    def size(self) -> int:
+        """``P = P_1 ... P_m``, the number of tensor-product basis functions."""
+        return math.prod([g.size**g.axes for g in self.groups])
+
+    def channels(self, s: Tensor, jacobian: bool) -> Tensor:
+        """``s: (n, m)`` -> ``(n, C, P)``: the design row (channel 0) and, with ``jacobian``,
+        its derivative along each axis (channel ``1 + i``), the tensor product in ``m - 1``
+        products. Pure tensor code."""
+        factors: list[Tensor] = []  # (n, C, P_i) per axis
+        first = 0
+        for group in self.groups:
+            axes = slice(first, first + group.axes)
+            values, slopes = group.values(s[:, axes], jacobian)  # (n, m_g, P_g) each
+            if slopes is None:
+                factors += values[:, None].unbind(2)
+            else:
+                factors += torch.where(
+                    self.opens[:, axes], slopes[:, None], values[:, None]
+                ).unbind(2)
+            first = axes.stop
+        T = factors[0]
+        for factor in factors[1:]:
+            T = (T[..., :, None] * factor[..., None, :]).flatten(-2)
+        return T
+
+    def evaluate(self, s: Tensor, weights: Tensor, jacobian: bool) -> Tensor:
+        """``w(s)`` for reference vectors ``weights (P_1, ..., P_m, d')`` and, with
+        ``jacobian``, its derivatives: ``s: (N, m)`` -> ``(N, 1 + m, d')`` or ``(N, 1, d')``,
+        chunked over ``N`` (:meth:`rows_at_once`). Pure tensor code."""
+        W = weights.flatten(0, -2)  # (P, d')
+        chunk = self.rows_at_once(jacobian, W.shape[1])
+        if s.shape[0] <= chunk:  # one product per query (not a folded matrix product), so
+            channels = self.channels(s, jacobian)  # a query's result does not depend on
+            return torch.bmm(channels, W.expand(s.shape[0], -1, -1))  # the batch's others
+        return torch.cat([self.evaluate(part, weights, jacobian) for part in s.split(chunk)])
+
+    def rows_at_once(self, jacobian: bool, width: int) -> int:
+        """The most queries :meth:`evaluate` takes in one product (more are chunked), with
+        ``jacobian`` or not, for weights of ``width`` components."""
+        m = self.opens.shape[1]
+        per_query = (1 + m if jacobian else 1) * (self.size + width)
+        return max(1, _CHUNK_ELEMENTS // per_query)
 
 
 @dataclass
@@ -114,14 +172,12 @@ class PSOM(nn.Module):
             check_like("weights", weights, b.low, f"bases[{i}]")
         self.bases = nn.ModuleList(axes)
         self.register_buffer("weights", weights.detach().clone())
-        # (1 + m, m, 1): channel c differentiates axis i where c = 1 + i (see _channels).
+        # (1 + m, m, 1): channel c differentiates axis i where c = 1 + i (see Terms).
         opens = torch.eye(m + 1, dtype=torch.bool, device=weights.device)[:, 1:, None]
         self.register_buffer("_opens", opens, persistent=False)
         self._generation = 0
         self._anchor_cache: tuple[tuple[int, int], Tensor] | None = None
-        # The bases' constants stacked (None: they do not stack); rebuilt after .to() or a load.
-        self._stacked: Stacked | None = None
-        self._stacked_known = False
+        self._terms: Terms | None = None  # rebuilt after .to() or a load
 
     def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> PSOM:
         self._changed()
@@ -135,7 +191,7 @@ class PSOM(nn.Module):
         """Forget what was derived from the buffers."""
         self._generation += 1
         self._anchor_cache = None
-        self._stacked_known = False
+        self._terms = None
 
     @property
     def generation(self) -> tuple[int, int]:
@@ -228,7 +284,7 @@ class PSOM(nn.Module):
         that ``w(s) = design(s) @ weights.reshape(P, d)``. Least squares fits on it."""
         s = self._check_points("s", s)
         check_tensor("s", s, (None, self.dim))
-        return self._channels(s, jacobian=False)[:, 0]
+        return self.terms.channels(s, jacobian=False)[:, 0]
 
     def at(self, values: Tensor) -> PSOM:
         """The PSOM over the first ``m - p`` axes with the last ``p`` fixed at ``values: (p,)``:
@@ -250,52 +306,25 @@ class PSOM(nn.Module):
         check_like(name, s, self.weights, "the PSOM's buffers")
         return s
 
-    def _channels(self, s: Tensor, jacobian: bool) -> Tensor:
-        """``s: (n, m)`` -> ``(n, C, P)``: the design row (channel 0) and, with ``jacobian``,
-        its derivative along each axis (channel ``1 + i``)."""
-        axes = self.axes
-        if not self._stacked_known:
-            self._stacked, self._stacked_known = stack(axes), True
-        if self._stacked is not None:  # every axis at once: the tensor product in m - 1 products
-            values, slopes = self._stacked.values(s, jacobian)  # (n, m, P) each
-            if slopes is None:
-                factors = values[:, None]  # (n, 1, m, P)
-            else:  # channel c takes axis i's derivative where c = 1 + i, its values elsewhere
-                factors = torch.where(self._opens, slopes[:, None], values[:, None])
-            T = factors[:, :, 0]
-            for i in range(1, len(axes)):
-                T = (T[..., :, None] * factors[:, :, i, None, :]).flatten(-2)
-            return T
-        values, slopes = axes[0].values_and_derivatives(s[:, 0], jacobian)
-        T = values[:, None] if slopes is None else torch.stack([values, slopes], 1)  # (n, C, P_1)
-        for i in range(1, len(axes)):
-            values, slopes = axes[i].values_and_derivatives(s[:, i], jacobian)
-            # The earlier channels take axis i's values; the value channel opens d/ds_i.
-            grown = (T[..., :, None] * values[:, None, None, :]).flatten(-2)
-            if slopes is not None:
-                opened = (T[:, :1, :, None] * slopes[:, None, None, :]).flatten(-2)
-                grown = torch.cat([grown, opened], 1)
-            T = grown
-        return T
+    @property
+    def terms(self) -> Terms:
+        """The design matrix's constants as tensors (:class:`Terms`), kept until ``.to()`` or a
+        load."""
+        if self._terms is None:
+            self._terms = Terms(stack(self.axes), self._opens)
+        return self._terms
 
     def evaluate(self, s: Tensor, jacobian: bool = False, weights: Tensor | None = None) -> Tensor:
         """``w(s)`` and, with ``jacobian``, its derivatives, without input checks (the solve's
-        inner loop and compiled graphs): ``s: (N, m)`` -> ``(N, 1 + m, d)`` (``w``, then
-        ``dw/ds_i``) or ``(N, 1, d)``, chunked over ``N`` to bound the intermediates.
-        ``weights: (P_1, ..., P_m, d')`` replaces the stored ones (e.g. a contiguous copy of
-        some of their components)."""
-        W = (self.weights if weights is None else weights).reshape(self.size, -1)  # (P, d')
-        chunk = self.rows_at_once(jacobian, W.shape[1])
-        if s.shape[0] <= chunk:  # one product per query (not a folded matrix product), so
-            channels = self._channels(s, jacobian)  # a query's result does not depend on
-            return torch.bmm(channels, W.expand(s.shape[0], -1, -1))  # the batch's others
-        return torch.cat([self.evaluate(part, jacobian, weights) for part in s.split(chunk)])
+        inner loop): ``s: (N, m)`` -> ``(N, 1 + m, d)`` (``w``, then ``dw/ds_i``) or ``(N, 1,
+        d)``, chunked over ``N`` to bound the intermediates. ``weights: (P_1, ..., P_m, d')``
+        replaces the stored ones (e.g. a contiguous copy of some of their components)."""
+        return self.terms.evaluate(s, self.weights if weights is None else weights, jacobian)
 
     def rows_at_once(self, jacobian: bool, width: int) -> int:
         """The most queries :meth:`evaluate` takes in one product (more are chunked), with
         ``jacobian`` or not, for weights of ``width`` components."""
-        per_query = (1 + self.dim if jacobian else 1) * (self.size + width)
-        return max(1, _CHUNK_ELEMENTS // per_query)
+        return self.terms.rows_at_once(jacobian, width)
 
     # ------------------------------------------------------------------ anchors and search
     def anchor_axes(self) -> list[Tensor]:

@@ -6,8 +6,8 @@ first PSOM maps joints ``1..k_1`` to ``F_I1``, each middle one ``k_j+1..k_(j+1)`
 the composed left side equals the last PSOM's poses moved by ``T`` (``c = 1``: the paper's
 ``NA = T NB``). A :class:`~torch_psom.ik.models.ClassicIK` has nothing on the right: ``N_1 = T``.
 :class:`Relation` holds what a solve reads of the model (the PSOMs, their joints, the pose
-weights and the learned ranges) as a tuple of tensors and modules that compiled graphs take as
-inputs, and evaluates both sides, their Jacobian and the model's end frame.
+weights and the learned ranges) as a tuple that compiled graphs take as an input (reading its
+tensors only), and evaluates both sides, their Jacobian and the model's end frame.
 """
 
 from __future__ import annotations
@@ -28,16 +28,21 @@ from torch_psom.pose import (
     pose_weights,
     rotate_vectors,
 )
-from torch_psom.psom import PSOM
+from torch_psom.psom import PSOM, Terms
 
 
 class Part(NamedTuple):
-    """One PSOM of the relation: the module, the joints it takes (``columns`` of ``x``), and a
-    contiguous copy of its reference vectors' pose components ``(P_1, ..., P_m, 9)``."""
+    """One PSOM of the relation: the module, the joints it takes (``columns`` of ``x``), a
+    contiguous copy of its reference vectors' pose components ``(P_1, ..., P_m, 9)`` and its
+    design matrix's constants (:attr:`PSOM.terms <torch_psom.psom.PSOM.terms>`). Solves
+    evaluate it through ``terms`` and ``weights`` only: compiled graphs, which take the
+    relation as an input, then guard its tensors, not the module (the set-up code reads
+    ``psom``)."""
 
     psom: PSOM
     columns: slice
     weights: Tensor
+    terms: Terms
 
 
 class Poses(NamedTuple):
@@ -82,7 +87,8 @@ class Relation(NamedTuple):
         derivatives along its joints: ``(b, 1 + m_j, 9)`` or ``(b, 1, 9)`` per part.
         ``context (b, p)``: the values of context axes the parts take after their joints
         (values only, not with ``jacobian``)."""
-        return [p.evaluate(part_inputs(x, c, context), jacobian, w) for p, c, w in self.parts]
+        return [p.terms.evaluate(part_inputs(x, p.columns, context), p.weights, jacobian)
+                for p in self.parts]  # fmt: skip
 
     def compose(self, outs: Sequence[Tensor]) -> tuple[Tensor, Tensor | None]:
         """The left side ``N_1 ... N_c`` from the parts' :meth:`outputs`: its pose vector
@@ -160,7 +166,7 @@ def build(psoms: Sequence[PSOM], contexts: int, position_weight: float, right: b
     inputs, outside the relation's joints), weighing position by ``position_weight``."""
     ref = psoms[0].weights
     parts = tuple(
-        Part(p, c, p.weights[..., :POSE_DIM].contiguous())
+        Part(p, c, p.weights[..., :POSE_DIM].contiguous(), p.terms)
         for p, c in zip(psoms, columns(psoms, contexts), strict=True)
     )
     bounds = [[b[: p.dim - contexts] for b in p.bounds()] for p in psoms]
