@@ -165,6 +165,25 @@ def test_the_graph_checks_the_targets_as_the_eager_solve_does(puma, puma_64, gra
     assert model._compiled is not None and len(graphs) == 1  # checked in the graph
 
 
+def test_the_graph_warns_of_starts_outside_the_learned_ranges_as_the_eager_solve(
+    puma, puma_64, graphs
+) -> None:
+    model = copy.deepcopy(puma_64).compile_solver(keep_slower=True)
+    joints, targets = draw_targets(puma, 2, seed=26)
+    outside = joints.clone()
+    outside[1, 2] = model.joint_ranges[2, 1] + 0.05
+    message = r"(initial|posture): row 0 has joint 3 = .* outside the learned range"
+    for name in ("initial", "posture"):
+        for solve in (model.solve, lambda *a, **k: eager(model, *a, **k)):
+            with pytest.warns(UserWarning, match=message.replace("(initial|posture)", name)):
+                found = solve(targets[1], **{name: outside[1]})
+            assert found.joints.shape == (6,)
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")  # inside the ranges: no warning
+                solve(targets[0], **{name: joints[0]})
+    assert model._compiled is not None and len(graphs) == 2  # checked in the graphs
+
+
 @pytest.mark.parametrize("max_batch", [4, 0], ids=["graphs and steps", "steps"])
 @pytest.mark.parametrize("when", ["at the first call", "at once"])
 def test_a_failing_compiler_warns_once_and_the_model_solves_eagerly(

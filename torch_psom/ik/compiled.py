@@ -25,7 +25,13 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torch_psom._checks import check_frames, check_positive_int, frame_faults, warn
+from torch_psom._checks import (
+    check_frames,
+    check_positive_int,
+    frame_faults,
+    outside_entries,
+    warn,
+)
 from torch_psom.ik.criteria import (
     COVER_SAFETY,
     Criteria,
@@ -55,7 +61,7 @@ from torch_psom.solve import (
     levenberg_marquardt,
 )
 
-# Iterations of the compiled solve's first start (a warm PUMA solve needs 4-5, a cold one 5-9).
+# Iterations of the compiled solve's first start (a warm PUMA solve needs 3-5, a cold one 4-9).
 ITERATIONS = 8
 
 Graph = Callable[..., tuple[Tensor, ...]]
@@ -74,9 +80,11 @@ TIMED_ROUNDS = 3
 def block(iterations: int, max_iterations: int, given: float | None, patient: bool) -> Graph:
     """The compiled solve's graph: ``(x0 (b, n), targets (b, 4, 4), initial damping (),
     relation, reach defect () [, preferred joints (b, n), root of the posture weight ()]) ->
-    (x, the verdict's IKResult fields, iterations, settled, valid, cost, grad_norm, solver
-    status)``, each ``(b, ...)``; ``valid``: the target is a frame
-    :func:`~torch_psom._checks.check_frames` accepts. With a posture the first start is the
+    (x, the verdict's IKResult fields, iterations, settled, valid, inside, cost, grad_norm,
+    solver status)``, each ``(b, ...)``; ``valid``: the target is a frame
+    :func:`~torch_psom._checks.check_frames` accepts; ``inside``: the start and the preferred
+    joints lie in the learned ranges (:func:`~torch_psom._checks.outside_entries`, as the
+    eager solve's warning judges them). With a posture the first start is the
     eager solve's two (toward it, then without it): a graph of its own. ``patient``: the
     first start gives up on slow progress, as the eager one does
     (:attr:`~torch_psom.ik.driver.Setup.patient`)."""
@@ -92,6 +100,10 @@ def block(iterations: int, max_iterations: int, given: float | None, patient: bo
     ) -> tuple[Tensor, ...]:
         b = x0.shape[0]
         floor, rounding = floors(targets, relation.root_p)
+        ranges = torch.stack([relation.lower, relation.upper], -1)
+        inside = ~outside_entries(x0, ranges).any(-1)
+        if preferred is not None:
+            inside = inside & ~outside_entries(preferred, ranges).any(-1)
         lower, upper = relation.lower.expand(b, -1), relation.upper.expand(b, -1)
 
         def residual(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
@@ -138,7 +150,10 @@ def block(iterations: int, max_iterations: int, given: float | None, patient: bo
         # target at the threshold goes on to the eager solve, which decides.
         settled = (status != int(Status.RUNNING)) & judged.settled
         valid = ~frame_faults(targets).any
-        return (state.x, *judged[:-1], spent, settled, valid, state.cost, state.grad_norm, status)
+        return (
+            state.x, *judged[:-1], spent, settled, valid, inside, state.cost,
+            state.grad_norm, status,
+        )  # fmt: skip
 
     return graph
 
@@ -175,10 +190,15 @@ def _compile(
 ) -> Callable[..., Any]:
     """``torch.compile`` of ``fn`` as one graph (``fullgraph``) for ``device``: through a C++
     wrapper on the CPU (inductor), with its own budget of ``recompile_limit`` graphs where
-    torch has one (2.13), whatever else this process compiles."""
+    torch has one (2.13), whatever else this process compiles. Inductor's
+    ``decompose_mm_pass`` makes the CPU's matrix products of one problem (a batch-1 graph's)
+    fused arithmetic instead of library calls (a warm PUMA solve's graph: 0.46 -> 0.43 ms)."""
     options: dict[str, Any] = {}
     if backend == "inductor":
-        options["options"] = {"cpp_wrapper": device.type == "cpu"}
+        options["options"] = {
+            "cpp_wrapper": device.type == "cpu",
+            "post_grad_fusion_options": {"decompose_mm_pass": {}},
+        }
     if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
         options.update(isolate_recompiles=True, recompile_limit=recompile_limit)
     return torch.compile(fn, fullgraph=True, dynamic=dynamic, backend=backend, **options)
@@ -213,7 +233,7 @@ class Steps:
     def on(self, relation: Relation, targets: Tensor) -> StepFn:
         """The iteration of a solve of ``targets (B, 4, 4)`` (its batch's rows), as
         :func:`~torch_psom.solve.levenberg_marquardt` takes it."""
-        limit = min(p.psom.rows_at_once(True, p.weights.shape[-1]) for p in relation.parts)
+        limit = min(p.terms.rows_at_once(True, p.weights.shape[-1]) for p in relation.parts)
         rules_seen: list[Any] = [None, None]  # the rules and their tensors, converted once
         eager = pose_residual(relation, targets)
 
@@ -330,6 +350,7 @@ class CompiledSolve:
         self.iterations = iterations
         self.steps = steps
         self._graphs: dict[tuple[object, ...], Graph] = {}
+        self._scalars: dict[tuple[object, ...], Tensor] = {}
         self.eager_modes: set[Mode] = set()
         self._failed = False
 
@@ -400,18 +421,33 @@ class CompiledSolve:
                     RuntimeWarning,
                 )
 
+    def _scalar(self, value: float, like: Tensor) -> Tensor:
+        """``value`` as a ``()`` tensor of ``like``'s dtype and device, made once (a graph's
+        inputs are never written)."""
+        key = (value, like.dtype, like.device)
+        if key not in self._scalars:
+            self._scalars[key] = like.new_tensor(value)
+        return self._scalars[key]
+
     @property
     def sizes(self) -> list[int]:
         """The batch sizes compiled: 1, 2, 4, ... up to ``max_batch`` padded."""
         return [1 << i for i in range((self.max_batch - 1).bit_length() + 1)]
 
     def solve(
-        self, setup: Setup, targets: Tensor, initial: Tensor | None, posture: Posture | None
+        self,
+        setup: Setup,
+        targets: Tensor,
+        initial: Tensor | None,
+        posture: Posture | None,
+        outside: Callable[[], None],
     ) -> IKResult | None:
         """The flat :class:`IKResult` of ``targets (b, 4, 4)`` (checked in the graph) from
         ``initial (b, n)`` or the closest pairs, toward ``posture = (joints (b, n), weight)``
         if given: the first start compiled, then the eager multistart for the targets it leaves
-        unsettled. None if the compiled graph failed (warned): the caller solves eagerly."""
+        unsettled; ``outside()`` warns, called where the graph finds ``initial`` or the posture
+        outside the learned ranges. None if the compiled graph failed (warned): the caller
+        solves eagerly."""
         b = targets.shape[0]
         reachable = None
         if initial is None:  # the start search stays eager: its chunked top-k does not compile
@@ -431,14 +467,14 @@ class CompiledSolve:
         if posture is not None:  # a copy: a posture is often the start too, and an input
             # aliasing another compiles a graph of its own; the weight's root rounded as the
             # eager solve's
-            leaning = (padded(posture[0]).clone(), targets.new_tensor(math.sqrt(posture[1])))
+            leaning = (padded(posture[0]).clone(), self._scalar(math.sqrt(posture[1]), targets))
         key = (
             targets.device, posture is not None, setup.max_iterations, setup.criteria.given,
             setup.patient,
         )  # fmt: skip
         inputs = (
-            padded(x0), padded(targets), targets.new_tensor(damping), setup.relation,
-            targets.new_tensor(setup.criteria.defect), *leaning,
+            padded(x0), padded(targets), self._scalar(damping, targets), setup.relation,
+            self._scalar(float(setup.criteria.defect), targets), *leaning,
         )  # fmt: skip
         try:
             if key not in self._graphs:
@@ -458,12 +494,15 @@ class CompiledSolve:
         if pad:
             out = tuple(t[:b] for t in out)  # the padding dropped
         x, converged, why, position_mm, orientation_deg, residual, tolerance = out[:7]
-        iterations, settled, valid, cost, grad_norm, status = out[7:]
+        iterations, settled, valid, inside, cost, grad_norm, status = out[7:]
         if reachable is not None:  # beyond the cover: the eager solve's short solve
             settled = settled & reachable
-        all_valid, all_settled = torch.stack([valid.all(), settled.all()]).tolist()  # one sync
+        flags = torch.stack([valid.all(), inside.all(), settled.all()]).tolist()  # one sync
+        all_valid, all_inside, all_settled = flags
         if not all_valid:
             check_frames("targets", targets)  # raises, naming the first bad frame
+        if not all_inside:
+            outside()
         restarted = torch.zeros(b, dtype=torch.bool, device=x.device)
         result = IKResult(
             x, converged, why, position_mm, orientation_deg, residual, tolerance, iterations,

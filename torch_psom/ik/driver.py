@@ -139,22 +139,25 @@ def solve_batch(
     return IKResult.cat(solved, torch.cat(order).argsort())
 
 
-def target_joints(
-    name: str, value: object, batch: tuple[int, ...], ranges: Tensor, ref: Tensor
-) -> Tensor:
-    """Joints given with targets of batch dims ``batch`` (a start, a posture): ``(N, n)``,
-    from ``(*batch, n)`` or one ``(n,)`` for all, in the dtype and on the device of ``ref``;
-    a warning where they lie outside the learned ``ranges (n, 2)``, which the solve keeps to."""
-    n = ranges.shape[0]
+def target_joints(name: str, value: object, batch: tuple[int, ...], n: int, ref: Tensor) -> Tensor:
+    """Joints given with targets of batch dims ``batch`` (a start, a posture) for an arm of
+    ``n`` joints: ``(N, n)``, from ``(*batch, n)`` or one ``(n,)`` for all, in the dtype and on
+    the device of ``ref``. Whether they lie in the learned ranges is checked where they are
+    solved (:func:`warn_outside`)."""
     one = isinstance(value, Tensor) and tuple(value.shape) == (n,)
     checked = check_tensor(name, value, (n,) if one else (*batch, n))
     check_like(name, checked, ref, "the model's buffers")
-    joints = checked.expand(math.prod(batch), n) if one else checked.reshape(-1, n)
-    check_inside(
-        name, joints, ranges, "joint",
-        then=": the solve keeps to the learned ranges (radians? a turn off?)", refuse=False,
-    )  # fmt: skip
-    return joints
+    return checked.expand(math.prod(batch), n) if one else checked.reshape(-1, n)
+
+
+def warn_outside(joints: dict[str, Tensor], ranges: Tensor) -> None:
+    """Warn where any of the named ``joints`` ``(N, n)`` (``initial``, ``posture``) lie outside
+    the learned ``ranges (n, 2)``, which the solve keeps to."""
+    for name, values in joints.items():
+        check_inside(
+            name, values, ranges, "joint",
+            then=": the solve keeps to the learned ranges (radians? a turn off?)", refuse=False,
+        )  # fmt: skip
 
 
 def pose_residual(relation: Relation, targets: Tensor) -> ResidualFn:

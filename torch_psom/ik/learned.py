@@ -34,7 +34,7 @@ from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.compiled import ITERATIONS, CompiledSolve, compiled_solve
 from torch_psom.ik.context import ContextSetups, check_context, check_contexts
 from torch_psom.ik.criteria import reach_defect
-from torch_psom.ik.driver import Setup, solve_batch
+from torch_psom.ik.driver import Setup, solve_batch, warn_outside
 from torch_psom.ik.fitting import (
     ModelParts,
     Update,
@@ -44,7 +44,7 @@ from torch_psom.ik.fitting import (
 )
 from torch_psom.ik.path import PathResult, solve_path
 from torch_psom.ik.relation import Relation, build
-from torch_psom.ik.requests import solve_request
+from torch_psom.ik.requests import Request, solve_request
 from torch_psom.ik.results import IKResult, Validation
 from torch_psom.ik.sessions import check_sessions, session_frames
 from torch_psom.ik.settings import Settings, check_settings, default_starts
@@ -136,11 +136,14 @@ class LearnedIK(nn.Module):
     @property
     def context_ranges(self) -> Tensor:
         """``(p, 2)`` the learned range of each context input (``(0, 2)`` without context)."""
+        return self._context_ranges().clone()  # the caller's copy is its own
+
+    def _context_ranges(self) -> Tensor:
+        """:attr:`context_ranges`, kept for the solves' checks."""
         first = self.psoms[0]
-        ranges = self._cached(
+        return self._cached(
             "context_ranges", lambda: torch.stack(first.bounds(), -1)[first.dim - self.contexts :]
         )
-        return ranges.clone()  # kept for the solves' checks; the caller's copy is its own
 
     @property
     def joint_ranges(self) -> Tensor:
@@ -302,11 +305,11 @@ class LearnedIK(nn.Module):
         """
         asked = solve_request(
             targets, initial, posture, posture_weight, context, session,
-            ref=self.psoms[0].weights, ranges=self.joint_ranges,
-            context_ranges=self.context_ranges, chain=self.chain,
+            ref=self.psoms[0].weights, n=self.dof, context_ranges=self._context_ranges(),
+            chain=self.chain,
         )  # fmt: skip
         log = SolveLog() if writer is not None and trace else None
-        out = self._solve_flat(asked.targets, asked.context, log, asked.begin, asked.weighted)
+        out = self._solve_flat(asked, log)
         if asked.placed is not None:
             reached = self.relation.end_frames(out.joints, asked.context)
             out = out.measured(asked.placed[0] @ reached @ asked.placed[1], asked.given)
@@ -346,24 +349,23 @@ class LearnedIK(nn.Module):
         return solve_path(self.solve, self.forward_frames, targets, initial, max_step, context,
                           self.context_ranges, self.dof)  # fmt: skip
 
-    def _solve_flat(
-        self,
-        flat: Tensor,
-        values: Tensor | None,
-        log: SolveLog | None,
-        begin: Tensor | None,
-        weighted: tuple[Tensor, float] | None,
-    ) -> IKResult:
-        """Solve the checked targets ``flat (N, 4, 4)`` (context ``values (N, p)``): compiled
-        where a graph takes them, else eager, one setup per context value."""
+    def _solve_flat(self, asked: Request, log: SolveLog | None) -> IKResult:
+        """Solve the checked request's targets ``(N, 4, 4)``: compiled where a graph takes
+        them, else eager, one setup per context value."""
+        flat, values, begin, weighted = asked.targets, asked.context, asked.begin, asked.weighted
         mode = (begin is not None, weighted is not None)
         if self._compiled is not None and self._compiled.failed:
             self._compiled = None  # compiling failed (warned): eager from now on
         if self._compiled is not None and self._compiled.takes(len(flat), mode) and log is None:
-            out = self._compiled.solve(self._setup(), flat, begin, weighted)
+            out = self._compiled.solve(
+                self._setup(), flat, begin, weighted,
+                lambda: warn_outside(asked.joints, self.joint_ranges),
+            )  # fmt: skip
             if out is not None:
                 return out
         check_frames("targets", flat)
+        if asked.joints:
+            warn_outside(asked.joints, self.joint_ranges)
         if values is None:
             groups = [(self._setup(), torch.arange(flat.shape[0], device=flat.device))]
         else:  # one setup per context value, the context fixed
@@ -382,9 +384,9 @@ class LearnedIK(nn.Module):
     ) -> Self:
         """Solve batches of up to ``max_batch`` targets through one graph compiled by
         ``torch.compile`` (:mod:`torch_psom.ik.compiled`): a controller's latency path. The
-        target checks, the first start's ``iterations`` solver iterations and the verdict run
-        in compiled code, with one host sync (and one for the check that ``initial`` lies in
-        the learned ranges; a warm PUMA solve needs 4-5 iterations, a cold one 5-9); the
+        target checks (the frames, and ``initial`` and ``posture`` in the learned ranges), the
+        first start's ``iterations`` solver iterations and the verdict run in compiled code,
+        with one host sync (a warm PUMA solve needs 3-5 iterations, a cold one 4-9); the
         targets not reached by then go on to the eager multistart, so the joints and flags are
         the eager solve's whatever the count (the joints to rounding: 1e-14 rad on the PUMA,
         up to 1e-10 rad at the nonzero-residual minimum of a noisy fit and 1e-9 rad along a

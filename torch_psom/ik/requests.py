@@ -28,6 +28,9 @@ class Request(NamedTuple):
         placed: the base and tool frames ``(N, 4, 4)`` of the session asked for, or None.
         begin: ``(N, n)`` where each solve starts (``initial``, else ``posture``), or None.
         weighted: ``(posture (N, n), weight)``, the solution preferred, or None.
+        joints: the joints given by name (``initial``, ``posture``: ``(N, n)``), whose place in
+            the learned ranges is checked where they are solved
+            (:func:`~torch_psom.ik.driver.warn_outside`: a compiled solve checks in its graph).
     """
 
     targets: Tensor
@@ -37,6 +40,7 @@ class Request(NamedTuple):
     placed: tuple[Tensor, Tensor] | None
     begin: Tensor | None
     weighted: tuple[Tensor, float] | None
+    joints: dict[str, Tensor]
 
 
 def solve_request(
@@ -48,14 +52,15 @@ def solve_request(
     session: int | None,
     *,
     ref: Tensor,
-    ranges: Tensor,
+    n: int,
     context_ranges: Tensor,
     chain: LatentChain | None,
 ) -> Request:
     """The :class:`Request` of a solve's arguments (as
-    :meth:`~torch_psom.ik.learned.LearnedIK.solve` takes them) for a model whose buffers are
-    like ``ref``, of learned ``ranges (n, 2)`` and ``context_ranges (p, 2)`` and ``chain``.
-    The targets' finiteness and rotations are checked where they are solved (eager or compiled).
+    :meth:`~torch_psom.ik.learned.LearnedIK.solve` takes them) for a model of ``n`` joints
+    whose buffers are like ``ref``, of learned ``context_ranges (p, 2)`` and ``chain``. The
+    targets' finiteness and rotations, and whether the joints given lie in the learned ranges,
+    are checked where they are solved (eager or compiled).
 
     Raises:
         ValueError: bad shapes, a non-positive ``posture_weight``, context outside its ranges,
@@ -66,7 +71,7 @@ def solve_request(
     flat, batch = flatten_batch(targets, 2)
     check_like("targets", flat, ref, "the model's buffers")
     joints = {
-        name: target_joints(name, value, batch, ranges, ref)
+        name: target_joints(name, value, batch, n, ref)
         for name, value in (("initial", initial), ("posture", posture))
         if value is not None
     }
@@ -78,7 +83,7 @@ def solve_request(
     # A redundant arm's solutions come in families: from initial, seek its nearest. A 6-joint
     # arm's are isolated: the solver's steps (damped least squares) keep to the one whose basin
     # holds the start, so no regulariser is needed.
-    prefer = joints.get("posture", joints.get("initial") if ranges.shape[0] > 6 else None)
+    prefer = joints.get("posture", joints.get("initial") if n > 6 else None)
     begin = joints.get("initial", joints.get("posture"))  # a posture is a start too
     weighted = None if prefer is None else (prefer, float(posture_weight))
-    return Request(moved, flat, batch, values, placed, begin, weighted)
+    return Request(moved, flat, batch, values, placed, begin, weighted, joints)
