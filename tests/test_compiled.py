@@ -315,7 +315,7 @@ def test_working_sets_larger_than_a_psom_product_step_eagerly(puma_64, step_grap
     """A working set above the rows a PSOM evaluates in one product stays eager (a chunked
     evaluation would compile per size); the same solve's smaller working sets are compiled."""
     relation = puma_64._setup().relation
-    limit = min(p.psom.rows_at_once(True, p.weights.shape[-1]) for p in relation.parts)
+    limit = min(p.terms.rows_at_once(True, p.weights.shape[-1]) for p in relation.parts)
     steps = Steps()
     mid = (relation.lower + relation.upper) / 2
     for rows, compiled in ((limit + 1, 0), (limit, 1), (1, 2)):

@@ -401,7 +401,7 @@ class Stacked(NamedTuple):
             ``W`` windows of ``n`` consecutive nodes (``W = 1, n = q``: the whole grid);
             Fourier the domains' centres ``(m,)`` and the frequencies ``1..d`` ``(d,)``;
             polynomial the domains' centres and ``2 / (high - low)`` ``(m,)`` each and the
-            orders ``0..d`` ``(d + 1,)``.
+            orders ``0..d`` ``(d + 1,)`` (read for their count: the degree, static in a graph).
     """
 
     kind: str
@@ -449,6 +449,8 @@ class Stacked(NamedTuple):
             if not derivative:
                 return values, None
             return values, torch.stack(dT[: orders.shape[0]], -1) * scale[:, None]
+        if self.kind != "lagrange":
+            raise ValueError(f"kind: expected one of {sorted(BASES)}, got {self.kind!r}")
         nodes, denominators, D = self.constants
         return _windowed_lagrange(s, nodes, denominators, D, derivative)
 

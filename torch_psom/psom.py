@@ -181,17 +181,18 @@ class PSOM(nn.Module):
 
     def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> PSOM:
         self._changed()
+        self._terms = None
         return super()._apply(fn, *args, **kwargs)
 
     def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
         self._changed()
+        self._terms = None
         super()._load_from_state_dict(*args, **kwargs)
 
     def _changed(self) -> None:
-        """Forget what was derived from the buffers."""
+        """Forget what was derived from the weights."""
         self._generation += 1
         self._anchor_cache = None
-        self._terms = None
 
     @property
     def generation(self) -> tuple[int, int]:

@@ -82,9 +82,9 @@ def block(iterations: int, max_iterations: int, given: float | None, patient: bo
     relation, reach defect () [, preferred joints (b, n), root of the posture weight ()]) ->
     (x, the verdict's IKResult fields, iterations, settled, valid, inside, cost, grad_norm,
     solver status)``, each ``(b, ...)``; ``valid``: the target is a frame
-    :func:`~torch_psom._checks.check_frames` accepts; ``inside``: the start and the preferred
+    :func:`~torch_psom._checks.check_frames` accepts; ``inside``: ``x0`` and the preferred
     joints lie in the learned ranges (:func:`~torch_psom._checks.outside_entries`, as the
-    eager solve's warning judges them). With a posture the first start is the
+    eager solve's warning judges a given start or posture). With a posture the first start is the
     eager solve's two (toward it, then without it): a graph of its own. ``patient``: the
     first start gives up on slow progress, as the eager one does
     (:attr:`~torch_psom.ik.driver.Setup.patient`)."""
@@ -192,16 +192,28 @@ def _compile(
     wrapper on the CPU (inductor), with its own budget of ``recompile_limit`` graphs where
     torch has one (2.13), whatever else this process compiles. Inductor's
     ``decompose_mm_pass`` makes the CPU's matrix products of one problem (a batch-1 graph's)
-    fused arithmetic instead of library calls (a warm PUMA solve's graph: 0.46 -> 0.43 ms)."""
+    fused arithmetic instead of library calls (a warm PUMA solve's graph: 0.46 -> 0.43 ms;
+    their rounding is then not the library's, as compiled answers are the eager ones' to
+    rounding)."""
     options: dict[str, Any] = {}
     if backend == "inductor":
         options["options"] = {
             "cpp_wrapper": device.type == "cpu",
-            "post_grad_fusion_options": {"decompose_mm_pass": {}},
+            "post_grad_fusion_options": _decompose_mm(),
         }
     if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
         options.update(isolate_recompiles=True, recompile_limit=recompile_limit)
     return torch.compile(fn, fullgraph=True, dynamic=dynamic, backend=backend, **options)
+
+
+def _decompose_mm() -> dict[str, dict[str, Any]]:
+    """Inductor's ``decompose_mm_pass`` where this torch has it (a pass it lacks would fail
+    the compile), else nothing."""
+    try:
+        from torch._inductor.fx_passes.split_cat import POST_GRAD_PATTERNS
+    except ImportError:
+        return {}
+    return {"decompose_mm_pass": {}} if "decompose_mm_pass" in POST_GRAD_PATTERNS else {}
 
 
 def relation_step(
@@ -421,10 +433,10 @@ class CompiledSolve:
                     RuntimeWarning,
                 )
 
-    def _scalar(self, value: float, like: Tensor) -> Tensor:
-        """``value`` as a ``()`` tensor of ``like``'s dtype and device, made once (a graph's
-        inputs are never written)."""
-        key = (value, like.dtype, like.device)
+    def _scalar(self, role: str, value: float, like: Tensor) -> Tensor:
+        """``value`` as a ``()`` tensor of ``like``'s dtype and device, made once per ``role``
+        (a graph's inputs are never written, and inputs of different roles never alias)."""
+        key = (role, value, like.dtype, like.device)
         if key not in self._scalars:
             self._scalars[key] = like.new_tensor(value)
         return self._scalars[key]
@@ -467,14 +479,15 @@ class CompiledSolve:
         if posture is not None:  # a copy: a posture is often the start too, and an input
             # aliasing another compiles a graph of its own; the weight's root rounded as the
             # eager solve's
-            leaning = (padded(posture[0]).clone(), self._scalar(math.sqrt(posture[1]), targets))
+            leaning = (padded(posture[0]).clone(), targets.new_tensor(math.sqrt(posture[1])))
         key = (
             targets.device, posture is not None, setup.max_iterations, setup.criteria.given,
             setup.patient,
         )  # fmt: skip
         inputs = (
-            padded(x0), padded(targets), self._scalar(damping, targets), setup.relation,
-            self._scalar(float(setup.criteria.defect), targets), *leaning,
+            padded(x0), padded(targets), self._scalar("damping", damping, targets),
+            setup.relation, self._scalar("defect", float(setup.criteria.defect), targets),
+            *leaning,
         )  # fmt: skip
         try:
             if key not in self._graphs:
