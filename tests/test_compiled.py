@@ -165,9 +165,7 @@ def test_the_graph_checks_the_targets_as_the_eager_solve_does(puma, puma_64, gra
     assert model._compiled is not None and len(graphs) == 1  # checked in the graph
 
 
-def test_the_graph_warns_of_starts_outside_the_learned_ranges_as_the_eager_solve(
-    puma, puma_64, graphs
-) -> None:
+def test_the_graph_checks_starts_and_postures_as_the_eager_solve(puma, puma_64, graphs) -> None:
     model = copy.deepcopy(puma_64).compile_solver(keep_slower=True)
     joints, targets = draw_targets(puma, 2, seed=26)
     outside = joints.clone()
@@ -181,6 +179,10 @@ def test_the_graph_warns_of_starts_outside_the_learned_ranges_as_the_eager_solve
             with warnings.catch_warnings():
                 warnings.simplefilter("error")  # inside the ranges: no warning
                 solve(targets[0], **{name: joints[0]})
+            nan = joints[0].clone()
+            nan[4] = float("nan")
+            with pytest.raises(ValueError, match=f"{name}: expected finite values"):
+                solve(targets[0], **{name: nan})
     assert model._compiled is not None and len(graphs) == 2  # checked in the graphs
 
 

@@ -13,4 +13,6 @@ def flatten_batch(x: Tensor, event_ndim: int) -> tuple[Tensor, tuple[int, ...]]:
 
 def unflatten_batch(x: Tensor, batch_shape: tuple[int, ...]) -> Tensor:
     """``(N, *event)`` -> ``(*batch_shape, *event)``."""
+    if not batch_shape:  # one, unbatched: its row (a third of reshape's cost at batch 1)
+        return x[0]
     return x.reshape((*batch_shape, *x.shape[1:]))

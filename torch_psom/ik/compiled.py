@@ -83,8 +83,8 @@ def block(iterations: int, max_iterations: int, given: float | None, patient: bo
     (x, the verdict's IKResult fields, iterations, settled, valid, inside, cost, grad_norm,
     solver status)``, each ``(b, ...)``; ``valid``: the target is a frame
     :func:`~torch_psom._checks.check_frames` accepts; ``inside``: ``x0`` and the preferred
-    joints lie in the learned ranges (:func:`~torch_psom._checks.outside_entries`, as the
-    eager solve's warning judges a given start or posture). With a posture the first start is the
+    joints are finite and lie in the learned ranges (:func:`~torch_psom._checks.outside_entries`,
+    as the eager solve judges a given start or posture). With a posture the first start is the
     eager solve's two (toward it, then without it): a graph of its own. ``patient``: the
     first start gives up on slow progress, as the eager one does
     (:attr:`~torch_psom.ik.driver.Setup.patient`)."""
@@ -101,9 +101,11 @@ def block(iterations: int, max_iterations: int, given: float | None, patient: bo
         b = x0.shape[0]
         floor, rounding = floors(targets, relation.root_p)
         ranges = torch.stack([relation.lower, relation.upper], -1)
-        inside = ~outside_entries(x0, ranges).any(-1)
+        inside = torch.isfinite(x0).all(-1) & ~outside_entries(x0, ranges).any(-1)
         if preferred is not None:
-            inside = inside & ~outside_entries(preferred, ranges).any(-1)
+            inside &= torch.isfinite(preferred).all(-1) & ~outside_entries(preferred, ranges).any(
+                -1
+            )
         lower, upper = relation.lower.expand(b, -1), relation.upper.expand(b, -1)
 
         def residual(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
@@ -457,9 +459,10 @@ class CompiledSolve:
         """The flat :class:`IKResult` of ``targets (b, 4, 4)`` (checked in the graph) from
         ``initial (b, n)`` or the closest pairs, toward ``posture = (joints (b, n), weight)``
         if given: the first start compiled, then the eager multistart for the targets it leaves
-        unsettled; ``outside()`` warns, called where the graph finds ``initial`` or the posture
-        outside the learned ranges. None if the compiled graph failed (warned): the caller
-        solves eagerly."""
+        unsettled; ``outside()`` checks ``initial`` and the posture as the eager solve does
+        (raises if not finite, warns outside the learned ranges), called where the graph finds
+        one that is not finite or not inside. None if the compiled graph failed (warned): the
+        caller solves eagerly."""
         b = targets.shape[0]
         reachable = None
         if initial is None:  # the start search stays eager: its chunked top-k does not compile

@@ -142,18 +142,20 @@ def solve_batch(
 def target_joints(name: str, value: object, batch: tuple[int, ...], n: int, ref: Tensor) -> Tensor:
     """Joints given with targets of batch dims ``batch`` (a start, a posture) for an arm of
     ``n`` joints: ``(N, n)``, from ``(*batch, n)`` or one ``(n,)`` for all, in the dtype and on
-    the device of ``ref``. Whether they lie in the learned ranges is checked where they are
-    solved (:func:`warn_outside`)."""
+    the device of ``ref``. Whether they are finite and lie in the learned ranges is checked
+    where they are solved (:func:`check_joints`)."""
     one = isinstance(value, Tensor) and tuple(value.shape) == (n,)
-    checked = check_tensor(name, value, (n,) if one else (*batch, n))
+    checked = check_tensor(name, value, (n,) if one else (*batch, n), finite=False)
     check_like(name, checked, ref, "the model's buffers")
     return checked.expand(math.prod(batch), n) if one else checked.reshape(-1, n)
 
 
-def warn_outside(joints: dict[str, Tensor], ranges: Tensor) -> None:
-    """Warn where any of the named ``joints`` ``(N, n)`` (``initial``, ``posture``) lie outside
-    the learned ``ranges (n, 2)``, which the solve keeps to."""
+def check_joints(joints: dict[str, Tensor], ranges: Tensor) -> None:
+    """Refuse any of the named ``joints`` ``(N, n)`` (``initial``, ``posture``) that are not
+    finite, and warn where they lie outside the learned ``ranges (n, 2)``, which the solve
+    keeps to."""
     for name, values in joints.items():
+        check_tensor(name, values)
         check_inside(
             name, values, ranges, "joint",
             then=": the solve keeps to the learned ranges (radians? a turn off?)", refuse=False,

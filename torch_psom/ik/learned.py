@@ -34,7 +34,7 @@ from torch_psom.ik.chain import LatentChain
 from torch_psom.ik.compiled import ITERATIONS, CompiledSolve, compiled_solve
 from torch_psom.ik.context import ContextSetups, check_context, check_contexts
 from torch_psom.ik.criteria import reach_defect
-from torch_psom.ik.driver import Setup, solve_batch, warn_outside
+from torch_psom.ik.driver import Setup, check_joints, solve_batch
 from torch_psom.ik.fitting import (
     ModelParts,
     Update,
@@ -359,13 +359,13 @@ class LearnedIK(nn.Module):
         if self._compiled is not None and self._compiled.takes(len(flat), mode) and log is None:
             out = self._compiled.solve(
                 self._setup(), flat, begin, weighted,
-                lambda: warn_outside(asked.joints, self.joint_ranges),
+                lambda: check_joints(asked.joints, self.joint_ranges),
             )  # fmt: skip
             if out is not None:
                 return out
         check_frames("targets", flat)
         if asked.joints:
-            warn_outside(asked.joints, self.joint_ranges)
+            check_joints(asked.joints, self.joint_ranges)
         if values is None:
             groups = [(self._setup(), torch.arange(flat.shape[0], device=flat.device))]
         else:  # one setup per context value, the context fixed
@@ -384,14 +384,14 @@ class LearnedIK(nn.Module):
     ) -> Self:
         """Solve batches of up to ``max_batch`` targets through one graph compiled by
         ``torch.compile`` (:mod:`torch_psom.ik.compiled`): a controller's latency path. The
-        target checks (the frames, and ``initial`` and ``posture`` in the learned ranges), the
-        first start's ``iterations`` solver iterations and the verdict run in compiled code,
-        with one host sync (a warm PUMA solve needs 3-5 iterations, a cold one 4-9); the
-        targets not reached by then go on to the eager multistart, so the joints and flags are
-        the eager solve's whatever the count (the joints to rounding: 1e-14 rad on the PUMA,
-        up to 1e-10 rad at the nonzero-residual minimum of a noisy fit and 1e-9 rad along a
-        7-joint arm's self-motion, the end pose within 1e-11 mm). A cold solve's start search
-        stays eager. With a ``posture`` (and for the warm starts of an arm of more than 6
+        target checks (the frames; ``initial`` and ``posture`` finite and in the learned
+        ranges), the first start's ``iterations`` solver iterations and the verdict run in
+        compiled code, with one host sync (a warm PUMA solve needs 3-5 iterations, a cold one
+        4-9); the targets not reached by then go on to the eager multistart, so the joints and
+        flags are the eager solve's whatever the count (the joints to rounding: 1e-14 rad on
+        the PUMA, up to 1e-10 rad at the nonzero-residual minimum of a noisy fit and 1e-9 rad
+        along a 7-joint arm's self-motion, the end pose within 1e-11 mm). A cold solve's start
+        search stays eager. With a ``posture`` (and for the warm starts of an arm of more than 6
         joints, which seek the solution nearest ``initial``) the first start's two solves are a
         graph of their own, compiled by this call if ``posture`` (None: for arms of more than
         6 joints), else at the first posture solve. Traced solves and larger batches run the

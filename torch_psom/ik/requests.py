@@ -28,9 +28,9 @@ class Request(NamedTuple):
         placed: the base and tool frames ``(N, 4, 4)`` of the session asked for, or None.
         begin: ``(N, n)`` where each solve starts (``initial``, else ``posture``), or None.
         weighted: ``(posture (N, n), weight)``, the solution preferred, or None.
-        joints: the joints given by name (``initial``, ``posture``: ``(N, n)``), whose place in
-            the learned ranges is checked where they are solved
-            (:func:`~torch_psom.ik.driver.warn_outside`: a compiled solve checks in its graph).
+        joints: the joints given by name (``initial``, ``posture``: ``(N, n)``), whose values
+            (finite, in the learned ranges) are checked where they are solved
+            (:func:`~torch_psom.ik.driver.check_joints`: a compiled solve checks in its graph).
     """
 
     targets: Tensor
@@ -59,8 +59,8 @@ def solve_request(
     """The :class:`Request` of a solve's arguments (as
     :meth:`~torch_psom.ik.learned.LearnedIK.solve` takes them) for a model of ``n`` joints
     whose buffers are like ``ref``, of learned ``context_ranges (p, 2)`` and ``chain``. The
-    targets' finiteness and rotations, and whether the joints given lie in the learned ranges,
-    are checked where they are solved (eager or compiled).
+    targets' finiteness and rotations, and whether the joints given are finite and lie in the
+    learned ranges, are checked where they are solved (eager or compiled).
 
     Raises:
         ValueError: bad shapes, a non-positive ``posture_weight``, context outside its ranges,
