@@ -80,9 +80,9 @@ TIMED_ROUNDS = 3
 def block(iterations: int, max_iterations: int, given: float | None, patient: bool) -> Graph:
     """The compiled solve's graph: ``(x0 (b, n), targets (b, 4, 4), initial damping (),
     relation, reach defect () [, preferred joints (b, n), root of the posture weight ()]) ->
-    (x, the verdict's IKResult fields, iterations, settled, valid, inside, cost, grad_norm,
+    (x, the verdict's IKResult fields, iterations, settled, valid, sound, cost, grad_norm,
     solver status)``, each ``(b, ...)``; ``valid``: the target is a frame
-    :func:`~torch_psom._checks.check_frames` accepts; ``inside``: ``x0`` and the preferred
+    :func:`~torch_psom._checks.check_frames` accepts; ``sound``: ``x0`` and the preferred
     joints are finite and lie in the learned ranges (:func:`~torch_psom._checks.outside_entries`,
     as the eager solve judges a given start or posture). With a posture the first start is the
     eager solve's two (toward it, then without it): a graph of its own. ``patient``: the
@@ -101,11 +101,12 @@ def block(iterations: int, max_iterations: int, given: float | None, patient: bo
         b = x0.shape[0]
         floor, rounding = floors(targets, relation.root_p)
         ranges = torch.stack([relation.lower, relation.upper], -1)
-        inside = torch.isfinite(x0).all(-1) & ~outside_entries(x0, ranges).any(-1)
-        if preferred is not None:
-            inside &= torch.isfinite(preferred).all(-1) & ~outside_entries(preferred, ranges).any(
-                -1
-            )
+
+        def within(joints: Tensor) -> Tensor:
+            """``(b,)``: the rows of ``joints (b, n)`` finite and in the learned ranges."""
+            return torch.isfinite(joints).all(-1) & ~outside_entries(joints, ranges).any(-1)
+
+        sound = within(x0) if preferred is None else within(x0) & within(preferred)
         lower, upper = relation.lower.expand(b, -1), relation.upper.expand(b, -1)
 
         def residual(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
@@ -153,7 +154,7 @@ def block(iterations: int, max_iterations: int, given: float | None, patient: bo
         settled = (status != int(Status.RUNNING)) & judged.settled
         valid = ~frame_faults(targets).any
         return (
-            state.x, *judged[:-1], spent, settled, valid, inside, state.cost,
+            state.x, *judged[:-1], spent, settled, valid, sound, state.cost,
             state.grad_norm, status,
         )  # fmt: skip
 
@@ -364,7 +365,7 @@ class CompiledSolve:
         self.iterations = iterations
         self.steps = steps
         self._graphs: dict[tuple[object, ...], Graph] = {}
-        self._scalars: dict[tuple[object, ...], Tensor] = {}
+        self._scalars: dict[str, tuple[tuple[object, ...], Tensor]] = {}
         self.eager_modes: set[Mode] = set()
         self._failed = False
 
@@ -436,12 +437,13 @@ class CompiledSolve:
                 )
 
     def _scalar(self, role: str, value: float, like: Tensor) -> Tensor:
-        """``value`` as a ``()`` tensor of ``like``'s dtype and device, made once per ``role``
-        (a graph's inputs are never written, and inputs of different roles never alias)."""
-        key = (role, value, like.dtype, like.device)
-        if key not in self._scalars:
-            self._scalars[key] = like.new_tensor(value)
-        return self._scalars[key]
+        """``value`` as a ``()`` tensor of ``like``'s dtype and device, kept for its ``role``
+        until the value changes (a graph's inputs are never written, inputs of different roles
+        never alias, and an updated model's reach defect replaces the last one)."""
+        key = (value, like.dtype, like.device)
+        if role not in self._scalars or self._scalars[role][0] != key:
+            self._scalars[role] = (key, like.new_tensor(value))
+        return self._scalars[role][1]
 
     @property
     def sizes(self) -> list[int]:
@@ -454,12 +456,12 @@ class CompiledSolve:
         targets: Tensor,
         initial: Tensor | None,
         posture: Posture | None,
-        outside: Callable[[], None],
+        check_joints: Callable[[], None],
     ) -> IKResult | None:
         """The flat :class:`IKResult` of ``targets (b, 4, 4)`` (checked in the graph) from
         ``initial (b, n)`` or the closest pairs, toward ``posture = (joints (b, n), weight)``
         if given: the first start compiled, then the eager multistart for the targets it leaves
-        unsettled; ``outside()`` checks ``initial`` and the posture as the eager solve does
+        unsettled; ``check_joints()`` checks ``initial`` and the posture as the eager solve does
         (raises if not finite, warns outside the learned ranges), called where the graph finds
         one that is not finite or not inside. None if the compiled graph failed (warned): the
         caller solves eagerly."""
@@ -510,15 +512,15 @@ class CompiledSolve:
         if pad:
             out = tuple(t[:b] for t in out)  # the padding dropped
         x, converged, why, position_mm, orientation_deg, residual, tolerance = out[:7]
-        iterations, settled, valid, inside, cost, grad_norm, status = out[7:]
+        iterations, settled, valid, sound, cost, grad_norm, status = out[7:]
         if reachable is not None:  # beyond the cover: the eager solve's short solve
             settled = settled & reachable
-        flags = torch.stack([valid.all(), inside.all(), settled.all()]).tolist()  # one sync
-        all_valid, all_inside, all_settled = flags
+        flags = torch.stack([valid.all(), sound.all(), settled.all()]).tolist()  # one sync
+        all_valid, all_sound, all_settled = flags
         if not all_valid:
             check_frames("targets", targets)  # raises, naming the first bad frame
-        if not all_inside:
-            outside()
+        if not all_sound:
+            check_joints()
         restarted = torch.zeros(b, dtype=torch.bool, device=x.device)
         result = IKResult(
             x, converged, why, position_mm, orientation_deg, residual, tolerance, iterations,
