@@ -78,27 +78,29 @@ TIMED_ROUNDS = 3
 
 
 def block(iterations: int, max_iterations: int, given: float | None, patient: bool) -> Graph:
-    """The compiled solve's graph: ``(x0 (b, n), targets (b, 4, 4), initial damping (),
-    relation, reach defect () [, preferred joints (b, n), root of the posture weight ()]) ->
-    (x, the verdict's IKResult fields, iterations, settled, valid, sound, cost, grad_norm,
-    solver status)``, each ``(b, ...)``; ``valid``: the target is a frame
-    :func:`~torch_psom._checks.check_frames` accepts; ``sound``: ``x0`` and the preferred
-    joints are finite and lie in the learned ranges (:func:`~torch_psom._checks.outside_entries`,
-    as the eager solve judges a given start or posture). With a posture the first start is the
-    eager solve's two (toward it, then without it): a graph of its own. ``patient``: the
-    first start gives up on slow progress, as the eager one does
-    (:attr:`~torch_psom.ik.driver.Setup.patient`)."""
+    """The compiled solve's graph: ``(x0 (b, n), targets (b, 4, 4), scalars (2,) or (3,),
+    reachable (b,), relation [, preferred joints (b, n)]) -> (x, the verdict's IKResult
+    fields, iterations, restarted, settled, cost, grad_norm, solver status, flags)``, each
+    ``(b, ...)`` but ``flags (3,)``. ``scalars``: the initial damping, the reach defect [, the
+    root of the posture weight]; ``reachable``: the start lies in the cover (a cold solve
+    beyond it is the eager solve's). ``flags``: all targets are frames
+    :func:`~torch_psom._checks.check_frames` accepts; ``x0`` and the preferred joints are all
+    finite and in the learned ranges (:func:`~torch_psom._checks.outside_entries`, as the
+    eager solve judges a given start or posture); all are settled, as the eager first start
+    leaves them (no further start). With a posture the first start is the eager solve's two
+    (toward it, then without it): a graph of its own. ``patient``: the first start gives up
+    on slow progress, as the eager one does (:attr:`~torch_psom.ik.driver.Setup.patient`)."""
 
     def graph(
         x0: Tensor,
         targets: Tensor,
-        damping: Tensor,
+        scalars: Tensor,
+        reachable: Tensor,
         relation: Relation,
-        defect: Tensor,
         preferred: Tensor | None = None,
-        root_weight: Tensor | None = None,
     ) -> tuple[Tensor, ...]:
         b = x0.shape[0]
+        damping, defect = scalars[0], scalars[1]
         floor, rounding = floors(targets, relation.root_p)
         ranges = torch.stack([relation.lower, relation.upper], -1)
 
@@ -131,8 +133,7 @@ def block(iterations: int, max_iterations: int, given: float | None, patient: bo
         ready = torch.ones(b, dtype=torch.bool, device=x0.device)
         stop = floor
         if preferred is not None:  # as eager solves: toward the posture, then without it
-            assert root_weight is not None
-            leaning = run(toward(residual, preferred, root_weight), x0, floor)
+            leaning = run(toward(residual, preferred, scalars[2]), x0, floor)
             x0, spent = leaning.x, leaning.iterations
             ready = leaning.status != int(Status.RUNNING)
             stop = explained_cost(relation, criteria, x0, targets, floor, rounding)
@@ -150,12 +151,13 @@ def block(iterations: int, max_iterations: int, given: float | None, patient: bo
         judged = verdict(relation, criteria, state.x, targets, status, beyond, rounding)
         # Settled as the eager solve would leave it: stopped, and reached as its restart
         # decision judges (so it would get no further start), with a margin for rounding: a
-        # target at the threshold goes on to the eager solve, which decides.
-        settled = (status != int(Status.RUNNING)) & judged.settled
+        # target at the threshold goes on to the eager solve, which decides; and in the cover.
+        settled = (status != int(Status.RUNNING)) & judged.settled & reachable
         valid = ~frame_faults(targets).any
+        flags = torch.stack([valid.all(), sound.all(), settled.all()])
         return (
-            state.x, *judged[:-1], spent, settled, valid, sound, state.cost,
-            state.grad_norm, status,
+            state.x, *judged[:-1], spent, beyond, settled, state.cost, state.grad_norm,
+            status, flags,
         )  # fmt: skip
 
     return graph
@@ -197,16 +199,29 @@ def _compile(
     ``decompose_mm_pass`` makes the CPU's matrix products of one problem (a batch-1 graph's)
     fused arithmetic instead of library calls (a warm PUMA solve's graph: 0.46 -> 0.43 ms;
     their rounding is then not the library's, as compiled answers are the eager ones' to
-    rounding)."""
+    rounding). Every concatenation (the poses' and Jacobians' ``cat``/``stack``) is written
+    by the kernels that use it (``force_pointwise_cat``, where this torch has it) instead of
+    into a buffer through views, each of which the wrapper makes per call (that graph: 0.38
+    -> 0.31 ms)."""
     options: dict[str, Any] = {}
     if backend == "inductor":
         options["options"] = {
             "cpp_wrapper": device.type == "cpu",
             "post_grad_fusion_options": _decompose_mm(),
         }
+        if _has_inductor_option("force_pointwise_cat"):
+            options["options"]["force_pointwise_cat"] = True
     if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
         options.update(isolate_recompiles=True, recompile_limit=recompile_limit)
     return torch.compile(fn, fullgraph=True, dynamic=dynamic, backend=backend, **options)
+
+
+def _has_inductor_option(name: str) -> bool:
+    """Whether this torch's inductor has the option ``name`` (one it lacks fails the
+    compile)."""
+    import torch._inductor.config
+
+    return hasattr(torch._inductor.config, name)
 
 
 def _decompose_mm() -> dict[str, dict[str, Any]]:
@@ -365,7 +380,7 @@ class CompiledSolve:
         self.iterations = iterations
         self.steps = steps
         self._graphs: dict[tuple[object, ...], Graph] = {}
-        self._scalars: dict[str, tuple[tuple[object, ...], Tensor]] = {}
+        self._kept_inputs: dict[object, tuple[tuple[object, ...], Tensor]] = {}
         self.eager_modes: set[Mode] = set()
         self._failed = False
 
@@ -436,14 +451,13 @@ class CompiledSolve:
                     RuntimeWarning,
                 )
 
-    def _scalar(self, role: str, value: float, like: Tensor) -> Tensor:
-        """``value`` as a ``()`` tensor of ``like``'s dtype and device, kept for its ``role``
-        until the value changes (a graph's inputs are never written, inputs of different roles
-        never alias, and an updated model's reach defect replaces the last one)."""
-        key = (value, like.dtype, like.device)
-        if role not in self._scalars or self._scalars[role][0] != key:
-            self._scalars[role] = (key, like.new_tensor(value))
-        return self._scalars[role][1]
+    def _kept(self, role: object, key: tuple[object, ...], make: Callable[[], Tensor]) -> Tensor:
+        """A constant input of the graphs, ``make()``, kept for its ``role`` until its ``key``
+        changes (a graph's inputs are never written, inputs of different roles never alias,
+        and an updated model's reach defect replaces the last one)."""
+        if role not in self._kept_inputs or self._kept_inputs[role][0] != key:
+            self._kept_inputs[role] = (key, make())
+        return self._kept_inputs[role][1]
 
     @property
     def sizes(self) -> list[int]:
@@ -480,19 +494,29 @@ class CompiledSolve:
             """Contiguous, so that the graph's guards on strides hold for any caller's layout."""
             return torch.cat([t, t[:1].expand(pad, *t.shape[1:])]) if pad else t.contiguous()
 
+        # The damping, the reach defect and the posture weight's root (rounded as the eager
+        # solve's) as one (k,) input: torch.compile would make each () float64 CPU input a
+        # symbolic float, read and checked on every call.
+        scalars = [damping, float(setup.criteria.defect)]
         leaning: tuple[Tensor, ...] = ()
         if posture is not None:  # a copy: a posture is often the start too, and an input
-            # aliasing another compiles a graph of its own; the weight's root rounded as the
-            # eager solve's
-            leaning = (padded(posture[0]).clone(), targets.new_tensor(math.sqrt(posture[1])))
+            # aliasing another compiles a graph of its own
+            leaning = (padded(posture[0]).clone(),)
+            scalars.append(math.sqrt(posture[1]))
+        like = (targets.dtype, targets.device)
+        size = b + pad
+        inputs = (
+            padded(x0), padded(targets),
+            self._kept(("scalars", initial is None, posture is None), (*scalars, *like),
+                       lambda: targets.new_tensor(scalars)),
+            self._kept("reachable", (size, *like),
+                       lambda: torch.ones(size, dtype=torch.bool, device=targets.device))
+            if reachable is None else padded(reachable),
+            setup.relation, *leaning,
+        )  # fmt: skip
         key = (
             targets.device, posture is not None, setup.max_iterations, setup.criteria.given,
             setup.patient,
-        )  # fmt: skip
-        inputs = (
-            padded(x0), padded(targets), self._scalar("damping", damping, targets),
-            setup.relation, self._scalar("defect", float(setup.criteria.defect), targets),
-            *leaning,
         )  # fmt: skip
         try:
             if key not in self._graphs:
@@ -509,19 +533,16 @@ class CompiledSolve:
             self._failed = True
             compiler_failed(error)
             return None
+        *fields, flags = out
         if pad:
-            out = tuple(t[:b] for t in out)  # the padding dropped
-        x, converged, why, position_mm, orientation_deg, residual, tolerance = out[:7]
-        iterations, settled, valid, sound, cost, grad_norm, status = out[7:]
-        if reachable is not None:  # beyond the cover: the eager solve's short solve
-            settled = settled & reachable
-        flags = torch.stack([valid.all(), sound.all(), settled.all()]).tolist()  # one sync
-        all_valid, all_sound, all_settled = flags
+            fields = [t[:b] for t in fields]  # the padding dropped
+        x, converged, why, position_mm, orientation_deg, residual, tolerance = fields[:7]
+        iterations, restarted, settled, cost, grad_norm, status = fields[7:]
+        all_valid, all_sound, all_settled = flags.tolist()  # the one sync
         if not all_valid:
             check_frames("targets", targets)  # raises, naming the first bad frame
         if not all_sound:
             check_joints()
-        restarted = torch.zeros(b, dtype=torch.bool, device=x.device)
         result = IKResult(
             x, converged, why, position_mm, orientation_deg, residual, tolerance, iterations,
             restarted,

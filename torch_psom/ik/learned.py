@@ -169,10 +169,7 @@ class LearnedIK(nn.Module):
         """``compute()``, kept until a PSOM's buffers change (:attr:`PSOM.generation
         <torch_psom.psom.PSOM.generation>`: ``load_state_dict``, ``.to()``, :meth:`update`, an
         edit of its ``weights`` in place) or a setting does."""
-        key = (
-            tuple((p.generation, p.weights.dtype, p.weights.device) for p in self.psoms),
-            tuple(self._settings().values()),
-        )
+        key = (tuple(p.generation for p in self.psoms), tuple(self._settings().values()))
         if name not in self._cache or self._cache[name][0] != key:
             self._cache[name] = (key, compute())
         return self._cache[name][1]
