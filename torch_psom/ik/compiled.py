@@ -174,7 +174,7 @@ def compile_graph(
     recompile budget where torch has one (2.13): a graph per batch size (``sizes`` of them)
     and dtype, whatever else this process compiles. CPU kernels go through a C++ wrapper."""
     graph = block(iterations, setup.max_iterations, setup.criteria.given, setup.patient)
-    return _compile(graph, device, backend, dynamic=False, recompile_limit=4 * sizes)
+    return _compile(graph, device, backend, dynamic=False, recompile_limit=4 * sizes, small=True)
 
 
 def compile_step(
@@ -183,7 +183,7 @@ def compile_step(
     """``torch.compile`` of :func:`relation_step` on ``device``: one graph for every batch
     size from 2 (dynamic), one for a single row, per dtype, with their own recompile budget
     where torch has one (2.13). CPU kernels go through a C++ wrapper."""
-    return _compile(relation_step, device, backend, dynamic=True, recompile_limit=8)
+    return _compile(relation_step, device, backend, dynamic=True, recompile_limit=8, small=False)
 
 
 def _compile(
@@ -192,6 +192,7 @@ def _compile(
     backend: str | Callable[..., Any],
     dynamic: bool,
     recompile_limit: int,
+    small: bool,
 ) -> Callable[..., Any]:
     """``torch.compile`` of ``fn`` as one graph (``fullgraph``) for ``device``: through a C++
     wrapper on the CPU (inductor), with its own budget of ``recompile_limit`` graphs where
@@ -199,17 +200,20 @@ def _compile(
     ``decompose_mm_pass`` makes the CPU's matrix products of one problem (a batch-1 graph's)
     fused arithmetic instead of library calls (a warm PUMA solve's graph: 0.46 -> 0.43 ms;
     their rounding is then not the library's, as compiled answers are the eager ones' to
-    rounding). Every concatenation (the poses' and Jacobians' ``cat``/``stack``) is written
-    by the kernels that use it (``force_pointwise_cat``, where this torch has it) instead of
-    into a buffer through views, each of which the wrapper makes per call (that graph: 0.38
-    -> 0.31 ms)."""
+    rounding). In a graph of ``small`` batches every concatenation (the poses' and
+    Jacobians' ``cat``/``stack``) is written by the kernels that read it
+    (``force_pointwise_cat``, where this torch has it) instead of into a buffer through views
+    the wrapper makes per call (that graph: 0.38 -> 0.31 ms); a graph of any batch keeps the
+    buffers (each reader recomputed them: 1000 targets of the iiwa and the Panda solved
+    through compiled steps fell below their eager solves, 3,717 and 2,526 against 4,002 and
+    2,974 /s in one run)."""
     options: dict[str, Any] = {}
     if backend == "inductor":
         options["options"] = {
             "cpp_wrapper": device.type == "cpu",
             "post_grad_fusion_options": _decompose_mm(),
         }
-        if _has_inductor_option("force_pointwise_cat"):
+        if small and _has_inductor_option("force_pointwise_cat"):
             options["options"]["force_pointwise_cat"] = True
     if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
         options.update(isolate_recompiles=True, recompile_limit=recompile_limit)
