@@ -186,10 +186,31 @@ def test_the_graph_checks_starts_and_postures_as_the_eager_solve(puma, puma_64, 
     assert model._compiled is not None and len(graphs) == 2  # checked in the graphs
 
 
-@pytest.mark.parametrize("max_batch", [4, 0], ids=["graphs and steps", "steps"])
+def test_targets_and_starts_that_ask_for_gradients_are_solved_eagerly(
+    puma, puma_64, graphs
+) -> None:
+    """The graph is compiled for inference: a solve whose targets or start require grad is the
+    eager solve, which records autograd's graph; under ``no_grad`` the graph takes it."""
+    model = copy.deepcopy(puma_64).compile_solver(keep_slower=True, steps=False)
+    assert len(graphs) == 1
+    joints, targets = draw_targets(puma, 1, seed=35)
+    start = near(joints, seed=36)
+    for wanted, initial in ((targets.clone().requires_grad_(), start),
+                            (targets, start.clone().requires_grad_())):  # fmt: skip
+        compiled = model.solve(wanted, initial=initial)
+        assert compiled.joints.requires_grad
+        assert_same(compiled, eager(model, wanted, initial=initial))
+        with torch.no_grad():
+            assert_same(model.solve(wanted, initial=initial), compiled)
+    assert len(graphs) == 1 and model._compiled is not None
+
+
+@pytest.mark.parametrize(
+    ("max_batch", "steps"), [(4, None), (0, None), (4, False)], ids=["both", "steps", "graphs"]
+)
 @pytest.mark.parametrize("when", ["at the first call", "at once"])
 def test_a_failing_compiler_warns_once_and_the_model_solves_eagerly(
-    puma, puma_64, monkeypatch: pytest.MonkeyPatch, when: str, max_batch: int
+    puma, puma_64, monkeypatch: pytest.MonkeyPatch, when: str, max_batch: int, steps: bool | None
 ) -> None:
     def no_toolchain(*args: object, **kwargs: object) -> object:
         def fail(*args: object) -> None:
@@ -199,12 +220,13 @@ def test_a_failing_compiler_warns_once_and_the_model_solves_eagerly(
             fail()
         return fail
 
-    monkeypatch.setattr(torch, "compile", no_toolchain)
+    monkeypatch.setattr(torch, "compile", no_toolchain)  # the steps' compiler
+    monkeypatch.setattr(torch._inductor, "compile", no_toolchain)  # the graphs'
     model = copy.deepcopy(puma_64)
     _, targets = draw_targets(puma, 2, seed=26)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        model.compile_solver(max_batch=max_batch, keep_slower=True)
+        model.compile_solver(max_batch=max_batch, keep_slower=True, steps=steps)
         results = [model.solve(targets), model.solve(targets[0])]
     assert [str(w.message) for w in caught] == [
         "compile_solver: the compiled solve failed (RuntimeError: Compiler: cc is not found); "

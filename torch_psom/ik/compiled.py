@@ -3,7 +3,7 @@ controller's latency path.
 
 Per solve, the target checks, the first start's solver iterations at a fixed count
 (:func:`~torch_psom.solve.fixed_iterations`: an iteration leaves a stopped target as it is) and
-the verdict run in one ``torch.compile`` graph, then one host sync; the targets it leaves
+the verdict run in one compiled graph (:class:`Traced`), then one host sync; the targets it leaves
 unsettled go on to the eager multistart (:func:`~torch_psom.ik.driver.solve_chunk`). The
 model's tensors (:class:`~torch_psom.ik.relation.Relation`, the reach defect) are inputs of the
 graph, so an updated model runs in the same graph. Batches are padded to a power of two so that
@@ -23,7 +23,10 @@ from collections.abc import Callable
 from typing import Any
 
 import torch
+import torch._inductor
 from torch import Tensor
+from torch.fx.experimental.proxy_tensor import make_fx
+from torch.utils._pytree import tree_flatten, tree_unflatten
 
 from torch_psom._checks import (
     check_frames,
@@ -65,6 +68,10 @@ from torch_psom.solve import (
 ITERATIONS = 8
 
 Graph = Callable[..., tuple[Tensor, ...]]
+# A graph's compiler: (graph, example inputs) -> a callable of the same inputs.
+Compiler = Callable[[torch.fx.GraphModule, list[Any]], Callable[..., Any]]
+# A relation of one structure with other tensors in its place.
+Rebuild = Callable[[list[Tensor]], Relation]
 # A solve's mode: (warm-started, through the posture graph).
 Mode = tuple[bool, bool]
 MODE_NAMES = {
@@ -164,60 +171,126 @@ def block(iterations: int, max_iterations: int, given: float | None, patient: bo
 
 
 def compile_graph(
-    setup: Setup,
-    iterations: int,
-    sizes: int,
-    device: torch.device,
-    backend: str | Callable[..., Any] = "inductor",
+    setup: Setup, iterations: int, device: torch.device, backend: Compiler | None = None
 ) -> Graph:
-    """``torch.compile`` of :func:`block` for ``setup``'s settings on ``device``, with its own
-    recompile budget where torch has one (2.13): a graph per batch size (``sizes`` of them)
-    and dtype, whatever else this process compiles. CPU kernels go through a C++ wrapper."""
+    """:func:`block` for ``setup``'s settings on ``device``, compiled per batch size and dtype
+    (:class:`Traced`): by inductor, or by ``backend`` (of a ``torch.compile`` backend's
+    signature, ``(graph, example inputs) -> callable``)."""
     graph = block(iterations, setup.max_iterations, setup.criteria.given, setup.patient)
-    return _compile(graph, device, backend, dynamic=False, recompile_limit=4 * sizes, small=True)
+    if backend is None:
+        options = _inductor_options(device, small=True)
+        return Traced(graph, lambda gm, inputs: torch._inductor.compile(gm, inputs, options))
+    return Traced(graph, backend)
 
 
-def compile_step(
-    device: torch.device, backend: str | Callable[..., Any] = "inductor"
-) -> Callable[..., Any]:
+def compile_step(device: torch.device, backend: str | Compiler = "inductor") -> Callable[..., Any]:
     """``torch.compile`` of :func:`relation_step` on ``device``: one graph for every batch
     size from 2 (dynamic), one for a single row, per dtype, with their own recompile budget
     where torch has one (2.13). CPU kernels go through a C++ wrapper."""
-    return _compile(relation_step, device, backend, dynamic=True, recompile_limit=8, small=False)
+    options: dict[str, Any] = {}
+    if backend == "inductor":
+        options["options"] = _inductor_options(device, small=False)
+    if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
+        options.update(isolate_recompiles=True, recompile_limit=8)
+    return torch.compile(relation_step, fullgraph=True, dynamic=True, backend=backend, **options)
 
 
-def _compile(
-    fn: Callable[..., Any],
-    device: torch.device,
-    backend: str | Callable[..., Any],
-    dynamic: bool,
-    recompile_limit: int,
-    small: bool,
-) -> Callable[..., Any]:
-    """``torch.compile`` of ``fn`` as one graph (``fullgraph``) for ``device``: through a C++
-    wrapper on the CPU (inductor), with its own budget of ``recompile_limit`` graphs where
-    torch has one (2.13), whatever else this process compiles. Inductor's
-    ``decompose_mm_pass`` makes the CPU's matrix products of one problem (a batch-1 graph's)
-    fused arithmetic instead of library calls (a warm PUMA solve's graph: 0.46 -> 0.43 ms;
-    their rounding is then not the library's, as compiled answers are the eager ones' to
-    rounding). In a graph of ``small`` batches every concatenation (the poses' and
-    Jacobians' ``cat``/``stack``) is written by the kernels that read it
+def _inductor_options(device: torch.device, small: bool) -> dict[str, Any]:
+    """Inductor's settings for a graph on ``device``: CPU kernels through a C++ wrapper, and
+    inductor's ``decompose_mm_pass``, which makes the CPU's matrix products of one problem (a
+    batch-1 graph's) fused arithmetic instead of library calls (a warm PUMA solve's graph:
+    0.46 -> 0.43 ms; their rounding is then not the library's, as compiled answers are the
+    eager ones' to rounding). In a graph of ``small`` batches every concatenation (the poses'
+    and Jacobians' ``cat``/``stack``) is written by the kernels that read it
     (``force_pointwise_cat``, where this torch has it) instead of into a buffer through views
     the wrapper makes per call (that graph: 0.38 -> 0.31 ms); a graph of any batch keeps the
     buffers (each reader recomputed them: 1000 targets of the iiwa and the Panda solved
     through compiled steps fell below their eager solves, 3,717 and 2,526 against 4,002 and
     2,974 /s in one run)."""
-    options: dict[str, Any] = {}
-    if backend == "inductor":
-        options["options"] = {
-            "cpp_wrapper": device.type == "cpu",
-            "post_grad_fusion_options": _decompose_mm(),
-        }
-        if small and _has_inductor_option("force_pointwise_cat"):
-            options["options"]["force_pointwise_cat"] = True
-    if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
-        options.update(isolate_recompiles=True, recompile_limit=recompile_limit)
-    return torch.compile(fn, fullgraph=True, dynamic=dynamic, backend=backend, **options)
+    options: dict[str, Any] = {
+        "cpp_wrapper": device.type == "cpu",
+        "post_grad_fusion_options": _decompose_mm(),
+    }
+    if small and _has_inductor_option("force_pointwise_cat"):
+        options["force_pointwise_cat"] = True
+    return options
+
+
+class Traced:
+    """A graph function ``fn(x0, targets, scalars, reachable, relation[, preferred])`` (see
+    :func:`block`) compiled once per signature of its inputs (the batch size, dtype and
+    device, and the relation's structure: its tensors' shapes and strides, its other fields)
+    and then called without ``torch.compile``'s layers: ``make_fx`` traces ``fn`` on fake
+    tensors into one graph of the inputs' tensors, which ``compiler`` compiles
+    (inductor's). ``torch.compile`` would check some 600 guards on its 15 input tensors and
+    pass through its wrappers on every call: a warm PUMA solve's graph 0.33 ms a call against
+    0.20 ms so (one process, the same kernels, the same answers to the bit). In return the
+    caller keeps to what the graph holds fixed and no guard checks: the tensors given for
+    ``x0``, ``targets``, ``scalars``, ``reachable`` and ``preferred`` are dense (contiguous,
+    no stride 0), of the relation's dtype and device (:meth:`CompiledSolve.solve` makes them
+    so). The graph writes none of its inputs, so they may alias one another."""
+
+    def __init__(self, fn: Graph, compiler: Compiler) -> None:
+        self._fn = fn
+        self._compiler = compiler
+        self._graphs: dict[tuple[object, ...], Callable[..., Any]] = {}
+        self._structures: dict[tuple[object, ...], int] = {}
+        # The last relation: its tensors, what rebuilds it, its structure's number.
+        self._relation: tuple[Relation, list[Tensor], Rebuild, int] | None = None
+
+    def __call__(
+        self,
+        x0: Tensor,
+        targets: Tensor,
+        scalars: Tensor,
+        reachable: Tensor,
+        relation: Relation,
+        preferred: Tensor | None = None,
+    ) -> tuple[Tensor, ...]:
+        if self._relation is None or self._relation[0] is not relation:
+            tensors, rebuild, structure = _flattened(relation)
+            number = self._structures.setdefault(structure, len(self._structures))
+            self._relation = (relation, tensors, rebuild, number)
+        _, tensors, rebuild, number = self._relation
+        inputs = [x0, targets, scalars, reachable, *tensors]
+        if preferred is not None:
+            inputs.append(preferred)
+        key = (x0.shape, x0.dtype, scalars.shape, preferred is None, number)
+        graph = self._graphs.get(key)
+        if graph is None:
+            count = len(tensors)
+
+            def flat(x0: Tensor, targets: Tensor, scalars: Tensor, reachable: Tensor,
+                     *rest: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
+                return self._fn(x0, targets, scalars, reachable, rebuild(list(rest[:count])),
+                                *rest[count:])  # fmt: skip
+
+            captured = make_fx(flat, tracing_mode="fake")(*inputs)
+            graph = self._graphs[key] = self._compiler(captured, inputs)
+        return tuple(graph(*inputs))
+
+
+def _flattened(relation: Relation) -> tuple[list[Tensor], Rebuild, tuple[object, ...]]:
+    """``relation``'s tensors, what puts others in their place (a relation of the same
+    structure), and that structure: its tensors' shapes, strides, dtypes and devices, its
+    other fields (the PSOM modules by type: the graph reads their tensors only)."""
+    leaves, spec = tree_flatten(relation)
+    at = [i for i, leaf in enumerate(leaves) if isinstance(leaf, Tensor)]
+
+    def rebuild(tensors: list[Tensor]) -> Relation:
+        filled = list(leaves)
+        for i, tensor in zip(at, tensors, strict=True):
+            filled[i] = tensor
+        return tree_unflatten(filled, spec)
+
+    def static(leaf: object) -> object:
+        if isinstance(leaf, Tensor):
+            return (tuple(leaf.shape), leaf.stride(), leaf.dtype, leaf.device)
+        if isinstance(leaf, slice):
+            return (leaf.start, leaf.stop, leaf.step)
+        return type(leaf) if isinstance(leaf, torch.nn.Module) else leaf
+
+    return [leaves[i] for i in at], rebuild, (spec, *map(static, leaves))
 
 
 def _has_inductor_option(name: str) -> bool:
@@ -370,7 +443,7 @@ def compiled_solve(
 
 class CompiledSolve:
     """Small batches through compiled graphs: one per device, with and without a posture, and
-    per value of the settings a graph holds (each with its own recompile budget), compiled on
+    per value of the settings a graph holds (each a :class:`Traced`: per batch size), compiled on
     first use; and the solver's step of every solve (:class:`Steps`), if given.
 
     Args:
@@ -424,9 +497,13 @@ class CompiledSolve:
         if not keep_slower:  # where it does not pay off, say so
             self.keep_faster(timed_solves(solve, forward_frames, ranges, posture), TIMED)
 
-    def takes(self, batch: int, mode: Mode) -> bool:
+    def takes(self, batch: int, mode: Mode, *given: Tensor) -> bool:
         """Whether a solve of ``batch`` targets in ``mode`` goes through the graph: small
-        enough, and a mode the compiled solve was not found slower in (:meth:`keep_faster`)."""
+        enough, a mode the compiled solve was not found slower in (:meth:`keep_faster`), and
+        none of the ``given`` tensors (its targets, starts, posture) asks for gradients (the
+        graph is compiled for inference; the eager solve records autograd's graph)."""
+        if torch.is_grad_enabled() and any(t.requires_grad for t in given):
+            return False
         return batch <= self.max_batch and mode not in self.eager_modes
 
     def keep_faster(self, runs: dict[Mode, Callable[[int], object]], count: int) -> None:
@@ -495,17 +572,15 @@ class CompiledSolve:
         pad = (1 << (b - 1).bit_length()) - b  # to the next power of two
 
         def padded(t: Tensor) -> Tensor:
-            """Contiguous, so that the graph's guards on strides hold for any caller's layout."""
-            return torch.cat([t, t[:1].expand(pad, *t.shape[1:])]) if pad else t.contiguous()
+            """Dense, so that the graph's fixed strides hold for any caller's layout."""
+            return torch.cat([t, t[:1].expand(pad, *t.shape[1:])]) if pad else _dense(t)
 
         # The damping, the reach defect and the posture weight's root (rounded as the eager
-        # solve's) as one (k,) input: torch.compile would make each () float64 CPU input a
-        # symbolic float, read and checked on every call.
+        # solve's) as one (k,) input, kept while they stay.
         scalars = [damping, float(setup.criteria.defect)]
         leaning: tuple[Tensor, ...] = ()
-        if posture is not None:  # a copy: a posture is often the start too, and an input
-            # aliasing another compiles a graph of its own
-            leaning = (padded(posture[0]).clone(),)
+        if posture is not None:
+            leaning = (padded(posture[0]),)
             scalars.append(math.sqrt(posture[1]))
         like = (targets.dtype, targets.device)
         size = b + pad
@@ -524,9 +599,7 @@ class CompiledSolve:
         )  # fmt: skip
         try:
             if key not in self._graphs:
-                self._graphs[key] = compile_graph(
-                    setup, self.iterations, len(self.sizes), targets.device
-                )
+                self._graphs[key] = compile_graph(setup, self.iterations, targets.device)
             out = self._graphs[key](*inputs)
         except Exception as error:
             # The compiler's failure (no toolchain, a backend without support, ...) only if the

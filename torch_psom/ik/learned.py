@@ -257,7 +257,8 @@ class LearnedIK(nn.Module):
         """Joint values that reach each target frame.
 
         After :meth:`compile_solver`, a batch of up to its ``max_batch`` targets without
-        ``trace`` starts in the compiled graph; the answers are the eager solve's.
+        ``trace`` (nor tensors that ask for gradients) starts in the compiled graph; the
+        answers are the eager solve's.
 
         Args:
             targets: ``(..., 4, 4)`` desired end-effector frames (one ``(4, 4)`` frame is a
@@ -353,8 +354,13 @@ class LearnedIK(nn.Module):
         mode = (begin is not None, weighted is not None)
         if self._compiled is not None and self._compiled.failed:
             self._compiled = None  # compiling failed (warned): eager from now on
-        if self._compiled is not None and self._compiled.takes(len(flat), mode) and log is None:
-            out = self._compiled.solve(
+        compiled = self._compiled
+        if (
+            compiled is not None
+            and log is None
+            and compiled.takes(len(flat), mode, flat, *asked.joints.values())
+        ):
+            out = compiled.solve(
                 self._setup(), flat, begin, weighted,
                 lambda: check_joints(asked.joints, self.joint_ranges),
             )  # fmt: skip
@@ -367,7 +373,6 @@ class LearnedIK(nn.Module):
             groups = [(self._setup(), torch.arange(flat.shape[0], device=flat.device))]
         else:  # one setup per context value, the context fixed
             groups = self._contexts().groups(values)
-        compiled = self._compiled
         steps = None if compiled is None or compiled.failed else compiled.steps
         return solve_batch(groups, flat, log, begin, weighted, steps)
 
@@ -379,8 +384,9 @@ class LearnedIK(nn.Module):
         keep_slower: bool = False,
         steps: bool | None = None,
     ) -> Self:
-        """Solve batches of up to ``max_batch`` targets through one graph compiled by
-        ``torch.compile`` (:mod:`torch_psom.ik.compiled`): a controller's latency path. The
+        """Solve batches of up to ``max_batch`` targets through one graph compiled by inductor
+        (:mod:`torch_psom.ik.compiled`: traced once per batch size, then called without
+        ``torch.compile``'s per-call guards): a controller's latency path. The
         target checks (the frames; ``initial`` and ``posture`` finite and in the learned
         ranges), the first start's ``iterations`` solver iterations and the verdict run in
         compiled code, with one host sync (a warm PUMA solve needs 3-5 iterations, a cold one
@@ -391,8 +397,9 @@ class LearnedIK(nn.Module):
         search stays eager. With a ``posture`` (and for the warm starts of an arm of more than 6
         joints, which seek the solution nearest ``initial``) the first start's two solves are a
         graph of their own, compiled by this call if ``posture`` (None: for arms of more than
-        6 joints), else at the first posture solve. Traced solves and larger batches run the
-        eager solve; models with context inputs solve eagerly throughout.
+        6 joints), else at the first posture solve. Traced solves, larger batches and solves
+        whose targets, start or posture ask for gradients run the eager solve; models with
+        context inputs solve eagerly throughout.
 
         ``steps`` (None: True where the model has no context inputs) also compiles the
         solver's iteration for every solve, any batch, first starts and further ones alike
