@@ -18,7 +18,7 @@ from torch_psom.experiments import draw_targets, learn
 from torch_psom.fit import Axis, BasisOptions, basis_of, range_information
 from torch_psom.fit.checks import AXIS_SAMPLES
 from torch_psom.grid import paired_points
-from torch_psom.ik.compiled import CompiledSolve
+from torch_psom.ik.compiled import CompiledSolve, timed_solves
 from torch_psom.psom import PSOM
 from torch_psom.virtual import VirtualSplit
 
@@ -388,3 +388,27 @@ def test_compiled_modes_that_do_not_pay_off_solve_eagerly_and_say_so() -> None:
         compiled.keep_faster({cold: cold_run, warm: warm_run}, 2)
     assert compiled.eager_modes == {cold}
     assert not compiled.takes(1, cold) and compiled.takes(1, warm) and not compiled.takes(2, warm)
+
+
+@pytest.mark.parametrize("joints", [6, 7])
+def test_the_timing_of_compiled_modes_runs_every_solve_a_mode_serves(joints: int) -> None:
+    """A warm start of an arm of more than 6 joints is a posture solve: its mode is timed on
+    warm starts and on solves toward the middle posture, not on either alone."""
+    asked: list[str] = []
+
+    def solve(targets: torch.Tensor, initial: object = None, posture: object = None) -> None:
+        asked.append("warm" if initial is not None else "cold" if posture is None else "posture")
+
+    ranges = torch.tensor([[-1.0, 1.0]] * joints, dtype=torch.float64)
+    frames = lambda q: torch.eye(4, dtype=q.dtype).expand(q.shape[0], 4, 4)  # noqa: E731
+    runs = timed_solves(solve, frames, ranges, posture=True)
+    served = {(False, False): ["cold"], (True, True): ["posture"]}
+    if joints > 6:
+        served[(True, True)] = ["warm", "posture"]
+    else:
+        served[(True, False)] = ["warm"]
+    assert set(runs) == set(served)
+    for mode, solves in served.items():
+        asked.clear()
+        runs[mode](0)
+        assert asked == solves, mode

@@ -20,6 +20,7 @@ import math
 import statistics
 import time
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import torch
@@ -663,7 +664,8 @@ def timed_solves(
     """Batch-1 solves (``solve``, the model's) of ``TIMED`` targets (``forward_frames`` of
     random joints of the learned ``ranges (n, 2)``) per mode that compiling serves
     (:meth:`CompiledSolve.keep_faster`): cold, warm-started 0.01 rad away and, with ``posture``,
-    toward the middle of the ranges."""
+    toward the middle of the ranges. A warm start of an arm of more than 6 joints is a posture
+    solve (toward ``initial``): that mode's run is then both solves."""
     low, high = ranges.unbind(-1)
     n = ranges.shape[0]
     g = torch.Generator(device=low.device).manual_seed(0)
@@ -671,11 +673,20 @@ def timed_solves(
     joints = low + (high - low) * (0.1 + 0.8 * fractions)
     targets = forward_frames(joints)
     near = torch.minimum(joints + 0.01, high)
-    runs: dict[Mode, Callable[[int], object]] = {
-        (False, False): lambda i: solve(targets[i : i + 1]),
-        (True, n > 6): lambda i: solve(targets[i : i + 1], initial=near[i : i + 1]),
+    middle = (low + high) / 2
+    solves: dict[Mode, list[Callable[[int], object]]] = {
+        (False, False): [lambda i: solve(targets[i : i + 1])]
     }
+    solves.setdefault((True, n > 6), []).append(
+        lambda i: solve(targets[i : i + 1], initial=near[i : i + 1])
+    )
     if posture:
-        middle = (low + high) / 2
-        runs[(True, True)] = lambda i: solve(targets[i : i + 1], posture=middle)
-    return runs
+        solves.setdefault((True, True), []).append(
+            lambda i: solve(targets[i : i + 1], posture=middle)
+        )
+    return {mode: partial(_each, runs) for mode, runs in solves.items()}
+
+
+def _each(runs: list[Callable[[int], object]], i: int) -> list[object]:
+    """Every one of ``runs`` on row ``i``."""
+    return [run(i) for run in runs]
