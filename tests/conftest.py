@@ -53,8 +53,8 @@ def puma():  # -> Robot; the robot side is imported only by the tests that use i
 
 def _record(name: str, monkeypatch: pytest.MonkeyPatch) -> list[torch.fx.GraphModule]:
     """Compile through ``torch_psom.ik.compiled.<name>`` without inductor, recording each
-    graph: dynamo traces it whole (fullgraph) in a second, so the logic around it is tested
-    without a C++ build per case."""
+    graph: dynamo (the solver steps) or ``make_fx`` (the small-batch graphs) traces it whole in
+    a second or two, so the logic around it is tested without a C++ build per case."""
     import torch_psom.ik.compiled
 
     compiled: list[torch.fx.GraphModule] = []

@@ -200,9 +200,27 @@ def test_targets_and_starts_that_ask_for_gradients_are_solved_eagerly(
         compiled = model.solve(wanted, initial=initial)
         assert compiled.joints.requires_grad
         assert_same(compiled, eager(model, wanted, initial=initial))
+        assert not model._compiled.takes(1, (True, False), wanted, initial)
         with torch.no_grad():
+            assert model._compiled.takes(1, (True, False), wanted, initial)
             assert_same(model.solve(wanted, initial=initial), compiled)
     assert len(graphs) == 1 and model._compiled is not None
+
+
+def test_a_graph_first_traced_with_its_start_the_posture_takes_other_starts(
+    puma, puma_64, graphs
+) -> None:
+    """``make_fx`` makes one input of a tensor given twice: a posture solve's graph first
+    traced where the start is the posture itself (no ``initial``) must still read a start
+    given apart from the posture (both solves settle in the graph)."""
+    model = copy.deepcopy(puma_64).compile_solver(keep_slower=True, steps=False, posture=False)
+    joints, targets = draw_targets(puma, 1, seed=37)
+    posture = joints.clone()  # (1, 6), dense: a solve from it passes it as start and posture
+    assert_same(model.solve(targets, posture=posture), eager(model, targets, posture=posture))
+    start = near(joints, seed=38)
+    compiled = model.solve(targets, initial=start, posture=posture)
+    assert_same(compiled, eager(model, targets, initial=start, posture=posture))
+    assert len(graphs) == 2 and model._compiled is not None  # cold, then the posture's
 
 
 @pytest.mark.parametrize(

@@ -18,13 +18,13 @@ from __future__ import annotations
 import inspect
 import math
 import statistics
+import threading
 import time
 from collections.abc import Callable
 from functools import partial
 from typing import Any
 
 import torch
-import torch._inductor
 from torch import Tensor
 from torch.fx.experimental.proxy_tensor import make_fx
 from torch.utils._pytree import tree_flatten, tree_unflatten
@@ -178,10 +178,12 @@ def compile_graph(
     (:class:`Traced`): by inductor, or by ``backend`` (of a ``torch.compile`` backend's
     signature, ``(graph, example inputs) -> callable``)."""
     graph = block(iterations, setup.max_iterations, setup.criteria.given, setup.patient)
-    if backend is None:
-        options = _inductor_options(device, small=True)
-        return Traced(graph, lambda gm, inputs: torch._inductor.compile(gm, inputs, options))
-    return Traced(graph, backend)
+    if backend is not None:
+        return Traced(graph, backend)
+    import torch._inductor  # here: importing inductor takes a second and a half
+
+    options = _inductor_options(device, small=True)
+    return Traced(graph, lambda gm, inputs: torch._inductor.compile(gm, inputs, options))
 
 
 def compile_step(device: torch.device, backend: str | Compiler = "inductor") -> Callable[..., Any]:
@@ -219,17 +221,22 @@ def _inductor_options(device: torch.device, small: bool) -> dict[str, Any]:
 
 class Traced:
     """A graph function ``fn(x0, targets, scalars, reachable, relation[, preferred])`` (see
-    :func:`block`) compiled once per signature of its inputs (the batch size, dtype and
-    device, and the relation's structure: its tensors' shapes and strides, its other fields)
+    :func:`block`) compiled once per signature of its inputs (the batch size and dtype, the
+    scalars' count, whether a posture is given, and the relation's structure: its tensors'
+    shapes, strides, dtypes and devices, its other fields; one ``Traced`` serves one device)
     and then called without ``torch.compile``'s layers: ``make_fx`` traces ``fn`` on fake
-    tensors into one graph of the inputs' tensors, which ``compiler`` compiles
-    (inductor's). ``torch.compile`` would check some 600 guards on its 15 input tensors and
-    pass through its wrappers on every call: a warm PUMA solve's graph 0.33 ms a call against
-    0.20 ms so (one process, the same kernels, the same answers to the bit). In return the
-    caller keeps to what the graph holds fixed and no guard checks: the tensors given for
-    ``x0``, ``targets``, ``scalars``, ``reachable`` and ``preferred`` are dense (contiguous,
-    no stride 0), of the relation's dtype and device (:meth:`CompiledSolve.solve` makes them
-    so). The graph writes none of its inputs, so they may alias one another."""
+    tensors into one graph of the inputs' tensors, which ``compiler`` compiles (inductor's).
+    ``torch.compile`` would check some 600 guards on its 15 input tensors and pass through its
+    wrappers on every call: a warm PUMA solve's graph 0.33 ms a call against 0.20 ms so (one
+    process, the same kernels, the same answers to the bit). In return the caller keeps to
+    what the graph holds fixed and no guard checks: the tensors given for ``x0``, ``targets``,
+    ``scalars``, ``reachable`` and ``preferred`` are dense (contiguous, no stride 0), of the
+    relation's dtype and device (:meth:`CompiledSolve.solve` makes them so). They may alias
+    one another (a start that is the posture too): the graph writes none of them, and is
+    traced on a view of each (``make_fx`` makes one input of a tensor given twice). Tracing and
+    compiling hold a lock (two threads asking for the same graph compile it once)."""
+
+    _compiling = threading.Lock()
 
     def __init__(self, fn: Graph, compiler: Compiler) -> None:
         self._fn = fn
@@ -248,27 +255,39 @@ class Traced:
         relation: Relation,
         preferred: Tensor | None = None,
     ) -> tuple[Tensor, ...]:
-        if self._relation is None or self._relation[0] is not relation:
+        entry = self._relation  # read once: another thread may replace it
+        if entry is None or entry[0] is not relation:
             tensors, rebuild, structure = _flattened(relation)
-            number = self._structures.setdefault(structure, len(self._structures))
-            self._relation = (relation, tensors, rebuild, number)
-        _, tensors, rebuild, number = self._relation
+            with self._compiling:
+                number = self._structures.setdefault(structure, len(self._structures))
+            entry = self._relation = (relation, tensors, rebuild, number)
+        _, tensors, rebuild, number = entry
         inputs = [x0, targets, scalars, reachable, *tensors]
         if preferred is not None:
             inputs.append(preferred)
         key = (x0.shape, x0.dtype, scalars.shape, preferred is None, number)
         graph = self._graphs.get(key)
         if graph is None:
-            count = len(tensors)
-
-            def flat(x0: Tensor, targets: Tensor, scalars: Tensor, reachable: Tensor,
-                     *rest: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
-                return self._fn(x0, targets, scalars, reachable, rebuild(list(rest[:count])),
-                                *rest[count:])  # fmt: skip
-
-            captured = make_fx(flat, tracing_mode="fake")(*inputs)
-            graph = self._graphs[key] = self._compiler(captured, inputs)
+            with self._compiling:
+                graph = self._graphs.get(key) or self._trace(key, inputs, rebuild, len(tensors))
         return tuple(graph(*inputs))
+
+    def _trace(
+        self, key: tuple[object, ...], inputs: list[Tensor], rebuild: Rebuild, count: int
+    ) -> Callable[..., Any]:
+        """The graph of ``key``, traced and compiled on views of ``inputs`` (distinct tensors of
+        the same strides; the relation's ``count`` tensors after the first four, which
+        ``rebuild`` puts in place), kept."""
+
+        def flat(x0: Tensor, targets: Tensor, scalars: Tensor, reachable: Tensor,
+                 *rest: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
+            return self._fn(x0, targets, scalars, reachable, rebuild(list(rest[:count])),
+                            *rest[count:])  # fmt: skip
+
+        examples = [t.view_as(t) for t in inputs]
+        graph = self._compiler(make_fx(flat, tracing_mode="fake")(*examples), examples)
+        self._graphs[key] = graph
+        return graph
 
 
 def _flattened(relation: Relation) -> tuple[list[Tensor], Rebuild, tuple[object, ...]]:
@@ -397,7 +416,7 @@ def compiler_failed(error: Exception) -> None:
 
 def _dense(t: Tensor) -> Tensor:
     """``t`` with contiguous strides, also along dimensions of size 1 (an expanded ``()`` or
-    ``(m,)`` tensor has stride 0 there, and a graph's guards compare strides)."""
+    ``(m,)`` tensor has stride 0 there, and a compiled graph holds its inputs' strides)."""
     if t.is_contiguous() and 0 not in t.stride():
         return t
     return t.clone(memory_format=torch.contiguous_format)
