@@ -182,13 +182,13 @@ def _free_step(JtJ: Tensor, g: Tensor, blocked: Tensor, damping: Tensor) -> tupl
     coupled = (free[:, :, None] & free[:, None, :]).to(JtJ.dtype)
     # Blocked variables: an identity row; g is zero there (projected), so h is too.
     A = JtJ * coupled + torch.diag_embed(torch.where(free, damping[:, None] * scale, 1.0))
-    if traced():
+    if _traced():
         return _unrolled_cholesky_solve(A, -g)
     L, info = torch.linalg.cholesky_ex(A)
     return torch.cholesky_solve(-g[..., None], L)[..., 0], info
 
 
-def traced() -> bool:
+def _traced() -> bool:
     """Whether this code is being traced into a compiled graph (by ``torch.compile``, or by
     ``make_fx`` for :mod:`torch_psom.ik.compiled`'s small-batch solve): the arithmetic is then
     written for the compiler to fuse."""

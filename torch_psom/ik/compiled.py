@@ -554,8 +554,8 @@ class CompiledSolve:
 
     def _kept(self, role: object, key: tuple[object, ...], make: Callable[[], Tensor]) -> Tensor:
         """A constant input of the graphs, ``make()``, kept for its ``role`` until its ``key``
-        changes (a graph's inputs are never written, inputs of different roles never alias,
-        and an updated model's reach defect replaces the last one)."""
+        changes (a graph's inputs are never written, and an updated model's reach defect
+        replaces the last one)."""
         if role not in self._kept_inputs or self._kept_inputs[role][0] != key:
             self._kept_inputs[role] = (key, make())
         return self._kept_inputs[role][1]
